@@ -1,0 +1,1 @@
+"""Network components: backbones, heads and the visibility network."""
