@@ -1,0 +1,3 @@
+from handvis.cli import main
+import sys
+sys.exit(main())

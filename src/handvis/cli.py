@@ -1,0 +1,81 @@
+"""The ``handvis`` command: one verb per task, each implemented in its own module.
+
+Verb modules are imported lazily so that ``handvis --help`` stays fast and a
+verb whose optional dependencies are missing does not break the others. Each
+module defines ``HELP``, ``add_arguments(parser)`` and ``run(args) -> int``.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from . import __version__
+from .errors import HandvisError
+
+# verb -> (module, attribute prefix or "" for module-level HELP/add_arguments/run)
+VERBS: dict[str, tuple[str, str]] = {
+    "demo": ("handvis.demo", ""),
+    "predict": ("handvis.predict_cli", ""),
+    "train": ("handvis.train_cli", ""),
+    "evaluate": ("handvis.evaluate_cli", ""),
+    "extract": ("handvis.features_cli", ""),
+    "synth": ("handvis.data.synth_cli", ""),
+    "triangulate": ("handvis.triangulation.cli", ""),
+    "download": ("handvis.weights_cli", "download_"),
+    "convert": ("handvis.weights_cli", "convert_"),
+    "serve": ("handvis.serve_cli", ""),
+}
+
+
+def _load(verb: str):
+    module_name, prefix = VERBS[verb]
+    module = importlib.import_module(module_name)
+    return (getattr(module, prefix + "HELP"), getattr(module, prefix + "add_arguments"),
+            getattr(module, prefix + "run"))
+
+
+def build_parser(verbs: list[str] | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="handvis", description="Per-joint hand visibility.")
+    parser.add_argument("--version", action="version", version=f"handvis {__version__}")
+    sub = parser.add_subparsers(dest="verb", metavar="VERB")
+    for verb in verbs if verbs is not None else VERBS:
+        try:
+            help_text, add_arguments, run = _load(verb)
+        except ImportError as exc:  # a verb whose module or optional dependency is missing
+            p = sub.add_parser(verb, help=f"(unavailable: {exc})")
+            p.set_defaults(_run=_unavailable(verb, exc))
+            continue
+        p = sub.add_parser(verb, help=help_text, description=help_text)
+        add_arguments(p)
+        p.set_defaults(_run=run)
+    return parser
+
+
+def _unavailable(verb, exc):
+    def run(args):
+        raise HandvisError(f"'handvis {verb}' is unavailable here: {exc}")
+    return run
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    # Build only the requested verb's parser when one is named: fast and robust.
+    verbs = [argv[0]] if argv and argv[0] in VERBS else None
+    parser = build_parser(verbs)
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 0
+    try:
+        return int(args._run(args) or 0)
+    except HandvisError as exc:
+        print(f"handvis {args.verb}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"handvis {args.verb}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,177 @@
+"""Experiment configs: dataclasses loaded from YAML, overridable with ``key.sub=value``.
+
+A run writes its resolved config next to its outputs (``config.yaml``) so that
+every number can be traced back to the exact settings that produced it.
+"""
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from .atomic import write_text
+from .errors import ConfigError
+
+# HInt subsets (reference section 3). Selection uses the VAL_* subsets; the published
+# code selected on TEST_* with VAL_* merged into training -- we do not copy that.
+HINT_TRAIN = ["TRAIN_ego4d_img", "TRAIN_epick_img", "TRAIN_newdays_img"]
+HINT_VAL = ["VAL_ego4d_img", "VAL_epick_img", "VAL_newdays_img"]
+HINT_TEST = ["TEST_ego4d_img", "TEST_epick_img", "TEST_newdays_img"]
+
+
+@dataclass
+class DataConfig:
+    kind: str = "hint"                 # hint | coco | jsonl
+    root: str = ""
+    train_subsets: list[str] = field(default_factory=lambda: list(HINT_TRAIN))
+    val_subsets: list[str] = field(default_factory=lambda: list(HINT_VAL))
+    test_subsets: list[str] = field(default_factory=lambda: list(HINT_TEST))
+    min_bbox_side: float = 20.0
+    augment: str = "hint"              # hint | coco | none
+    augment_copies: int = 0            # augmented copies per training sample in the feature cache
+    num_workers: int = 2
+
+
+@dataclass
+class ModelSection:
+    backbone: str = "wilor"
+    backbone_weights: str | None = None   # a file or a registered name; None = the backbone's default
+    head: str = "gau"                   # gau | no_gau | kim
+    hidden_dim: int = 256
+    dropout: float = 0.1
+    presence: bool = False              # second 21-logit output: "inside the image"
+    freeze_backbone: bool = True
+
+
+@dataclass
+class TrainSection:
+    epochs: int = 100
+    batch_size: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 0.05
+    warmup_epochs: int = 3
+    grad_clip: float = 1.0
+    amp: bool = True                    # mixed precision on GPU only
+    seed: int = 0
+    device: str = "auto"                # auto | cpu | cuda | cuda:1 ...
+    cache: bool = True                  # train on cached backbone features (frozen backbone only)
+    cache_dir: str | None = None        # default: <out>/features
+    cache_dtype: str = "float16"        # float16 | bfloat16 | float32
+    presence_weight: float = 1.0
+    select_metric: str = "mAP"
+    log_every: int = 50
+
+
+@dataclass
+class ExperimentConfig:
+    name: str = "experiment"
+    out: str = "runs/experiment"
+    model: ModelSection = field(default_factory=ModelSection)
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainSection = field(default_factory=TrainSection)
+    seeds: list[int] = field(default_factory=lambda: [0])
+
+
+def from_dict(cls, data: dict[str, Any], *, source: str = "<config>", prefix: str = ""):
+    """Build dataclass ``cls`` from a nested dict, refusing unknown keys."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"expected a mapping, got {type(data).__name__}", path=source, field=prefix or None)
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"unknown key(s) {unknown}; known: {sorted(names)}", path=source,
+                          field=(prefix + unknown[0]))
+    kwargs = {}
+    for key, value in data.items():
+        hint = hints[key]
+        if dataclasses.is_dataclass(hint):
+            kwargs[key] = from_dict(hint, value or {}, source=source, prefix=f"{prefix}{key}.")
+        else:
+            kwargs[key] = _coerce(value, hint, source, prefix + key)
+    return cls(**kwargs)
+
+
+def _coerce(value: Any, hint: Any, source: str, name: str) -> Any:
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if value is None:
+        if type(None) in args:
+            return None
+        raise ConfigError("must not be null", path=source, field=name)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", object)):
+        inner = [a for a in args if a is not type(None)]
+        return _coerce(value, inner[0], source, name) if len(inner) == 1 else value
+    if origin is list:
+        if isinstance(value, str):
+            value = [v for v in value.split(",") if v]
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"expected a list, got {value!r}", path=source, field=name)
+        return [_coerce(v, args[0], source, name) if args else v for v in value]
+    try:
+        if hint is bool:
+            if isinstance(value, str):
+                low = value.lower()
+                if low in ("true", "yes", "1", "on"):
+                    return True
+                if low in ("false", "no", "0", "off"):
+                    return False
+                raise ValueError(value)
+            return bool(value)
+        if hint in (int, float, str):
+            if hint is int and isinstance(value, float) and not value.is_integer():
+                raise ValueError(value)
+            return hint(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"expected {hint.__name__}, got {value!r}", path=source, field=name) from None
+    return value
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Apply ``a.b=value`` strings (values parsed as YAML) to a nested dict, in place."""
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} must look like key.sub=value", field=item)
+        key, raw = item.split("=", 1)
+        try:
+            value = yaml.safe_load(raw) if raw != "" else ""
+        except yaml.YAMLError:
+            value = raw
+        node = data
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"cannot set {key!r}: {part!r} is not a section", field=key)
+        node[parts[-1]] = value
+    return data
+
+
+def load_config(path: str | Path | None, overrides: list[str] | None = None) -> ExperimentConfig:
+    """Read a YAML experiment config (or the defaults when ``path`` is None) and apply overrides."""
+    data: dict[str, Any] = {}
+    source = "<defaults>"
+    if path is not None:
+        path = Path(path)
+        source = str(path)
+        if not path.is_file():
+            raise ConfigError("config file not found", path=path)
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"not valid YAML: {exc}", path=path) from None
+    apply_overrides(data, overrides or [])
+    return from_dict(ExperimentConfig, data, source=source)
+
+
+def to_dict(cfg) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)
+
+
+def save_config(cfg, path: str | Path) -> None:
+    """Write the resolved config as YAML (atomically)."""
+    write_text(path, yaml.safe_dump(to_dict(cfg), sort_keys=False))
