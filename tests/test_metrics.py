@@ -1,0 +1,171 @@
+"""Metrics against scikit-learn (a test-only dependency) on random data with ties, masks and one-class joints."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+sk = pytest.importorskip("sklearn.metrics")
+
+from handvis import metrics as M  # noqa: E402
+
+
+def _data(seed, n=200, j=21, levels=None, p_mask=0.2):
+    rng = np.random.default_rng(seed)
+    probs = rng.random((n, j))
+    if levels:  # quantise to force many ties
+        probs = np.round(probs * levels) / levels
+    targets = (rng.random((n, j)) < np.clip(probs + rng.normal(0, 0.3, (n, j)), 0.05, 0.95)).astype(np.float32)
+    mask = (rng.random((n, j)) > p_mask).astype(np.float32)
+    # joint 3: one class only among valid entries; joint 7: a single valid entry; joint 9: none valid
+    targets[:, 3] = 1
+    mask[:, 7] = 0
+    mask[5, 7] = 1
+    mask[:, 9] = 0
+    return probs, targets, mask
+
+
+def _sk_reference(probs, targets, mask, threshold=0.5):
+    valid = mask > 0.5
+    aps = []
+    for j in range(probs.shape[1]):
+        pj, tj = probs[valid[:, j], j], targets[valid[:, j], j]
+        if len(pj) < 2 or len(np.unique(tj)) < 2:
+            continue
+        aps.append(sk.average_precision_score(tj, pj))
+    pv, tv = probs[valid], targets[valid]
+    pred = (pv >= threshold).astype(int)
+    tp = int(((pred == 1) & (tv == 1)).sum())
+    fp = int(((pred == 1) & (tv == 0)).sum())
+    fn = int(((pred == 0) & (tv == 1)).sum())
+    P = tp / max(tp + fp, 1)
+    R = tp / max(tp + fn, 1)
+    return {
+        "mAP": float(np.mean(aps)) if aps else math.nan,
+        "precision": P, "recall": R, "f1": 2 * P * R / max(P + R, 1e-9),
+        "accuracy": float((pred == tv).mean()),
+        "roc_auc": sk.roc_auc_score(tv, pv), "pr_auc": sk.average_precision_score(tv, pv),
+        "sk_f1": sk.f1_score(tv, pred, zero_division=0),
+    }
+
+
+@pytest.mark.parametrize("seed,levels", [(0, None), (1, 10), (2, 4), (3, 1)])
+def test_binary_scores_match_sklearn(seed, levels):
+    rng = np.random.default_rng(seed)
+    n = 500
+    scores = rng.random(n)
+    if levels:
+        scores = np.round(scores * levels) / levels
+    labels = (rng.random(n) < 0.4).astype(int)
+    assert abs(M.average_precision(scores, labels) - sk.average_precision_score(labels, scores)) < 1e-12
+    assert abs(M.roc_auc(scores, labels) - sk.roc_auc_score(labels, scores)) < 1e-12
+    p, r, t = M.precision_recall_curve(scores, labels)
+    ps, rs, ts = sk.precision_recall_curve(labels, scores)
+    np.testing.assert_allclose(p, ps, atol=1e-12)
+    np.testing.assert_allclose(r, rs, atol=1e-12)
+    np.testing.assert_allclose(t, ts, atol=1e-12)
+    fpr, tpr, thr = M.roc_curve(scores, labels)
+    fs, ts_, _ = sk.roc_curve(labels, scores, drop_intermediate=False)
+    np.testing.assert_allclose(fpr, fs, atol=1e-12)
+    np.testing.assert_allclose(tpr, ts_, atol=1e-12)
+    assert thr[0] == np.inf and np.all(np.diff(thr[1:]) < 0)
+
+
+@pytest.mark.parametrize("seed,levels", [(0, None), (1, 20), (2, 5)])
+@pytest.mark.parametrize("threshold", [0.5, 0.3])
+def test_visibility_metrics_match_sklearn(seed, levels, threshold):
+    probs, targets, mask = _data(seed, levels=levels)
+    got = M.visibility_metrics(probs, targets, mask, threshold=threshold)
+    ref = _sk_reference(probs, targets, mask, threshold)
+    for key in M.METRIC_KEYS:
+        assert abs(got[key] - ref[key]) < 1e-12, key
+    assert abs(got["f1"] - ref["sk_f1"]) < 1e-9
+    assert got["n"] == probs.shape[0]
+    ap = got["per_joint_ap"]
+    assert ap.shape == (21,)
+    assert np.isnan(ap[[3, 7, 9]]).all()          # one class, one entry, no entry
+    assert np.isfinite(np.delete(ap, [3, 7, 9])).all()
+    assert abs(np.nanmean(ap) - got["mAP"]) < 1e-12
+
+
+def test_mask_excludes_entries():
+    probs, targets, mask = _data(4)
+    # Flipping labels where mask is 0 must change nothing.
+    flipped = np.where(mask > 0.5, targets, 1 - targets)
+    a = M.visibility_metrics(probs, targets, mask)
+    b = M.visibility_metrics(probs, flipped, mask)
+    for key in M.METRIC_KEYS:
+        assert a[key] == b[key] or (math.isnan(a[key]) and math.isnan(b[key]))
+    c = M.visibility_metrics(probs, flipped)  # unmasked: differs
+    assert c["accuracy"] != a["accuracy"]
+
+
+def test_undefined_cases_are_nan():
+    probs = np.random.default_rng(0).random((10, 21))
+    got = M.visibility_metrics(probs, np.ones((10, 21)))
+    assert math.isnan(got["mAP"]) and math.isnan(got["roc_auc"]) and math.isnan(got["pr_auc"])
+    assert got["recall"] == pytest.approx(np.mean(probs >= 0.5))
+    assert math.isnan(M.average_precision([0.1, 0.2], [0, 0]))
+    assert math.isnan(M.roc_auc([0.1, 0.2], [1, 1]))
+    empty = M.visibility_metrics(probs, np.ones((10, 21)), np.zeros((10, 21)))
+    assert math.isnan(empty["accuracy"]) and math.isnan(empty["mAP"])
+
+
+def test_threshold_sweep_matches_pointwise():
+    probs, targets, mask = _data(5)
+    sweep = M.threshold_sweep(probs, targets, mask)
+    assert len(sweep["threshold"]) == 17
+    np.testing.assert_allclose(sweep["threshold"][[0, -1]], [0.1, 0.9])
+    for k, thr in enumerate(sweep["threshold"]):
+        ref = M.visibility_metrics(probs, targets, mask, threshold=thr)
+        for key in ("f1", "precision", "recall", "accuracy"):
+            assert sweep[key][k] == pytest.approx(ref[key], abs=1e-12)
+    assert np.all(np.diff(sweep["recall"]) <= 0)  # raising the threshold never gains recall
+
+
+def test_expected_calibration_error():
+    rng = np.random.default_rng(6)
+    p = rng.random((4000, 21))
+    calibrated = (rng.random(p.shape) < p).astype(float)
+    assert M.expected_calibration_error(p, calibrated) < 0.02
+    # Always-confident wrong model: ECE equals mean |p - t|.
+    p2 = np.full((10, 21), 0.95)
+    t2 = np.zeros((10, 21))
+    assert M.expected_calibration_error(p2, t2) == pytest.approx(0.95)
+    # Hand-computed two-bin case (n_bins=2): bin0 {0.2, 0.4 | t 0, 1}, bin1 {0.9 | t 1}.
+    ece = M.expected_calibration_error(np.array([[0.2], [0.4], [0.9]]), np.array([[0], [1], [1]]), n_bins=2)
+    assert ece == pytest.approx(2 / 3 * abs(0.3 - 0.5) + 1 / 3 * abs(0.9 - 1.0))
+    bins = M.calibration_bins(np.array([[1.0], [0.0]]), np.array([[1], [0]]), n_bins=15)
+    assert bins["count"][0] == 1 and bins["count"][-1] == 1 and bins["count"].sum() == 2
+
+
+def test_aggregate_seeds():
+    runs = [{"mAP": 0.9, "f1": 0.8, "per_joint_ap": np.array([0.5, np.nan]), "name": "x"},
+            {"mAP": 0.92, "f1": 0.82, "per_joint_ap": np.array([0.7, np.nan]), "name": "y"},
+            {"mAP": 0.94, "f1": float("nan"), "per_joint_ap": np.array([0.6, np.nan]), "name": "z"}]
+    agg = M.aggregate_seeds(runs)
+    assert agg["mAP"][0] == pytest.approx(0.92)
+    assert agg["mAP"][1] == pytest.approx(np.std([0.9, 0.92, 0.94]))
+    assert agg["f1"][0] == pytest.approx(0.81)  # NaN ignored
+    np.testing.assert_allclose(agg["per_joint_ap"][0][0], 0.6)
+    assert np.isnan(agg["per_joint_ap"][0][1])
+    assert "name" not in agg
+    assert M.aggregate_seeds(runs, ddof=1)["mAP"][1] == pytest.approx(0.02)
+
+
+def test_package_does_not_import_sklearn():
+    import ast
+    import inspect
+    tree = ast.parse(inspect.getsource(M))
+    names = [a.name for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom)) for a in n.names]
+    mods = [n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module]
+    assert not any("sklearn" in x for x in names + mods)
+
+
+def test_shape_errors():
+    from handvis.errors import ShapeError
+    with pytest.raises(ShapeError):
+        M.visibility_metrics(np.zeros((3, 21)), np.zeros((3, 20)))
+    with pytest.raises(ShapeError):
+        M.visibility_metrics(np.zeros((3, 21)), np.zeros((3, 21)), np.zeros((2, 21)))
