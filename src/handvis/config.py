@@ -160,12 +160,35 @@ def load_config(path: str | Path | None, overrides: list[str] | None = None) -> 
         source = str(path)
         if not path.is_file():
             raise ConfigError("config file not found", path=path)
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"not valid YAML: {exc}", path=path) from None
+        data = _read_yaml_with_base(path)
     apply_overrides(data, overrides or [])
     return from_dict(ExperimentConfig, data, source=source)
+
+
+def _read_yaml_with_base(path: Path, depth: int = 0) -> dict[str, Any]:
+    """Read YAML; a top-level ``base: other.yaml`` (relative to this file) is loaded first and deep-merged."""
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError) as exc:
+        raise ConfigError(f"not valid YAML: {exc}", path=path) from None
+    if not isinstance(data, dict):
+        raise ConfigError("a config must be a mapping", path=path)
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    if depth > 8:
+        raise ConfigError("too deeply nested `base:` chain", path=path, field="base")
+    base_path = (path.parent / base).resolve()
+    if not base_path.is_file():
+        raise ConfigError(f"base config {base_path} not found", path=path, field="base")
+    return _deep_merge(_read_yaml_with_base(base_path, depth + 1), data)
+
+
+def _deep_merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def to_dict(cfg) -> dict[str, Any]:

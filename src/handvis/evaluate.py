@@ -1,0 +1,209 @@
+"""Evaluation: run models over dataset subsets and write tables and plots.
+
+For each model (e.g. the three seeds of one experiment) and each subset, the
+probabilities are saved (``predictions/<model>/<subset>.npz``) so that any
+metric can be recomputed independently; then metrics per subset and overall
+("overall" concatenates the subsets, as the paper does), per joint, and the
+F1-versus-threshold sweep are written as CSV, JSON and Markdown, aggregated
+over models as mean +- std, plus PR/ROC curves, the threshold figure,
+per-joint AP bars, a calibration diagram and example crops.
+
+Models that share a frozen backbone share its features: the backbone runs once
+per subset, each head once more on the stored features.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from .atomic import atomic_path, write_json, write_text
+from .errors import HandvisError
+from .features import module_fingerprint
+
+SCALAR_KEYS = ("mAP", "f1", "precision", "recall", "accuracy", "roc_auc", "pr_auc")
+
+
+@dataclass
+class SubsetPredictions:
+    probs: np.ndarray            # (N, J) visible probabilities
+    target: np.ndarray           # (N, J)
+    mask: np.ndarray             # (N, J)
+    ids: np.ndarray              # (N,)
+    presence: np.ndarray | None = None          # (N, J) presence probabilities
+    presence_target: np.ndarray | None = None   # (N, J)
+
+
+def _loader(dataset, batch_size: int, num_workers: int):
+    def collate(items):
+        return {"image": torch.stack([torch.as_tensor(i["image"]) for i in items]),
+                "target": np.stack([np.asarray(i["target"]) for i in items]),
+                "mask": np.stack([np.asarray(i["mask"]) for i in items]),
+                "presence": np.stack([np.asarray(i.get("presence", i["mask"])) for i in items]),
+                "ids": [str(i["meta"]["id"]) for i in items]}
+    return torch.utils.data.DataLoader(dataset, batch_size=batch_size, num_workers=num_workers, collate_fn=collate)
+
+
+@torch.no_grad()
+def predict_subsets(nets: dict[str, torch.nn.Module], datasets: dict[str, Any], *, batch_size: int = 64,
+                    num_workers: int = 0, device: str = "cpu", progress: bool = True
+                    ) -> dict[str, dict[str, SubsetPredictions]]:
+    """Probabilities of every net on every subset: ``result[model][subset]``."""
+    groups: dict[str, list[str]] = {}
+    for name, net in nets.items():
+        net.eval()
+        frozen = not any(p.requires_grad for p in net.backbone.parameters()) or getattr(net, "frozen", False)
+        key = module_fingerprint(net.backbone) if frozen else f"own:{name}"
+        groups.setdefault(key, []).append(name)
+    result: dict[str, dict[str, SubsetPredictions]] = {n: {} for n in nets}
+    for subset, ds in datasets.items():
+        for names in groups.values():
+            first = nets[names[0]]
+            acc: dict[str, dict[str, list]] = {n: {"p": [], "q": []} for n in names}
+            labels: dict[str, list] = {"t": [], "m": [], "pt": [], "ids": []}
+            for batch in tqdm(_loader(ds, batch_size, num_workers), desc=f"evaluate {subset}", leave=False,
+                              disable=not progress or None):
+                feat = first.features(batch["image"].to(device))
+                for n in names:
+                    out = nets[n].head_outputs(feat)
+                    acc[n]["p"].append(torch.sigmoid(out["visible"].float()).cpu().numpy())
+                    if "presence" in out:
+                        acc[n]["q"].append(torch.sigmoid(out["presence"].float()).cpu().numpy())
+                labels["t"].append(batch["target"])
+                labels["m"].append(batch["mask"])
+                labels["pt"].append(batch["presence"])
+                labels["ids"].extend(batch["ids"])
+            if not labels["ids"]:
+                raise HandvisError(f"subset {subset!r} has no samples", field="subsets")
+            t, m, pt = (np.concatenate(labels[k]).astype(np.float32) for k in ("t", "m", "pt"))
+            for n in names:
+                q = np.concatenate(acc[n]["q"]) if acc[n]["q"] else None
+                result[n][subset] = SubsetPredictions(np.concatenate(acc[n]["p"]), t, m, np.array(labels["ids"]),
+                                                      q, pt if q is not None else None)
+    return result
+
+
+def _concat(preds: Sequence[SubsetPredictions]) -> SubsetPredictions:
+    has_q = all(p.presence is not None for p in preds)
+    return SubsetPredictions(
+        np.concatenate([p.probs for p in preds]), np.concatenate([p.target for p in preds]),
+        np.concatenate([p.mask for p in preds]), np.concatenate([p.ids for p in preds]),
+        np.concatenate([p.presence for p in preds]) if has_q else None,
+        np.concatenate([p.presence_target for p in preds]) if has_q else None)
+
+
+def metrics_table(result: dict[str, dict[str, SubsetPredictions]], *, threshold: float = 0.5
+                  ) -> dict[str, Any]:
+    """Metrics per model x subset (+ overall), and their mean/std over models."""
+    from .metrics import aggregate_seeds, threshold_sweep, visibility_metrics
+
+    per_model: dict[str, dict[str, dict[str, Any]]] = {}
+    sweeps: dict[str, dict[str, Any]] = {}
+    for model, subsets in result.items():
+        rows = {}
+        for subset, p in list(subsets.items()) + [("overall", _concat(list(subsets.values())))]:
+            m = visibility_metrics(p.probs, p.target, p.mask, threshold=threshold)
+            row = {k: float(m[k]) for k in SCALAR_KEYS}
+            row["n_samples"] = int(len(p.ids))
+            row["per_joint_ap"] = [float(x) for x in m["per_joint_ap"]]
+            if p.presence is not None:
+                pm = visibility_metrics(p.presence, p.presence_target, p.mask, threshold=threshold)
+                row["presence_mAP"], row["presence_f1"] = float(pm["mAP"]), float(pm["f1"])
+            rows[subset] = row
+        per_model[model] = rows
+        allp = _concat(list(subsets.values()))
+        sw = threshold_sweep(allp.probs, allp.target, allp.mask, thresholds=np.round(np.arange(0.1, 0.91, 0.05), 2))
+        sweeps[model] = {k: np.asarray(v).tolist() for k, v in sw.items()}
+    subsets = list(next(iter(per_model.values())).keys())
+    aggregate = {}
+    for subset in subsets:
+        agg = aggregate_seeds([{k: per_model[m][subset][k] for k in SCALAR_KEYS} for m in per_model])
+        aggregate[subset] = {k: {"mean": float(v[0]), "std": float(v[1])} for k, v in agg.items()}
+        aggregate[subset]["n_samples"] = per_model[next(iter(per_model))][subset]["n_samples"]
+    return {"threshold": threshold, "models": list(per_model), "per_model": per_model, "aggregate": aggregate,
+            "threshold_sweep": sweeps}
+
+
+def _fmt(mean: float, std: float) -> str:
+    return "nan" if mean != mean else f"{mean:.3f} ± {std:.3f}"
+
+
+def write_tables(table: dict[str, Any], out: Path, name: str = "metrics") -> list[Path]:
+    """``<name>.json``, ``<name>.csv`` (one row per model x subset) and ``<name>.md`` (mean +- std)."""
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / f"{name}.json", table)
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["model", "subset", "n_samples", *SCALAR_KEYS])
+    for model, rows in table["per_model"].items():
+        for subset, row in rows.items():
+            w.writerow([model, subset, row["n_samples"], *(f"{row[k]:.6f}" for k in SCALAR_KEYS)])
+    write_text(out / f"{name}.csv", buf.getvalue())
+    lines = [f"Models: {', '.join(table['models'])} (mean ± std over {len(table['models'])}); "
+             f"F1/precision/recall/accuracy at threshold {table['threshold']}.", "",
+             "| subset | n | " + " | ".join(SCALAR_KEYS) + " |", "|---" * (len(SCALAR_KEYS) + 2) + "|"]
+    for subset, agg in table["aggregate"].items():
+        lines.append(f"| {subset} | {agg['n_samples']} | " +
+                     " | ".join(_fmt(agg[k]["mean"], agg[k]["std"]) for k in SCALAR_KEYS) + " |")
+    write_text(out / f"{name}.md", "\n".join(lines) + "\n")
+    return [out / f"{name}.{ext}" for ext in ("json", "csv", "md")]
+
+
+def save_predictions(result: dict[str, dict[str, SubsetPredictions]], out: Path) -> None:
+    for model, subsets in result.items():
+        for subset, p in subsets.items():
+            with atomic_path(out / "predictions" / model / f"{subset}.npz") as tmp:
+                with open(tmp, "wb") as fh:
+                    arrays = {"probs": p.probs, "target": p.target, "mask": p.mask, "ids": p.ids.astype(str)}
+                    if p.presence is not None:
+                        arrays.update(presence=p.presence, presence_target=p.presence_target)
+                    np.savez(fh, **arrays)
+
+
+def write_plots(result: dict[str, dict[str, SubsetPredictions]], table: dict[str, Any], out: Path,
+                datasets: dict[str, Any] | None = None, num_examples: int = 10) -> list[Path]:
+    """PR/ROC curves, F1 vs threshold, per-joint AP, calibration, example crops (needs matplotlib)."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        print("matplotlib is not installed: skipping plots (pip install 'handvis[plots]')")
+        return []
+    from . import plots
+
+    first = table["models"][0]
+    subsets = result[first]
+    curves = {s: (p.probs, p.target, p.mask) for s, p in subsets.items()}
+    allp = _concat(list(subsets.values()))
+    curves["overall"] = (allp.probs, allp.target, allp.mask)
+    paths = [plots.plot_pr_curves(curves, out / "pr_curves.png"),
+             plots.plot_roc_curves(curves, out / "roc_curves.png"),
+             plots.plot_threshold_sweep({m: {s: np.asarray(v) for s, v in sw.items()}
+                                         for m, sw in table["threshold_sweep"].items()}, out / "f1_vs_threshold.png"),
+             plots.plot_per_joint_ap(np.array([table["per_model"][m]["overall"]["per_joint_ap"]
+                                               for m in table["models"]]), out / "per_joint_ap.png"),
+             plots.plot_calibration(allp.probs, allp.target, allp.mask, out / "calibration.png")]
+    if datasets and num_examples:
+        crops, gts, prs = [], [], []
+        per = max(num_examples // max(len(datasets), 1), 1)
+        for subset, ds in datasets.items():
+            p = result[first][subset]
+            for i in np.linspace(0, len(ds) - 1, num=min(per, len(ds))).astype(int):
+                crops.append(_as_uint8_crop(ds[int(i)]["image"]))
+                gts.append(p.target[i])
+                prs.append(p.probs[i])
+        paths.append(plots.plot_examples(np.stack(crops), np.stack(gts), np.stack(prs), out / "examples.png"))
+    return [p for p in paths if p is not None]
+
+
+def _as_uint8_crop(image) -> np.ndarray:
+    from .crop import to_uint8
+
+    t = torch.as_tensor(image)
+    return to_uint8(t[None])[0] if t.dtype != torch.uint8 else t.numpy()

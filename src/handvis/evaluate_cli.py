@@ -1,0 +1,62 @@
+"""`handvis evaluate`: metrics tables and plots for one or several models over dataset subsets."""
+from __future__ import annotations
+
+import argparse
+
+HELP = "evaluate models (e.g. the seeds of a run) per subset and overall; writes CSV/JSON/Markdown and plots"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("models", nargs="+", help="model folders, run folders (<out>/seed<k> -> its best/), or names")
+    p.add_argument("--data", default="hint", choices=["hint", "coco", "jsonl"], help="dataset format")
+    p.add_argument("--root", required=True, help="dataset root (HInt folder, COCO json, or jsonl file)")
+    p.add_argument("--subsets", default=None,
+                   help="comma-separated subsets (HInt default: TEST_ego4d_img,TEST_epick_img,TEST_newdays_img)")
+    p.add_argument("--out", default="runs/eval", help="output folder")
+    p.add_argument("--threshold", type=float, default=0.5)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--examples", type=int, default=10, help="number of example crops to draw")
+    p.add_argument("--trust-checkpoint", action="store_true", help="allow full unpickling of .pt checkpoints")
+    p.add_argument("--quiet", action="store_true")
+
+
+def resolve_model_path(spec: str) -> str:
+    from pathlib import Path
+
+    path = Path(spec)
+    if path.is_dir() and not (path / "config.json").exists() and (path / "best" / "config.json").exists():
+        return str(path / "best")
+    return spec
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .config import HINT_TEST
+    from .data.base import build_dataset
+    from .evaluate import metrics_table, predict_subsets, save_predictions, write_plots, write_tables
+    from .models.net import load_model
+
+    out = Path(args.out)
+    names = {}
+    for spec in args.models:
+        path = resolve_model_path(spec)
+        label = Path(spec).name if Path(spec).exists() else spec
+        while label in names:
+            label += "_"
+        names[label] = load_model(path, device=args.device, trust_checkpoint=args.trust_checkpoint)
+    subsets = args.subsets.split(",") if args.subsets else (HINT_TEST if args.data == "hint" else [None])
+    datasets = {}
+    for s in subsets:
+        datasets[s or "all"] = build_dataset(args.data, args.root, subsets=[s] if s else None, augment="none")
+    result = predict_subsets(names, datasets, batch_size=args.batch_size, num_workers=args.workers,
+                             device=args.device, progress=not args.quiet)
+    table = metrics_table(result, threshold=args.threshold)
+    save_predictions(result, out)
+    paths = write_tables(table, out)
+    paths += write_plots(result, table, out, datasets, num_examples=args.examples)
+    print((out / "metrics.md").read_text())
+    print("wrote: " + ", ".join(str(p) for p in paths))
+    return 0

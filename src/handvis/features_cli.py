@@ -1,0 +1,30 @@
+"""`handvis extract CONFIG.yaml [key=value ...]`: build the feature caches of an experiment ahead of training."""
+from __future__ import annotations
+
+import argparse
+
+HELP = "run the frozen backbone once over the train/val splits and cache the features (sharded, resumable)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("config", help="experiment YAML (see configs/)")
+    p.add_argument("overrides", nargs="*", help="key.sub=value overrides")
+    p.add_argument("--splits", default="train,val", help="comma-separated splits to extract (train,val,test)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .config import load_config
+    from .models.net import build_model
+    from .train import _model_config, prepare_cache, resolve_device
+
+    cfg = load_config(args.config, args.overrides)
+    device = resolve_device(cfg.train.device)
+    net = build_model(_model_config(cfg)).to(device).eval()
+    root = Path(cfg.train.cache_dir) if cfg.train.cache_dir else Path(cfg.out) / "features"
+    for split in [s for s in args.splits.split(",") if s]:
+        cache = prepare_cache(net, cfg, split, root / split, device=device, progress=not args.quiet)
+        print(f"{split}: {len(cache)} rows of {cache.feature_shape} in {cache.folder}")
+    return 0

@@ -1,0 +1,345 @@
+"""Trainer: the paper's recipe by default, on cached backbone features or on the fly; resumable.
+
+Recipe (reference section 3): AdamW lr 1e-3, weight decay 0.05 on every
+parameter, 3 linear warm-up epochs (factor 1e-3 -> 1) then cosine to 0, stepped
+per epoch; 100 epochs of batch 256; masked BCE; Dropout2d 0.1 on the feature
+map; gradient clipping at global norm 1.0; fp16 autocast + GradScaler on GPU.
+
+Differences from the published code, on purpose: model selection uses the
+validation subsets (never the test set), and every source of randomness of
+epoch ``e`` is seeded from ``(seed, e)``, so a run resumed from ``last/`` ends
+with the same weights as an uninterrupted one.
+
+A run folder holds ``config.yaml``, ``metrics.jsonl`` (one line per epoch),
+``last/`` and ``best/`` (our checkpoint format plus ``trainer_state.pt``) and,
+for cached training, ``features/`` (shared by all seeds of the experiment).
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm.auto import tqdm
+
+from .atomic import atomic_path, write_text
+from .config import ExperimentConfig, save_config, to_dict
+from .errors import ConfigError, HandvisError
+
+TRAINER_STATE = "trainer_state.pt"
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device {name!r} requested but CUDA is not available", field="train.device")
+    return torch.device(name)
+
+
+def masked_bce(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """sum(BCE * mask) / max(sum(mask), 1); all (B, J)."""
+    loss = F.binary_cross_entropy_with_logits(logits.float(), target.float(), reduction="none")
+    return (loss * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+def lr_factor(epoch: int, epochs: int, warmup: int) -> float:
+    """The per-epoch LR multiplier of SequentialLR[LinearLR(1e-3 -> 1, warmup), Cosine(epochs - warmup)]."""
+    if epoch < warmup:
+        return 1e-3 + (1.0 - 1e-3) * epoch / warmup
+    span = max(epochs - warmup, 1)
+    return 0.5 * (1.0 + math.cos(math.pi * (epoch - warmup) / span))
+
+
+def epoch_seed(seed: int, epoch: int) -> int:
+    return (seed * 1_000_003 + epoch * 7919 + 12345) % (2**31 - 1)
+
+
+@dataclass
+class Batch:
+    inputs: torch.Tensor       # (B, 3, 256, 256) crops or (B, C, h, w) features
+    target: torch.Tensor       # (B, J)
+    mask: torch.Tensor         # (B, J)
+    presence: torch.Tensor     # (B, J)
+
+
+def cached_batches(cache, batch_size: int, *, epoch: int, seed: int, shuffle: bool, drop_last: bool,
+                   features: torch.Tensor | None = None) -> Iterator[Batch]:
+    """Batches from a FeatureCache. With K augmented copies, each epoch picks one copy per sample."""
+    num_copies = int(cache.copy.max()) + 1 if len(cache) else 1
+    base = len(cache) // num_copies
+    gen = torch.Generator().manual_seed(epoch_seed(seed, epoch))
+    order = torch.randperm(base, generator=gen).numpy() if shuffle else np.arange(base)
+    if num_copies > 1 and shuffle:
+        order = order + base * torch.randint(0, num_copies, (base,), generator=gen).numpy()
+    stop = (len(order) // batch_size) * batch_size if drop_last and len(order) >= batch_size else len(order)
+    for i in range(0, stop, batch_size):
+        idx = order[i:i + batch_size]
+        feats = features[torch.as_tensor(idx)] if features is not None else cache.features(idx)
+        yield Batch(feats, torch.from_numpy(cache.target[idx]), torch.from_numpy(cache.mask[idx]),
+                    torch.from_numpy(cache.presence[idx]))
+
+
+class Trainer:
+    """Trains ``net``'s trainable parameters; ``forward(inputs) -> {"visible": (B,J)[, "presence"]}``."""
+
+    def __init__(self, net: torch.nn.Module, cfg: ExperimentConfig, out: Path, *,
+                 forward: Callable[[torch.Tensor], dict[str, torch.Tensor]], device: torch.device,
+                 progress: bool = True):
+        self.net, self.cfg, self.out, self.forward, self.device = net, cfg, Path(out), forward, device
+        self.progress = progress
+        t = cfg.train
+        self.params = [p for p in net.parameters() if p.requires_grad]
+        if not self.params:
+            raise ConfigError("the model has no trainable parameters", field="model.freeze_backbone")
+        self.opt = torch.optim.AdamW(self.params, lr=t.lr, betas=(0.9, 0.999), eps=1e-8, weight_decay=t.weight_decay)
+        self.use_amp = bool(t.amp) and device.type == "cuda"
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp)
+        self.start_epoch, self.best, self.history = 0, -math.inf, []
+
+    # -- checkpoints -------------------------------------------------------------------------
+    def save(self, folder: Path, epoch: int) -> None:
+        from .weights import save_pretrained
+
+        frozen = self.cfg.model.freeze_backbone
+        save_pretrained(self.net, folder, include_backbone=not frozen,
+                        extra={"experiment": to_dict(self.cfg), "epoch": epoch, "best_" + self.cfg.train.select_metric: self.best})
+        state = {"epoch": epoch, "best": self.best, "optimizer": self.opt.state_dict(),
+                 "scaler": self.scaler.state_dict(), "history": json.dumps(self.history)}
+        with atomic_path(folder / TRAINER_STATE) as tmp:
+            torch.save(state, tmp)
+
+    def try_resume(self) -> bool:
+        from .weights import load_state_into
+
+        last = self.out / "last"
+        if not (last / TRAINER_STATE).exists():
+            return False
+        state = torch.load(last / TRAINER_STATE, map_location="cpu", weights_only=True)
+        load_state_into(self.net, last)
+        self.opt.load_state_dict(state["optimizer"])
+        self.scaler.load_state_dict(state["scaler"])
+        self.start_epoch, self.best = int(state["epoch"]) + 1, float(state["best"])
+        self.history = json.loads(state["history"])
+        return True
+
+    # -- loop --------------------------------------------------------------------------------
+    def _set_lr(self, epoch: int) -> float:
+        lr = self.cfg.train.lr * lr_factor(epoch, self.cfg.train.epochs, self.cfg.train.warmup_epochs)
+        for group in self.opt.param_groups:
+            group["lr"] = lr
+        return lr
+
+    def _loss(self, out: dict[str, torch.Tensor], b: Batch) -> torch.Tensor:
+        loss = masked_bce(out["visible"], b.target, b.mask)
+        if "presence" in out:
+            loss = loss + self.cfg.train.presence_weight * masked_bce(out["presence"], b.presence, b.mask)
+        return loss
+
+    def train_epoch(self, epoch: int, batches: Iterator[Batch], num_batches: int) -> float:
+        self.net.train()
+        torch.manual_seed(epoch_seed(self.cfg.train.seed, epoch) + 1)  # dropout masks
+        total, count = 0.0, 0
+        bar = tqdm(batches, total=num_batches, desc=f"epoch {epoch + 1}/{self.cfg.train.epochs}",
+                   leave=False, disable=not self.progress or None)
+        for b in bar:
+            b = Batch(*(x.to(self.device, non_blocking=True) for x in (b.inputs, b.target, b.mask, b.presence)))
+            with torch.autocast("cuda", dtype=torch.float16, enabled=self.use_amp):
+                out = self.forward(b.inputs)
+            loss = self._loss(out, b)
+            self.opt.zero_grad(set_to_none=True)
+            self.scaler.scale(loss).backward()
+            self.scaler.unscale_(self.opt)
+            if self.cfg.train.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(self.params, self.cfg.train.grad_clip)
+            self.scaler.step(self.opt)
+            self.scaler.update()
+            total += float(loss) * len(b.target)
+            count += len(b.target)
+            bar.set_postfix(loss=f"{total / max(count, 1):.4f}")
+        return total / max(count, 1)
+
+    @torch.no_grad()
+    def predict(self, batches: Iterator[Batch]) -> dict[str, np.ndarray]:
+        """Probabilities and labels over a whole split: arrays (N, J)."""
+        self.net.eval()
+        keys = ("visible", "presence", "target", "mask", "presence_target")
+        acc: dict[str, list] = {k: [] for k in keys}
+        for b in batches:
+            with torch.autocast("cuda", dtype=torch.float16, enabled=self.use_amp):
+                out = self.forward(b.inputs.to(self.device))
+            acc["visible"].append(torch.sigmoid(out["visible"].float()).cpu().numpy())
+            if "presence" in out:
+                acc["presence"].append(torch.sigmoid(out["presence"].float()).cpu().numpy())
+            acc["target"].append(b.target.numpy())
+            acc["mask"].append(b.mask.numpy())
+            acc["presence_target"].append(b.presence.numpy())
+        return {k: np.concatenate(v) for k, v in acc.items() if v}
+
+    def fit(self, train_batches: Callable[[int], Iterator[Batch]], num_batches: int,
+            val_batches: Callable[[], Iterator[Batch]] | None) -> dict[str, Any]:
+        from .metrics import visibility_metrics
+
+        t = self.cfg.train
+        log_path = self.out / "metrics.jsonl"
+        for epoch in range(self.start_epoch, t.epochs):
+            lr = self._set_lr(epoch)
+            start = time.perf_counter()
+            loss = self.train_epoch(epoch, train_batches(epoch), num_batches)
+            row: dict[str, Any] = {"epoch": epoch + 1, "lr": lr, "train_loss": loss}
+            if val_batches is not None:
+                pred = self.predict(val_batches())
+                row["val_loss"] = float(F.binary_cross_entropy(
+                    torch.from_numpy(pred["visible"]).clamp(1e-7, 1 - 1e-7), torch.from_numpy(pred["target"]),
+                    weight=torch.from_numpy(pred["mask"]), reduction="sum") / max(pred["mask"].sum(), 1))
+                m = visibility_metrics(pred["visible"], pred["target"], pred["mask"])
+                row.update({f"val_{k}": float(v) for k, v in m.items() if np.isscalar(v)})
+                if "presence" in pred:
+                    pm = visibility_metrics(pred["presence"], pred["presence_target"], pred["mask"])
+                    row["val_presence_mAP"] = float(pm["mAP"])
+            row["seconds"] = time.perf_counter() - start
+            score = row.get(f"val_{t.select_metric}", -row["train_loss"])
+            score = -math.inf if score is None or (isinstance(score, float) and math.isnan(score)) else score
+            improved = score > self.best
+            if improved:
+                self.best = score
+            self.history.append(row)
+            # The log line is appended first; on resume, lines of epochs after last/ are dropped.
+            self._write_log(log_path)
+            if improved:
+                self.save(self.out / "best", epoch)
+            self.save(self.out / "last", epoch)
+            if self.progress:
+                shown = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}
+                tqdm.write(json.dumps(shown))
+        return {"best": self.best, "history": self.history}
+
+    def _write_log(self, path: Path) -> None:
+        write_text(path, "".join(json.dumps(r) + "\n" for r in self.history))
+
+
+def _model_config(cfg: ExperimentConfig):
+    from .models.net import ModelConfig
+
+    m = cfg.model
+    return ModelConfig(backbone=m.backbone, head=m.head, hidden_dim=m.hidden_dim, dropout=m.dropout,
+                       presence=m.presence, freeze_backbone=m.freeze_backbone, backbone_weights=m.backbone_weights)
+
+
+def build_datasets(cfg: ExperimentConfig, split: str, *, augment: bool, copy: int = 0, seed: int = 0):
+    """The dataset of ``split`` (train/val/test) per the data section."""
+    from .data.base import build_dataset
+
+    d = cfg.data
+    subsets = {"train": d.train_subsets, "val": d.val_subsets, "test": d.test_subsets}[split]
+    return build_dataset(d.kind, d.root, subsets=subsets, min_bbox_side=d.min_bbox_side,
+                         augment=d.augment if augment else "none", seed=seed, copy=copy)
+
+
+def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, device, progress=True):
+    """Extract (or reuse) the feature cache of one split. Training splits get ``augment_copies`` copies."""
+    from .features import ExtractSettings, FeatureCache, extract_features, ids_sha, module_fingerprint
+
+    copies = cfg.data.augment_copies if split == "train" else 0
+    base = build_datasets(cfg, split, augment=False)
+    ids = base.sample_ids()
+    settings = ExtractSettings(
+        backbone=cfg.model.backbone, weights_fingerprint=module_fingerprint(net.backbone),
+        dataset=f"{cfg.data.kind}:{Path(cfg.data.root).resolve()}:{split}", sample_ids_sha=ids_sha(ids),
+        crop={"size": 256, "expand": 1.25}, augment=cfg.data.augment if copies else "none", copies=copies,
+        seed=cfg.seeds[0] if cfg.seeds else 0, dtype=cfg.train.cache_dtype)
+    if (folder / "manifest.json").exists():
+        try:
+            return FeatureCache(folder, expect=settings)
+        except HandvisError as exc:
+            if "incomplete" not in str(exc):
+                raise
+
+    def dataset_for_copy(k: int):
+        return base if k == 0 else build_datasets(cfg, split, augment=True, copy=k, seed=settings.seed)
+
+    return extract_features(lambda x: net.features(x), dataset_for_copy, folder, settings, sample_ids=ids,
+                            batch_size=min(cfg.train.batch_size, 64), num_workers=cfg.data.num_workers,
+                            device=device, progress=progress)
+
+
+def run_training(cfg: ExperimentConfig, *, seed: int | None = None, progress: bool = True,
+                 resume: bool = True) -> Path:
+    """Train one seed of an experiment; return its run folder (``<out>/seed<k>``)."""
+    from .models.net import build_model
+
+    seed = cfg.train.seed if seed is None else seed
+    cfg.train.seed = seed
+    root = Path(cfg.out)
+    out = root / f"seed{seed}"
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, out / "config.yaml")
+    device = resolve_device(cfg.train.device)
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    net = build_model(_model_config(cfg)).to(device)
+    t = cfg.train
+    cached = t.cache and cfg.model.freeze_backbone
+    if cached:
+        cache_root = Path(t.cache_dir) if t.cache_dir else root / "features"
+        train_cache = prepare_cache(net, cfg, "train", cache_root / "train", device=device, progress=progress)
+        val_cache = (prepare_cache(net, cfg, "val", cache_root / "val", device=device, progress=progress)
+                     if cfg.data.val_subsets else None)
+        # Small caches live in memory: the fastest path; large ones stay memory-mapped.
+        tr_mem = train_cache.load_all() if _nbytes(train_cache) < 4e9 else None
+        va_mem = val_cache.load_all() if val_cache is not None and _nbytes(val_cache) < 2e9 else None
+        num_base = len(train_cache) // (int(train_cache.copy.max()) + 1)
+        num_batches = max(num_base // t.batch_size, 1) if num_base >= t.batch_size else 1
+
+        def train_batches(epoch):
+            return cached_batches(train_cache, t.batch_size, epoch=epoch, seed=seed, shuffle=True,
+                                  drop_last=True, features=tr_mem)
+
+        def val_batches():
+            return cached_batches(val_cache, 512, epoch=0, seed=seed, shuffle=False, drop_last=False,
+                                  features=va_mem)
+
+        forward = net.head_outputs
+    else:
+        train_ds = build_datasets(cfg, "train", augment=cfg.data.augment != "none", seed=seed)
+        val_ds = build_datasets(cfg, "val", augment=False) if cfg.data.val_subsets else None
+        num_batches = max(len(train_ds) // t.batch_size, 1)
+
+        def train_batches(epoch):
+            if hasattr(train_ds, "set_epoch"):
+                train_ds.set_epoch(epoch)
+            gen = torch.Generator().manual_seed(epoch_seed(seed, epoch))
+            loader = torch.utils.data.DataLoader(train_ds, batch_size=t.batch_size, shuffle=True, generator=gen,
+                                                 drop_last=len(train_ds) >= t.batch_size,
+                                                 num_workers=cfg.data.num_workers, collate_fn=_collate,
+                                                 pin_memory=device.type == "cuda")
+            return (Batch(*b) for b in loader)
+
+        def val_batches():
+            loader = torch.utils.data.DataLoader(val_ds, batch_size=64, num_workers=cfg.data.num_workers,
+                                                 collate_fn=_collate)
+            return (Batch(*b) for b in loader)
+
+        forward = net.forward_outputs
+    trainer = Trainer(net, cfg, out, forward=forward, device=device, progress=progress)
+    if resume and trainer.try_resume() and progress:
+        tqdm.write(f"resuming {out} at epoch {trainer.start_epoch + 1}")
+    trainer.fit(train_batches, num_batches, val_batches if cfg.data.val_subsets else None)
+    return out
+
+
+def _nbytes(cache) -> float:
+    return float(len(cache)) * float(np.prod(cache.feature_shape)) * 4
+
+
+def _collate(items):
+    return (torch.stack([torch.as_tensor(it["image"]) for it in items]),
+            torch.stack([torch.as_tensor(it["target"]) for it in items]),
+            torch.stack([torch.as_tensor(it["mask"]) for it in items]),
+            torch.stack([torch.as_tensor(it.get("presence", it["mask"])) for it in items]))

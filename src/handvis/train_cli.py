@@ -1,0 +1,29 @@
+"""`handvis train CONFIG.yaml [key=value ...]`: train one or several seeds of an experiment."""
+from __future__ import annotations
+
+import argparse
+import json
+
+HELP = "train a visibility head (or a whole model) from a YAML config; resumes from <out>/seed<k>/last"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("config", help="experiment YAML (see configs/); use 'defaults' for the built-in defaults")
+    p.add_argument("overrides", nargs="*", help="key.sub=value overrides, e.g. train.epochs=10 data.root=/data/HInt")
+    p.add_argument("--seeds", type=str, default=None, help="comma-separated seeds (default: the config's `seeds`)")
+    p.add_argument("--no-resume", action="store_true", help="start over even if <out>/seed<k>/last exists")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    from .config import load_config
+    from .train import run_training
+
+    cfg = load_config(None if args.config == "defaults" else args.config, args.overrides)
+    seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else (cfg.seeds or [cfg.train.seed])
+    for seed in seeds:
+        out = run_training(cfg, seed=seed, progress=not args.quiet, resume=not args.no_resume)
+        best = out / "best" / "config.json"
+        summary = json.loads(best.read_text()).get("training", {}) if best.exists() else {}
+        print(f"seed {seed}: {out} (best {cfg.train.select_metric} = {summary.get('best_' + cfg.train.select_metric)})")
+    return 0
