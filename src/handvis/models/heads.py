@@ -1,0 +1,134 @@
+"""Visibility heads: feature map (B, C, h, w) -> 21 logits (B, 21).
+
+* ``VisibilityHead`` ("gau"): the published Hand Visibility Detector head,
+  1x1 conv C->d, tokens over the h*w positions, fc, a Gated Attention Unit,
+  1x1 conv d->21, global average pool. State-dict names and shapes are those
+  of the published ``best.pt`` (827,541 parameters for C=1280, d=256).
+* ``NoGAUHead`` ("no_gau"): the same without the GAU (ablation, table 3).
+* ``KimHead`` ("kim"): Kim et al.'s two-layer linear head on globally pooled
+  features (ablation, table 3).
+
+Every head can optionally add a second output, 21 "presence" logits (is the
+joint inside the image?), from its own small layer. It is off by default so
+the published head loads strictly and unchanged.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+NUM_JOINTS = 21
+
+
+class GAU(nn.Module):
+    """Gated Attention Unit over a token sequence (B, N, d) -> (B, N, d).
+
+    As published (it differs from mmpose's RTMCC block): LayerNorm eps 1e-5
+    with affine, SiLU on u and v only (``base`` stays linear), kernel
+    ReLU(q k^T / sqrt(s))^2 without 1/N, a plain residual, biases on both
+    projections.
+    """
+
+    def __init__(self, dim: int, expansion: int = 2, s: int = 128):
+        super().__init__()
+        self.s = s
+        self.e = expansion * dim
+        self.gamma = nn.Parameter(torch.randn(2, s) * 0.02)
+        self.beta = nn.Parameter(torch.zeros(2, s))
+        self.uv_proj = nn.Linear(dim, 2 * self.e + s)
+        self.out_proj = nn.Linear(self.e, dim)
+        self.norm = nn.LayerNorm(dim, eps=1e-5)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        u, v, base = torch.split(self.uv_proj(self.norm(x)), [self.e, self.e, self.s], dim=-1)
+        u, v = F.silu(u), F.silu(v)
+        q = base * self.gamma[0] + self.beta[0]
+        k = base * self.gamma[1] + self.beta[1]
+        kernel = F.relu(q @ k.transpose(-1, -2) / math.sqrt(self.s)).square()  # (B, N, N)
+        return x + self.out_proj(u * (kernel @ v))
+
+
+class _Head(nn.Module):
+    """Shared interface: ``forward -> (B, 21)``, ``forward_outputs -> dict``."""
+
+    presence: bool
+
+    def forward(self, feat: torch.Tensor) -> torch.Tensor:
+        return self.forward_outputs(feat)["visible"]
+
+    def forward_outputs(self, feat: torch.Tensor) -> dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+
+class VisibilityHead(_Head):
+    """The published head. ``feat (B, C, h, w) -> logits (B, 21)``."""
+
+    def __init__(self, in_channels: int = 1280, hidden_dim: int = 256, num_joints: int = NUM_JOINTS,
+                 gau_s: int = 128, presence: bool = False):
+        super().__init__()
+        self.presence = presence
+        self.conv_in = nn.Conv2d(in_channels, hidden_dim, kernel_size=1)
+        self.fc = nn.Linear(hidden_dim, hidden_dim)
+        self.gau = GAU(hidden_dim, expansion=2, s=gau_s)
+        self.conv_out = nn.Conv2d(hidden_dim, num_joints, kernel_size=1)
+        if presence:
+            self.conv_presence = nn.Conv2d(hidden_dim, num_joints, kernel_size=1)
+
+    def mix(self, feat: torch.Tensor) -> torch.Tensor:
+        """conv_in, fc and GAU over the h*w tokens (row-major): (B, d, h, w)."""
+        x = self.conv_in(feat)
+        B, D, H, W = x.shape
+        tokens = self.gau(self.fc(x.flatten(2).transpose(1, 2)))
+        return tokens.transpose(1, 2).reshape(B, D, H, W)
+
+    def forward_outputs(self, feat: torch.Tensor) -> dict[str, torch.Tensor]:
+        x = self.mix(feat)
+        out = {"visible": F.adaptive_avg_pool2d(self.conv_out(x), 1).flatten(1)}
+        if self.presence:
+            out["presence"] = F.adaptive_avg_pool2d(self.conv_presence(x), 1).flatten(1)
+        return out
+
+
+class NoGAUHead(VisibilityHead):
+    """The published head minus its GAU (same names otherwise)."""
+
+    def __init__(self, in_channels: int = 1280, hidden_dim: int = 256, num_joints: int = NUM_JOINTS,
+                 presence: bool = False):
+        super().__init__(in_channels, hidden_dim, num_joints, presence=presence)
+        del self.gau
+        self.gau = nn.Identity()
+
+
+class KimHead(_Head):
+    """Kim et al.: global average pool, Linear C->hidden, ReLU, Linear hidden->21."""
+
+    def __init__(self, in_channels: int = 2048, hidden_dim: int = 256, num_joints: int = NUM_JOINTS,
+                 presence: bool = False):
+        super().__init__()
+        self.presence = presence
+        self.fc1 = nn.Linear(in_channels, hidden_dim)
+        self.fc2 = nn.Linear(hidden_dim, num_joints)
+        if presence:
+            self.fc_presence = nn.Linear(hidden_dim, num_joints)
+
+    def forward_outputs(self, feat: torch.Tensor) -> dict[str, torch.Tensor]:
+        h = F.relu(self.fc1(feat.mean(dim=(2, 3))))
+        out = {"visible": self.fc2(h)}
+        if self.presence:
+            out["presence"] = self.fc_presence(h)
+        return out
+
+
+HEADS: dict[str, type[_Head]] = {"gau": VisibilityHead, "no_gau": NoGAUHead, "kim": KimHead}
+
+
+def build_head(kind: str, in_channels: int, hidden_dim: int = 256, presence: bool = False) -> _Head:
+    """Build a head by name ("gau", "no_gau", "kim")."""
+    try:
+        cls = HEADS[kind]
+    except KeyError:
+        raise ValueError(f"unknown head {kind!r}; choose one of {sorted(HEADS)}") from None
+    return cls(in_channels=in_channels, hidden_dim=hidden_dim, presence=presence)

@@ -1,0 +1,403 @@
+"""Reading and writing weights: published checkpoints and our own format.
+
+Published layouts understood here (details in shared/reference, section 2):
+
+* HVD ``best.pt`` / ``best_hamer.pt``: a dict with ``model`` (the head's state
+  dict when ``head_only``, else the whole net: ``backbone.backbone.*`` for
+  WiLoR, ``backbone.vit.*`` for HaMeR, plus ``head.*``), ``config`` (a plain
+  dict; ``config["model"]["backbone"]`` and ``["hidden_dim"]``) and
+  ``head_only``.
+* WiLoR ``wilor_final.ckpt``: Lightning, ``state_dict`` with ``backbone.*``
+  (the ViT, maybe with its ``init_*`` buffers) next to ``refine_net.*``,
+  ``mano.*`` and others that we ignore (and report as ignored).
+* HaMeR ``hamer.ckpt``: Lightning, ``state_dict``; the 389 ``backbone.*``
+  tensors are the ViT.
+* Ours: a folder with ``model.safetensors`` and ``config.json``.
+
+Every load is strict. A mismatch raises CheckpointError listing missing,
+unexpected and wrongly-shaped keys and, when it can tell, which model the file
+looks like. Pickles load with ``weights_only=True``; one that needs more
+raises UnsafeCheckpointError until the caller opts in.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import pickle
+import shutil
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from handvis.errors import CheckpointError, UnsafeCheckpointError
+
+log = logging.getLogger("handvis.weights")
+
+TRUST_ENV = "HANDVIS_TRUST_CHECKPOINT"
+FORMAT_NAME = "handvis"
+FORMAT_VERSION = 1
+WEIGHTS_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+
+StateDict = dict[str, torch.Tensor]
+
+
+# --------------------------------------------------------------------------- reading files
+
+def trust_from_env() -> bool:
+    return os.environ.get(TRUST_ENV, "").strip().lower() in {"1", "true", "yes", "on"}
+
+
+def read_checkpoint(path: str | Path, *, trust_checkpoint: bool = False) -> Any:
+    """``torch.load`` a pickled checkpoint on the CPU, safely unless trusted.
+
+    Raises CheckpointError (file missing, truncated or not a checkpoint) or
+    UnsafeCheckpointError (needs full unpickling and the caller did not opt in).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError("no such checkpoint file", path=path)
+    if path.suffix == ".safetensors":
+        return read_safetensors(path)
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        if "weights only" not in str(e).lower() and "weights_only" not in str(e).lower():
+            raise CheckpointError(f"cannot read the checkpoint ({e}); the file is corrupt or truncated",
+                                  path=path) from None
+        if not (trust_checkpoint or trust_from_env()):
+            first = str(e).strip().splitlines()[-1][:300] if str(e).strip() else ""
+            raise UnsafeCheckpointError(
+                "this pickle needs more than tensors to load (e.g. OmegaConf or Lightning objects), "
+                "which means running code from the file. Only if you trust its source, opt in with "
+                f"trust_checkpoint=True (Python), --trust-checkpoint (command line) or {TRUST_ENV}=1. "
+                f"[{first}]", path=path) from None
+    except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError, KeyError) as e:
+        raise CheckpointError(f"cannot read the checkpoint ({type(e).__name__}: {str(e)[:200]}); "
+                              "the file is corrupt or truncated", path=path) from None
+    log.warning("loading %s with weights_only=False (trusted by the caller)", path)
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # anything the pickle raises: it is not a usable checkpoint
+        raise CheckpointError(f"cannot read the checkpoint ({type(e).__name__}: {str(e)[:200]})",
+                              path=path) from None
+
+
+def read_safetensors(path: str | Path) -> StateDict:
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    try:
+        return load_file(str(path), device="cpu")
+    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"cannot read the safetensors file ({e}); it is corrupt or truncated",
+                              path=path) from None
+
+
+def _as_state_dict(obj: Any, path: Path, field_name: str | None = None) -> StateDict:
+    if isinstance(obj, Mapping) and obj and all(isinstance(k, str) for k in obj) \
+            and all(isinstance(v, torch.Tensor) for v in obj.values()):
+        return dict(obj)
+    raise CheckpointError("expected a state dict (names -> tensors)", path=path, field=field_name)
+
+
+# --------------------------------------------------------------------------- what a file looks like
+
+_C_TO_BACKBONES = {
+    384: "cspnext_tiny", 512: "resnet18/resnet34/cspnext_s", 768: "cspnext_m/vit_b_16",
+    1024: "cspnext_l/vit_l_16", 1152: "mediapipe_hand", 1280: "wilor/hamer/cspnext_x/vit_h_14",
+    2048: "resnet50/resnet101/resnet152",
+}
+
+
+def describe_state_dict(sd: Mapping[str, Any]) -> str:
+    """A short guess of which model a state dict belongs to (for error messages)."""
+    keys = set(sd)
+
+    def has(prefix: str) -> bool:
+        return any(k.startswith(prefix) for k in keys)
+
+    if "state_dict" in keys or "model" in keys:
+        inner = sd.get("state_dict", sd.get("model"))
+        if isinstance(inner, Mapping):
+            return describe_state_dict(inner)
+    for pre in ("", "backbone.", "backbone.backbone."):
+        if f"{pre}pose_emb.weight" in keys:
+            extra = " (a full HVD checkpoint for wilor)" if pre == "backbone.backbone." else ""
+            return f"a WiLoR ViT (with MANO tokens){extra}"
+    if has("mano_head."):
+        return "a HaMeR checkpoint (plain ViT + mano_head)"
+    if has("backbone.vit.encoder") or has("encoder.layers"):
+        return "a torchvision ViT"
+    for pre in ("", "backbone.", "backbone.vit."):
+        if f"{pre}blocks.0.attn.qkv.weight" in keys:
+            return "a plain ViT-H (HaMeR-style, no MANO tokens)"
+    if has("backbone.body.") or ("conv1.weight" in keys and has("layer1.")):
+        return "a ResNet"
+    if has("stem.0.conv") or has("backbone.stem.0.conv"):
+        return "a CSPNeXt"
+    for pre in ("", "head."):
+        w = sd.get(f"{pre}conv_in.weight")
+        if isinstance(w, torch.Tensor) and w.ndim == 4:
+            c = w.shape[1]
+            kind = "visibility head" if f"{pre}gau.gamma" in keys else "visibility head without GAU"
+            return f"a {kind} for a C={c} backbone (e.g. {_C_TO_BACKBONES.get(c, 'unknown')})"
+        w = sd.get(f"{pre}fc1.weight")
+        if isinstance(w, torch.Tensor) and w.ndim == 2 and f"{pre}fc2.weight" in keys:
+            c = w.shape[1]
+            return f"a Kim et al. head for a C={c} backbone (e.g. {_C_TO_BACKBONES.get(c, 'unknown')})"
+    return "an unrecognised model"
+
+
+def _short(items: list[str], n: int = 5) -> str:
+    return ", ".join(items[:n]) + (f", ... ({len(items)} in all)" if len(items) > n else f" ({len(items)})")
+
+
+def load_strict(module: nn.Module, state: Mapping[str, torch.Tensor], *, path: str | Path | None,
+                what: str, assign: bool = False) -> None:
+    """``module.load_state_dict(state, strict=True)`` with a readable error.
+
+    Lists the first few missing / unexpected / wrongly-shaped keys with counts,
+    and says what the file looks like.
+    """
+    own = module.state_dict()
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    shapes = [f"{k} {tuple(state[k].shape)} vs {tuple(own[k].shape)}" for k in own
+              if k in state and tuple(state[k].shape) != tuple(own[k].shape)]
+    if missing or unexpected or shapes:
+        parts = [f"does not fit {what}"]
+        if missing:
+            parts.append("missing keys: " + _short(missing))
+        if unexpected:
+            parts.append("unexpected keys: " + _short(unexpected))
+        if shapes:
+            parts.append("shape mismatch (file vs model): " + _short(shapes, 3))
+        parts.append(f"the file looks like {describe_state_dict(state)}")
+        raise CheckpointError("; ".join(parts), path=path)
+    module.load_state_dict(state, strict=True, assign=assign)
+
+
+# --------------------------------------------------------------------------- WiLoR / HaMeR backbones
+
+@dataclass
+class LoadReport:
+    """What a loader took from a file, and what it left out on purpose."""
+
+    path: str
+    loaded: int
+    ignored: dict[str, int] = field(default_factory=dict)   # top-level prefix -> key count
+    notes: list[str] = field(default_factory=list)
+
+
+def _lightning_state(obj: Any, path: Path) -> StateDict:
+    if isinstance(obj, Mapping) and "state_dict" in obj:
+        return _as_state_dict(obj["state_dict"], path, "state_dict")
+    if isinstance(obj, Mapping) and "model" in obj and "config" in obj:
+        raise CheckpointError("this is a Hand Visibility Detector checkpoint (best.pt layout), not a "
+                              "backbone checkpoint; pass it as head=", path=path)
+    return _as_state_dict(obj, path)
+
+
+def _split_prefix(sd: StateDict, prefix: str) -> tuple[StateDict, dict[str, int]]:
+    kept = {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}
+    ignored: dict[str, int] = {}
+    for k in sd:
+        if not k.startswith(prefix):
+            top = k.split(".", 1)[0]
+            ignored[top] = ignored.get(top, 0) + 1
+    return kept, ignored
+
+
+def mano_mean_params(path: str | Path) -> dict[str, torch.Tensor]:
+    """``init_hand_pose (1,96)``, ``init_betas (1,10)``, ``init_cam (1,3)`` from mano_mean_params.npz."""
+    path = Path(path)
+    try:
+        with np.load(path) as z:
+            raw = {k: np.asarray(z[k], dtype=np.float32) for k in ("pose", "shape", "cam")}
+    except KeyError as e:
+        raise CheckpointError(f"missing array {e} (needs pose, shape, cam)", path=path) from None
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise CheckpointError(f"cannot read the npz ({e})", path=path) from None
+    out = {"init_hand_pose": raw["pose"], "init_betas": raw["shape"], "init_cam": raw["cam"]}
+    return {k: torch.from_numpy(v.reshape(1, -1).copy()) for k, v in out.items()}
+
+
+def load_wilor_vit(vit: nn.Module, path: str | Path, *, mano_mean: str | Path | None = None,
+                   trust_checkpoint: bool = False, assign: bool = False) -> LoadReport:
+    """Load WiLoR's ``backbone.*`` weights (and init_* buffers) into ``vit``.
+
+    The ``init_*`` buffers come from the checkpoint or, when absent, from
+    ``mano_mean`` (default: the ``mano_mean_params.npz`` weight name).
+    """
+    path = Path(path)
+    sd = _lightning_state(read_checkpoint(path, trust_checkpoint=trust_checkpoint), path)
+    if "pose_emb.weight" in sd:  # already a bare ViT state dict
+        state, ignored = dict(sd), {}
+    else:
+        state, ignored = _split_prefix(sd, "backbone.")
+    if not state:
+        raise CheckpointError(f"no 'backbone.' weights; the file looks like {describe_state_dict(sd)}", path=path)
+    if "pose_emb.weight" not in state:
+        raise CheckpointError(f"not WiLoR weights (no pose_emb / MANO tokens); the file looks like "
+                              f"{describe_state_dict(sd)}", path=path)
+    notes = []
+    init_keys = ("init_hand_pose", "init_betas", "init_cam")
+    if not all(k in state for k in init_keys):
+        from handvis import hub
+
+        npz = hub.resolve(mano_mean if mano_mean is not None else "mano_mean_params.npz")
+        for k, v in mano_mean_params(npz).items():
+            state.setdefault(k, v)
+        notes.append(f"init_* buffers from {npz}")
+    load_strict(vit, state, path=path, what="the WiLoR ViT", assign=assign)
+    report = LoadReport(str(path), len(state), ignored, notes)
+    if ignored:
+        log.info("%s: ignored %s", path, ", ".join(f"{k}.* ({n})" for k, n in sorted(ignored.items())))
+    return report
+
+
+def load_hamer_vit(vit: nn.Module, path: str | Path, *, trust_checkpoint: bool = False,
+                   assign: bool = False) -> LoadReport:
+    """Load HaMeR's 389 ``backbone.*`` tensors into the plain ViT ``vit``."""
+    path = Path(path)
+    sd = _lightning_state(read_checkpoint(path, trust_checkpoint=trust_checkpoint), path)
+    if "blocks.0.attn.qkv.weight" in sd:
+        state, ignored = dict(sd), {}
+    else:
+        state, ignored = _split_prefix(sd, "backbone.")
+    if "pose_emb.weight" in state:
+        raise CheckpointError("these are WiLoR weights (the ViT has MANO tokens), not HaMeR's; "
+                              "use the backbone 'wilor' for them", path=path)
+    if not state:
+        raise CheckpointError(f"no 'backbone.' weights; the file looks like {describe_state_dict(sd)}", path=path)
+    load_strict(vit, state, path=path, what="the HaMeR ViT", assign=assign)
+    return LoadReport(str(path), len(state), ignored)
+
+
+# --------------------------------------------------------------------------- HVD best.pt
+
+@dataclass
+class HVDCheckpoint:
+    """The parts of a published ``best.pt`` that matter for inference."""
+
+    path: str
+    backbone: str
+    hidden_dim: int
+    head_only: bool
+    head_state: StateDict
+    backbone_state: StateDict | None      # full checkpoints only, keys without "backbone."
+    config: dict
+
+
+def read_hvd_checkpoint(path: str | Path, *, trust_checkpoint: bool = False) -> HVDCheckpoint:
+    path = Path(path)
+    obj = read_checkpoint(path, trust_checkpoint=trust_checkpoint)
+    if not isinstance(obj, Mapping) or "model" not in obj:
+        looks = describe_state_dict(obj) if isinstance(obj, Mapping) else type(obj).__name__
+        raise CheckpointError(f"not a Hand Visibility Detector checkpoint (no 'model' entry); it looks like "
+                              f"{looks}", path=path, field="model")
+    sd = _as_state_dict(obj["model"], path, "model")
+    cfg = obj.get("config") or {}
+    if not isinstance(cfg, Mapping):
+        raise CheckpointError("'config' is not a plain dict", path=path, field="config")
+    mcfg = cfg.get("model") or {}
+    backbone = str(mcfg.get("backbone", "wilor"))
+    hidden = int(mcfg.get("hidden_dim", 256))
+    if "head_only" in obj:
+        head_only = bool(obj["head_only"])
+    else:
+        head_only = not any(k.startswith("head.") for k in sd)
+    if head_only:
+        head_state, bb_state = sd, None
+    else:
+        head_state, _ = _split_prefix(sd, "head.")
+        bb_state, rest = _split_prefix(sd, "backbone.")
+        if set(rest) - {"head"}:
+            raise CheckpointError(f"unexpected top-level keys {sorted(set(rest) - {'head'})}", path=path,
+                                  field="model")
+    return HVDCheckpoint(str(path), backbone, hidden, head_only, head_state, bb_state, dict(cfg))
+
+
+# --------------------------------------------------------------------------- our format
+
+def save_pretrained(net: nn.Module, folder: str | Path, *, include_backbone: bool = False,
+                    provenance: dict | None = None) -> Path:
+    """Write ``net`` as ``folder/{model.safetensors, config.json}``, atomically.
+
+    ``net`` is a VisibilityNet. Without ``include_backbone`` only the head is
+    stored, and config.json names the backbone weights (name + sha256) the
+    head was trained on, so loading resolves the same file.
+    """
+    from dataclasses import asdict
+
+    from safetensors.torch import save_file
+
+    folder = Path(folder)
+    state: StateDict = {f"head.{k}": v for k, v in net.head.state_dict().items()}
+    if include_backbone:
+        state.update({f"backbone.{k}": v for k, v in net.backbone.state_dict().items()})
+    state = {k: v.detach().to("cpu").contiguous().clone() for k, v in state.items()}
+    cfg = asdict(net.config)
+    config = {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "model": cfg,
+        "include_backbone": include_backbone,
+        "backbone_weights": None if include_backbone else getattr(net, "backbone_weights", None),
+        "feat_dim": int(net.feat_dim),
+        "outputs": ["visible"] + (["presence"] if net.config.presence else []),
+        "joint_order": "openpose",
+        "crop": {"size": 256, "box_expand": 1.25, "mirror_left": True, "vit_columns": [32, -32],
+                 "normalize": {"mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225]}, "channels": "RGB"},
+        "provenance": provenance or getattr(net, "provenance", None) or {},
+    }
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", suffix=".tmp", dir=folder.parent))
+    try:
+        save_file(state, str(tmp / WEIGHTS_FILE), metadata={"format": FORMAT_NAME})
+        (tmp / CONFIG_FILE).write_text(json.dumps(config, indent=2) + "\n")
+        if not folder.exists():
+            os.replace(tmp, folder)
+        else:
+            # Weights first, config last: a folder whose config is new also has new weights.
+            for name in (WEIGHTS_FILE, CONFIG_FILE):
+                os.replace(tmp / name, folder / name)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return folder
+
+
+def is_pretrained_folder(path: str | Path) -> bool:
+    p = Path(path)
+    return p.is_dir() and (p / CONFIG_FILE).is_file()
+
+
+def read_pretrained(folder: str | Path) -> tuple[dict, StateDict]:
+    """(config, state dict) of a folder written by :func:`save_pretrained`."""
+    folder = Path(folder)
+    cfg_path, w_path = folder / CONFIG_FILE, folder / WEIGHTS_FILE
+    if not cfg_path.is_file():
+        raise CheckpointError("no config.json in the model folder", path=folder)
+    try:
+        config = json.loads(cfg_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"config.json is not valid JSON ({e})", path=cfg_path) from None
+    if not isinstance(config, dict) or config.get("format") != FORMAT_NAME or "model" not in config:
+        raise CheckpointError("not a handvis model config (needs format='handvis' and 'model')", path=cfg_path,
+                              field="format")
+    if int(config.get("format_version", 0)) > FORMAT_VERSION:
+        raise CheckpointError(f"format_version {config['format_version']} is newer than this handvis "
+                              f"understands ({FORMAT_VERSION}); upgrade handvis", path=cfg_path,
+                              field="format_version")
+    if not w_path.is_file():
+        raise CheckpointError("no model.safetensors in the model folder", path=folder)
+    return config, read_safetensors(w_path)
