@@ -1,0 +1,56 @@
+"""Hand detectors and 2D keypoint sources behind one small interface (see base.py).
+
+Optional back ends (ultralytics, mediapipe, wilor-mini) are imported only when used.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import ConfigError
+from .base import Detection, Detector, KeypointSource, WholeImageDetector, cache_dir, resolve_weight_file
+from .boxes_file import BoxesFileDetector, load_boxes_file
+from .mediapipe_hands import MediaPipeHandsDetector, mediapipe_available
+from .yolo import YoloHandDetector, ultralytics_available
+
+DETECTORS = ("boxes", "yolo", "mediapipe", "whole")
+
+__all__ = [
+    "Detection", "Detector", "KeypointSource", "WholeImageDetector", "BoxesFileDetector", "load_boxes_file",
+    "MediaPipeHandsDetector", "YoloHandDetector", "make_detector", "default_detector_kind",
+    "mediapipe_available", "ultralytics_available", "cache_dir", "resolve_weight_file", "DETECTORS",
+]
+
+
+def default_detector_kind(boxes: str | Path | None = None) -> str:
+    """'boxes' when a boxes file is given, else 'mediapipe' when installed, else ConfigError."""
+    if boxes is not None:
+        return "boxes"
+    if mediapipe_available():
+        return "mediapipe"
+    raise ConfigError("no hand detector available: pass --boxes boxes.json (see docs/json_schema.md), "
+                      "or install one with `pip install handvis[mediapipe]` (or handvis[detect] for YOLO)",
+                      field="detector")
+
+
+def make_detector(kind: str | None = None, *, boxes: str | Path | None = None, weights: str | Path | None = None,
+                  device: str = "cpu", video: bool = False, is_right: bool = True):
+    """Build a detector by name: 'boxes', 'yolo', 'mediapipe', 'whole' (None picks a default)."""
+    kind = kind or default_detector_kind(boxes)
+    try:
+        return _make(kind, boxes, weights, device, video, is_right)
+    except ImportError as exc:  # an optional back end is missing: a user error with a fix
+        raise ConfigError(str(exc), field="detector") from None
+
+
+def _make(kind, boxes, weights, device, video, is_right):
+    if kind == "boxes":
+        if boxes is None:
+            raise ConfigError("--detector boxes needs --boxes FILE.json", field="boxes")
+        return BoxesFileDetector(boxes)
+    if kind == "yolo":
+        return YoloHandDetector(weights, device=device)
+    if kind == "mediapipe":
+        return MediaPipeHandsDetector(static_image_mode=not video)
+    if kind == "whole":
+        return WholeImageDetector(is_right=is_right)
+    raise ConfigError(f"unknown detector '{kind}'; choose one of {', '.join(DETECTORS)}", field="detector")

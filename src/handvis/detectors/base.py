@@ -1,0 +1,111 @@
+"""The one small interface every hand detector and 2D keypoint source implements.
+
+A detector maps an RGB image to a list of ``Detection``; a keypoint source adds
+21 keypoints to detections it is given. Both are plain callables, so a lambda
+or a function works as well as a class.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+
+@dataclass
+class Detection:
+    """One detected hand.
+
+    box: (4,) float xyxy pixels. is_right: the hand's side in the (unmirrored) image.
+    score: detector confidence in [0, 1]. keypoints: (21, 2) pixels in handvis joint
+    order, or None. extra: anything else a detector knows (e.g. MediaPipe's raw label).
+    """
+
+    box: np.ndarray
+    is_right: bool
+    score: float = 1.0
+    keypoints: np.ndarray | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.box = np.asarray(self.box, dtype=np.float64).reshape(4)
+        self.is_right = bool(self.is_right)
+        self.score = float(self.score)
+        if self.keypoints is not None:
+            self.keypoints = np.asarray(self.keypoints, dtype=np.float64).reshape(21, 2)
+
+
+@runtime_checkable
+class Detector(Protocol):
+    """``detector(image_rgb (H, W, 3) uint8, name=None) -> list[Detection]``.
+
+    ``name`` is the image's file name (or ``video.mp4#frame``); only detectors that
+    read annotations use it.
+    """
+
+    def __call__(self, image_rgb: np.ndarray, name: str | None = None) -> list[Detection]: ...
+
+
+@runtime_checkable
+class KeypointSource(Protocol):
+    """``source(image_rgb, detections) -> list[(21, 2) array | None]``, one per detection."""
+
+    def __call__(self, image_rgb: np.ndarray, detections: Sequence[Detection]) -> list[np.ndarray | None]: ...
+
+
+class WholeImageDetector:
+    """Treats the whole image as one hand (for crops that already show one hand).
+
+    The box is shrunk by the crop's 1.25 expansion so that the crop covers the image.
+    """
+
+    def __init__(self, is_right: bool = True, expand: float = 1.25):
+        self.is_right = bool(is_right)
+        self.expand = float(expand)
+
+    def __call__(self, image_rgb: np.ndarray, name: str | None = None) -> list[Detection]:
+        h, w = image_rgb.shape[:2]
+        side = max(h, w) / self.expand
+        cx, cy = w / 2.0, h / 2.0
+        box = (cx - side / 2, cy - side / 2, cx + side / 2, cy + side / 2)
+        return [Detection(box=np.array(box), is_right=self.is_right, score=1.0, extra={"source": "whole_image"})]
+
+
+def cache_dir() -> Path:
+    """handvis's cache folder: $HANDVIS_CACHE, else $XDG_CACHE_HOME/handvis, else ~/.cache/handvis."""
+    if os.environ.get("HANDVIS_CACHE"):
+        return Path(os.environ["HANDVIS_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "handvis"
+
+
+def resolve_weight_file(filename: str, explicit: str | Path | None = None, *, hint: str = "") -> Path:
+    """Find a weight file: an explicit path, else handvis's weights resolver, else the cache.
+
+    Raises WeightsNotFoundError naming the file and where to get it.
+    """
+    from ..errors import WeightsNotFoundError
+
+    if explicit is not None:
+        p = Path(explicit).expanduser()
+        if p.is_file():
+            return p
+        raise WeightsNotFoundError(f"weight file not found. {hint}".strip(), path=p)
+    try:  # the shared resolver (local cache, then the Hub) when the weights module provides one
+        from .. import weights as _weights  # noqa: PLC0415
+
+        for fn_name in ("resolve", "resolve_weights", "resolve_file", "get_file"):
+            fn = getattr(_weights, fn_name, None)
+            if callable(fn):
+                found = fn(filename)
+                if found is not None and Path(found).is_file():
+                    return Path(found)
+                break
+    except ImportError:
+        pass
+    for cand in (cache_dir() / filename, cache_dir() / "wilor" / filename, cache_dir() / "pretrained_models" / filename):
+        if cand.is_file():
+            return cand
+    raise WeightsNotFoundError(f"'{filename}' is not available locally (looked in {cache_dir()}). {hint}".strip())

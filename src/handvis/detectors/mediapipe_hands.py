@@ -1,0 +1,93 @@
+"""Hand boxes, sides and 21 keypoints from MediaPipe Hands (``pip install handvis[mediapipe]``).
+
+Needs mediapipe 0.10.14..0.10.21 (the last versions with ``mp.solutions`` and the
+bundled hand models; 0.10.14 is the one that accepts numpy 2). Runs offline.
+
+Handedness: MediaPipe labels hands as if the image were a mirrored selfie, so on an
+ordinary (unmirrored) photo its "Left" is the person's right hand. With
+``mirrored=False`` (the default, for ordinary photos and videos) we swap the label;
+pass ``mirrored=True`` for selfie-camera frames that were flipped for display.
+MediaPipe's 21 landmarks are already in handvis joint order (wrist, thumb..pinky).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .base import Detection
+
+INSTALL_HINT = "MediaPipe is not installed; install it with `pip install handvis[mediapipe]` (mediapipe==0.10.14)"
+
+
+def mediapipe_available() -> bool:
+    """True when ``mediapipe.solutions.hands`` can be imported."""
+    try:
+        _import_hands()
+    except ImportError:
+        return False
+    return True
+
+
+def _import_hands():
+    import mediapipe as mp  # noqa: PLC0415 (optional dependency)
+
+    solutions = getattr(mp, "solutions", None)
+    if solutions is None:
+        raise ImportError("this mediapipe has no mp.solutions (versions after 0.10.21); "
+                          "install mediapipe==0.10.14")
+    return solutions.hands
+
+
+class MediaPipeHandsDetector:
+    """``detector(image_rgb) -> [Detection]`` with boxes from MediaPipe's landmarks.
+
+    Args:
+        static_image_mode: True for unrelated images; False lets MediaPipe track between
+            video frames (faster, steadier).
+        max_num_hands: most hands per image.
+        min_confidence: MediaPipe's min_detection_confidence.
+        model_complexity: 0 (lite) or 1 (full, finds more hands).
+        mirrored: the input is a mirrored selfie image (see module doc).
+        box_margin: the landmark bounding box grows by this fraction of its longer side on
+            each side, because landmarks sit on the joints and the skin extends past them.
+    """
+
+    def __init__(self, *, static_image_mode: bool = True, max_num_hands: int = 4, min_confidence: float = 0.3,
+                 model_complexity: int = 1, mirrored: bool = False, box_margin: float = 0.12):
+        try:
+            hands = _import_hands()
+        except ImportError as exc:
+            raise ImportError(f"{INSTALL_HINT} ({exc})") from None
+        self._hands = hands.Hands(static_image_mode=static_image_mode, max_num_hands=max_num_hands,
+                                  model_complexity=model_complexity, min_detection_confidence=min_confidence)
+        self.mirrored = bool(mirrored)
+        self.box_margin = float(box_margin)
+
+    def __call__(self, image_rgb: np.ndarray, name: str | None = None) -> list[Detection]:
+        h, w = image_rgb.shape[:2]
+        res = self._hands.process(np.ascontiguousarray(image_rgb))
+        if not res.multi_hand_landmarks:
+            return []
+        out = []
+        for lms, hd in zip(res.multi_hand_landmarks, res.multi_handedness or [None] * len(res.multi_hand_landmarks)):
+            kp = np.array([[lm.x * w, lm.y * h] for lm in lms.landmark], dtype=np.float64)  # (21, 2) px
+            label, score = "Right", 1.0
+            if hd is not None and hd.classification:
+                label, score = hd.classification[0].label, float(hd.classification[0].score)
+            out.append(detection_from_landmarks(kp, label, score, mirrored=self.mirrored, box_margin=self.box_margin))
+        return out
+
+    def close(self) -> None:
+        self._hands.close()
+
+
+def detection_from_landmarks(keypoints: np.ndarray, label: str, score: float, *, mirrored: bool = False,
+                             box_margin: float = 0.12) -> Detection:
+    """A Detection from MediaPipe's (21, 2) pixel landmarks and its handedness label."""
+    kp = np.asarray(keypoints, dtype=np.float64).reshape(21, 2)
+    lo, hi = kp.min(axis=0), kp.max(axis=0)
+    pad = box_margin * max(float((hi - lo).max()), 1.0)
+    box = np.concatenate([lo - pad, hi + pad])
+    says_right = label.lower().startswith("r")
+    is_right = says_right if mirrored else not says_right
+    return Detection(box=box, is_right=is_right, score=score, keypoints=kp,
+                     extra={"source": "mediapipe", "mediapipe_label": label})

@@ -1,0 +1,224 @@
+"""Image -> [HandResult]: detector + crop + visibility network (+ 2D keypoints).
+
+All hands of all images given to ``predict_batch`` go through the network
+together, in chunks of ``batch_size``, so a batch of images costs a few forward
+passes rather than one per hand.
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from .crop import crop_hands, to_tensor, validate_box
+from .detectors.base import Detection
+from .errors import BoxError, ConfigError
+from .joints import JOINT_NAMES, NUM_JOINTS
+
+DTYPES = {"fp32": torch.float32, "float32": torch.float32, "bf16": torch.bfloat16, "bfloat16": torch.bfloat16,
+          "fp16": torch.float16, "float16": torch.float16}
+
+
+@dataclass
+class HandResult:
+    """One hand's prediction.
+
+    box (4,) xyxy px; is_right; score (detector confidence); keypoints (21, 2) px or None;
+    visibility (21,) probabilities in [0, 1] (1 = visible; smoothed over time in videos);
+    presence (21,) probability that the joint is inside the frame, or None when the model
+    has no presence output; track_id (videos) or None; visibility_raw (21,) the unsmoothed
+    per-frame probabilities when smoothing changed them, else None.
+    """
+
+    box: np.ndarray
+    is_right: bool
+    score: float
+    visibility: np.ndarray
+    keypoints: np.ndarray | None = None
+    presence: np.ndarray | None = None
+    track_id: int | None = None
+    visibility_raw: np.ndarray | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def visible(self, threshold: float = 0.5) -> np.ndarray:
+        """(21,) bool: visibility >= threshold."""
+        return np.asarray(self.visibility) >= threshold
+
+    def to_dict(self, threshold: float = 0.5) -> dict[str, Any]:
+        """JSON-ready dict (schema: docs/json_schema.md)."""
+        d: dict[str, Any] = {
+            "box": [round(float(v), 2) for v in self.box],
+            "is_right": bool(self.is_right),
+            "score": round(float(self.score), 4),
+            "keypoints": None if self.keypoints is None else np.round(self.keypoints, 2).tolist(),
+            "visibility": [round(float(v), 4) for v in self.visibility],
+            "visible": [bool(v) for v in self.visible(threshold)],
+            "joint_names": list(JOINT_NAMES),
+        }
+        if self.presence is not None:
+            d["presence"] = [round(float(v), 4) for v in self.presence]
+        if self.track_id is not None:
+            d["track_id"] = int(self.track_id)
+        if self.visibility_raw is not None:
+            d["visibility_raw"] = [round(float(v), 4) for v in self.visibility_raw]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "HandResult":
+        """Inverse of ``to_dict`` (used to resume videos)."""
+        kp = d.get("keypoints")
+        return cls(box=np.asarray(d["box"], np.float64), is_right=bool(d["is_right"]), score=float(d["score"]),
+                   visibility=np.asarray(d["visibility"], np.float64),
+                   keypoints=None if kp is None else np.asarray(kp, np.float64),
+                   presence=None if d.get("presence") is None else np.asarray(d["presence"], np.float64),
+                   track_id=d.get("track_id"),
+                   visibility_raw=None if d.get("visibility_raw") is None else np.asarray(d["visibility_raw"]))
+
+
+def resolve_dtype(dtype: str | torch.dtype | None) -> torch.dtype | None:
+    """'fp32' | 'bf16' | 'fp16' | torch.dtype | None -> torch.dtype or None."""
+    if dtype is None or isinstance(dtype, torch.dtype):
+        return dtype
+    try:
+        return DTYPES[str(dtype).lower()]
+    except KeyError:
+        raise ConfigError(f"unknown dtype '{dtype}'; choose fp32, bf16 or fp16", field="dtype") from None
+
+
+class HandVisibilityPipeline:
+    """Detect hands, crop them and predict per-joint visibility.
+
+    Args:
+        model: "synth" (the embedded offline model), a model name or folder for
+            ``handvis.models.net.load_model``, or a ready ``nn.Module`` whose
+            ``forward_outputs(x)`` (or ``forward``) maps (B, 3, 256, 256) normalised crops to
+            {"visible": (B, 21) logits, "presence": (B, 21) logits (optional)}.
+        detector: callable ``detector(image_rgb, name=None) -> [Detection]`` (handvis.detectors).
+        keypoints: "detector" keeps the detector's keypoints, "none" drops them, or a
+            keypoint source ``source(image_rgb, detections) -> [(21, 2) | None]``.
+        device, dtype: where and in which precision the network runs (a passed module is moved).
+        conf: detections with a lower score are dropped.
+        batch_size: most crops per forward pass.
+    """
+
+    def __init__(self, model: Any = "synth", detector=None, *, keypoints: Any = "detector", device: str = "cpu",
+                 dtype: str | torch.dtype | None = None, conf: float = 0.5, batch_size: int = 32):
+        self.device = torch.device(device)
+        self.dtype = resolve_dtype(dtype)
+        if isinstance(model, torch.nn.Module):
+            net = model
+        else:
+            from .models.net import load_model  # noqa: PLC0415 (heavy; only when loading by name)
+
+            net = load_model(model, device=str(self.device), dtype=self.dtype)
+        net = net.to(self.device)
+        if self.dtype is not None:
+            net = net.to(self.dtype)
+        self.net = net.eval()
+        self.detector = detector
+        if not (keypoints in ("detector", "none", None) or callable(keypoints)):
+            raise ConfigError(f"keypoints must be 'detector', 'none' or a keypoint source, got {keypoints!r}",
+                              field="keypoints")
+        self.keypoints = keypoints
+        self.conf = float(conf)
+        if batch_size < 1:
+            raise ConfigError(f"batch_size must be at least 1, got {batch_size}", field="batch_size")
+        self.batch_size = int(batch_size)
+
+    # -- detection -----------------------------------------------------------------------
+    def detect(self, image_rgb: np.ndarray, name: str | None = None) -> list[Detection]:
+        """Run the detector, drop low scores and unusable boxes (with a warning), add keypoints."""
+        if self.detector is None:
+            raise ConfigError("this pipeline has no detector; pass detector=... or call predict_boxes",
+                              field="detector")
+        dets = [d for d in self.detector(image_rgb, name=name) if d.score >= self.conf]
+        dets = self._usable(dets, image_rgb.shape, name)
+        if self.keypoints == "none" or self.keypoints is None:
+            for d in dets:
+                d.keypoints = None
+        elif callable(self.keypoints) and dets:
+            for d, kp in zip(dets, self.keypoints(image_rgb, dets)):
+                d.keypoints = None if kp is None else np.asarray(kp, np.float64).reshape(NUM_JOINTS, 2)
+        return dets
+
+    @staticmethod
+    def _usable(dets: list[Detection], shape, name) -> list[Detection]:
+        keep = []
+        for d in dets:
+            try:
+                validate_box(d.box, shape)
+            except BoxError as exc:
+                warnings.warn(f"{name or 'image'}: dropped a hand box: {exc}", stacklevel=3)
+                continue
+            keep.append(d)
+        return keep
+
+    # -- prediction ----------------------------------------------------------------------
+    def __call__(self, image_rgb: np.ndarray, name: str | None = None) -> list[HandResult]:
+        """(H, W, 3) uint8 RGB image -> one HandResult per detected hand."""
+        return self.predict_batch([image_rgb], names=[name])[0]
+
+    def predict_batch(self, images: Sequence[np.ndarray], names: Sequence[str | None] | None = None
+                      ) -> list[list[HandResult]]:
+        """Detect in every image, then run all hands of all images through the network together."""
+        names = list(names) if names is not None else [None] * len(images)
+        dets = [self.detect(img, name) for img, name in zip(images, names)]
+        return self.predict_detections(images, dets)
+
+    def predict_detections(self, images: Sequence[np.ndarray], detections: Sequence[Sequence[Detection]]
+                           ) -> list[list[HandResult]]:
+        """Visibility for given detections per image (no detector involved)."""
+        crops = []
+        for img, dets in zip(images, detections):
+            _check_image(img)
+            if dets:
+                boxes = np.stack([d.box for d in dets])
+                sides = np.array([d.is_right for d in dets])
+                crops.append(crop_hands(img, boxes, sides)[0])
+        all_crops = np.concatenate(crops) if crops else np.zeros((0, 256, 256, 3), np.uint8)
+        vis, pres = self.predict_crops(all_crops)
+        out, k = [], 0
+        for dets in detections:
+            hands = []
+            for d in dets:
+                hands.append(HandResult(box=d.box.copy(), is_right=d.is_right, score=d.score, visibility=vis[k],
+                                        keypoints=d.keypoints, presence=None if pres is None else pres[k],
+                                        extra=dict(d.extra)))
+                k += 1
+            out.append(hands)
+        return out
+
+    def predict_boxes(self, image_rgb: np.ndarray, boxes, is_right, scores=None) -> list[HandResult]:
+        """Visibility for hand boxes (N, 4) xyxy with sides (N,), skipping the detector."""
+        boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+        sides = np.broadcast_to(np.asarray(is_right, bool), (len(boxes),))
+        scores = np.ones(len(boxes)) if scores is None else np.asarray(scores, np.float64)
+        dets = self._usable([Detection(b, s, sc) for b, s, sc in zip(boxes, sides, scores)], image_rgb.shape, None)
+        return self.predict_detections([image_rgb], [dets])[0]
+
+    @torch.inference_mode()
+    def predict_crops(self, crops: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(N, 256, 256, 3) uint8 crops -> visibility (N, 21) and presence (N, 21) or None."""
+        n = len(crops)
+        if n == 0:
+            return np.zeros((0, NUM_JOINTS)), None
+        param = next(iter(self.net.parameters()), None)
+        dtype = param.dtype if param is not None else torch.float32
+        vis, pres = [], []
+        for i in range(0, n, self.batch_size):
+            x = to_tensor(crops[i:i + self.batch_size]).to(self.device, dtype)
+            outs = self.net.forward_outputs(x) if hasattr(self.net, "forward_outputs") else {"visible": self.net(x)}
+            vis.append(torch.sigmoid(outs["visible"].float()).cpu().numpy())
+            if outs.get("presence") is not None:
+                pres.append(torch.sigmoid(outs["presence"].float()).cpu().numpy())
+        presence = np.concatenate(pres).astype(np.float64) if len(pres) == len(vis) else None
+        return np.concatenate(vis).astype(np.float64), presence
+
+
+def _check_image(img: np.ndarray) -> None:
+    if not (isinstance(img, np.ndarray) and img.ndim == 3 and img.shape[2] == 3 and img.dtype == np.uint8):
+        raise ConfigError(f"images must be (H, W, 3) uint8 RGB arrays, got "
+                          f"{getattr(img, 'shape', type(img))} {getattr(img, 'dtype', '')}", field="image")

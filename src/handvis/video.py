@@ -1,0 +1,217 @@
+"""Videos: frames in (RGB), hands tracked and smoothed, overlay video and JSON-lines out, resumable.
+
+Outputs for ``clip.mp4``: ``<out>/clip.jsonl`` (one JSON object per processed frame,
+appended and flushed as it goes) and ``<out>/clip.mp4`` (mp4v, the overlays).
+
+Resuming (``resume=True``): frames already in the JSON-lines file are not predicted
+again; their stored hands re-seed the tracker (ids and smoothed visibility) and
+are drawn again, so the overlay video comes out whole. A last line cut off by a
+kill is dropped. If decoding stops early, everything up to there is kept and
+VideoDecodeError says so.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+
+from .atomic import write_text
+from .errors import ConfigError, ImageReadError
+from .pipeline import HandResult, HandVisibilityPipeline
+from .tracking import HandTracker
+from .viz import draw_hands
+
+VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
+
+
+class VideoDecodeError(ImageReadError):
+    """A video stopped decoding before its announced end (partial results were kept)."""
+
+
+def is_video(path: str | Path) -> bool:
+    return Path(path).suffix.lower() in VIDEO_EXTS
+
+
+@dataclass
+class VideoInfo:
+    fps: float
+    width: int
+    height: int
+    frame_count: int  # as announced by the container (may be 0 or approximate)
+
+
+@dataclass
+class VideoSummary:
+    jsonl: Path
+    video: Path | None
+    processed: int  # frames predicted in this run
+    reused: int  # frames taken from an earlier run's JSON lines
+    complete: bool
+
+
+def _open(path: Path) -> cv2.VideoCapture:
+    if not path.is_file():
+        raise ImageReadError("video file not found", path=path)
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise ImageReadError("cannot open this video (unknown format or corrupt file)", path=path)
+    return cap
+
+
+def video_info(path: str | Path) -> VideoInfo:
+    """Frame rate, size and announced frame count; ImageReadError if it cannot be opened."""
+    cap = _open(Path(path))
+    try:
+        fps = cap.get(cv2.CAP_PROP_FPS) or 0.0
+        return VideoInfo(fps if fps > 0 else 25.0, int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
+                         int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)), max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), 0))
+    finally:
+        cap.release()
+
+
+def read_frames(path: str | Path, *, frame_skip: int = 1, max_frames: int | None = None,
+                strict: bool = True) -> Iterator[tuple[int, np.ndarray]]:
+    """Yield (frame index, (H, W, 3) uint8 RGB) for every ``frame_skip``-th frame (1 = all).
+
+    At most ``max_frames`` frames are yielded. An empty or unreadable video raises
+    ImageReadError; with ``strict``, a video that stops before its announced frame
+    count raises VideoDecodeError after the frames it did decode.
+    """
+    path = Path(path)
+    if frame_skip < 1:
+        raise ConfigError(f"frame_skip must be at least 1, got {frame_skip}", field="frame_skip")
+    cap = _open(path)
+    announced = max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), 0)
+    index = yielded = 0
+    try:
+        while max_frames is None or yielded < max_frames:
+            ok = cap.grab()
+            if not ok:
+                break
+            if index % frame_skip == 0:
+                ok, bgr = cap.retrieve()
+                if not ok or bgr is None:
+                    break
+                yield index, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                yielded += 1
+            index += 1
+    finally:
+        cap.release()
+    if index == 0:
+        raise ImageReadError("the video has no decodable frames", path=path)
+    finished = max_frames is not None and yielded >= max_frames
+    if strict and not finished and announced and index < announced - 1:
+        raise VideoDecodeError(f"decoding stopped at frame {index} of {announced}", path=path)
+
+
+def read_jsonl(path: str | Path) -> dict[int, dict]:
+    """{frame index: line} from a results file; a final line cut off mid-write is ignored."""
+    path = Path(path)
+    done: dict[int, dict] = {}
+    if not path.is_file():
+        return done
+    lines = path.read_text(encoding="utf-8").splitlines()
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+            done[int(rec["frame"])] = rec
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            if i == len(lines) - 1:
+                break  # a kill during the last write: that frame is simply redone
+            raise ConfigError(f"line {i + 1} is not a results line; remove the file or drop --resume",
+                              path=path, field="frame") from None
+    return done
+
+
+def process_video(pipeline: HandVisibilityPipeline, path: str | Path, out_dir: str | Path, *,
+                  frame_skip: int = 1, max_frames: int | None = None, smoothing: float = 0.0,
+                  resume: bool = False, threshold: float = 0.5, write_video: bool = True,
+                  batch_frames: int = 8, progress: bool = True, tracker: HandTracker | None = None) -> VideoSummary:
+    """Run ``pipeline`` over a video; write ``<out_dir>/<stem>.jsonl`` (+ ``<stem>.mp4``).
+
+    Frames are predicted ``batch_frames`` at a time (one forward pass for all their
+    hands), then tracked in order. Raises VideoDecodeError after writing partial results
+    when decoding fails midway.
+    """
+    from tqdm import tqdm  # noqa: PLC0415
+
+    path, out_dir = Path(path), Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    info = video_info(path)
+    jsonl_path = out_dir / f"{path.stem}.jsonl"
+    video_path = out_dir / f"{path.stem}.mp4"
+    done = read_jsonl(jsonl_path) if resume else {}
+    if resume and jsonl_path.is_file():  # rewrite without a cut-off last line, in frame order
+        write_text(jsonl_path, "".join(json.dumps(done[k]) + "\n" for k in sorted(done)))
+    tracker = tracker or HandTracker(smoothing=smoothing)
+    writer, tmp_video = None, None
+    if write_video:
+        tmp_video = out_dir / f".{path.stem}.partial.mp4"
+        fps = info.fps / frame_skip
+        writer = cv2.VideoWriter(str(tmp_video), cv2.VideoWriter_fourcc(*"mp4v"), fps, (info.width, info.height))
+        if not writer.isOpened():
+            raise ImageReadError("cannot create the output video (mp4v)", path=video_path)
+    expected = info.frame_count // frame_skip if info.frame_count else None
+    if max_frames is not None:
+        expected = min(expected, max_frames) if expected is not None else max_frames
+    bar = tqdm(total=expected, desc=path.name, unit="frame", disable=None if progress else True)
+    counts = {"processed": 0, "reused": 0}
+    pending: list[tuple[int, np.ndarray]] = []
+    complete = False
+
+    def emit(index: int, frame: np.ndarray, hands: list[HandResult]) -> None:
+        if writer is not None:
+            overlay = draw_hands(frame, hands, threshold=threshold)
+            writer.write(cv2.cvtColor(overlay, cv2.COLOR_RGB2BGR))
+        bar.update(1)
+
+    def flush(sink) -> None:
+        if not pending:
+            return
+        names = [f"{path.name}#{i}" for i, _ in pending]
+        results = pipeline.predict_batch([f for _, f in pending], names=names)
+        for (index, frame), hands in zip(pending, results):
+            tracker.update(hands)
+            rec = {"frame": index, "time": round(index / info.fps, 4), "width": frame.shape[1],
+                   "height": frame.shape[0], "hands": [h.to_dict(threshold) for h in hands]}
+            sink.write(json.dumps(rec) + "\n")
+            sink.flush()  # per frame: a killed run keeps every finished frame
+            os.fsync(sink.fileno())
+            counts["processed"] += 1
+            emit(index, frame, hands)
+        pending.clear()
+
+    try:
+        with open(jsonl_path, "a" if resume else "w", encoding="utf-8") as sink:
+            try:
+                for index, frame in read_frames(path, frame_skip=frame_skip, max_frames=max_frames):
+                    if index in done:
+                        flush(sink)
+                        hands = [HandResult.from_dict(d) for d in done[index].get("hands", [])]
+                        tracker.restore(hands)
+                        counts["reused"] += 1
+                        emit(index, frame, hands)
+                        continue
+                    pending.append((index, frame))
+                    if len(pending) >= batch_frames:
+                        flush(sink)
+            except VideoDecodeError as exc:
+                flush(sink)  # keep the frames decoded before the failure
+                raise VideoDecodeError(f"{exc}; results for the {counts['processed'] + counts['reused']} "
+                                       f"frames before it are kept in {jsonl_path}") from None
+            flush(sink)
+            complete = True
+    finally:
+        bar.close()
+        if writer is not None:
+            writer.release()
+            os.replace(tmp_video, video_path)  # partial or whole, it is what was processed
+    return VideoSummary(jsonl_path, video_path if write_video else None, counts["processed"], counts["reused"],
+                        complete)
