@@ -1,0 +1,298 @@
+"""The common sample type of all hand datasets, their load report, a factory and a collate function.
+
+Every dataset parses its annotations once, at construction, into a list of
+``HandRecord`` (one hand: image path, box, side, labels). ``__getitem__`` reads
+the image lazily, crops it with ``handvis.crop.crop_hand`` (optionally after
+box jitter and followed by image augmentation) and returns a sample dict:
+
+- ``image``: (3, 256, 256) float32 ImageNet-normalised crop, or (256, 256, 3) uint8 with ``normalize=False``;
+- ``target``: (21,) float32, 1 visible, 0 occluded or outside the image;
+- ``mask``: (21,) float32, 1 = the label is valid;
+- ``presence``: (21,) float32, 1 = inside the image (where unknown: the mask);
+- ``keypoints``: (21, 2) float32 crop pixels (NaN where unknown);
+- ``meta``: dict with ``id`` (stable: sha1 of "subset/name"), ``subset``, ``index``,
+  ``image`` and ``source`` paths, ``is_right`` and ``box`` (xyxy, before jitter).
+
+Whatever a dataset skips it counts, per subset and reason, in its ``report``.
+"""
+from __future__ import annotations
+
+import hashlib
+import warnings
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from ..augment import AugmentConfig, augment_crop, jitter_box, rng_for
+from ..crop import CROP_SIZE, EXPAND, crop_hand, image_to_crop, to_tensor
+from ..errors import AnnotationError, BoxError, ConfigError, ImageReadError
+from ..joints import NUM_JOINTS
+
+MIN_BBOX_SIDE = 20.0
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".JPG", ".JPEG", ".PNG")
+
+
+class DatasetWarning(UserWarning):
+    """Some annotations were skipped or defaulted while building a dataset."""
+
+
+def stable_id(subset: str, name: str) -> str:
+    """A reproducible 16-hex-digit id for one sample (Python's ``hash`` is salted per process)."""
+    return hashlib.sha1(f"{subset}/{name}".encode("utf-8")).hexdigest()[:16]
+
+
+@dataclass
+class HandRecord:
+    """One annotated hand. Arrays: box (4,) xyxy, target/mask/presence (21,), keypoints (21, 2) or None."""
+
+    image_path: str
+    box: np.ndarray
+    is_right: bool
+    target: np.ndarray
+    mask: np.ndarray
+    presence: np.ndarray
+    keypoints: np.ndarray | None
+    subset: str
+    name: str
+    source: str
+    id: str = ""
+
+    def __post_init__(self):
+        if not self.id:
+            self.id = stable_id(self.subset, self.name)
+
+
+# Reasons under which an annotation is skipped (the others are kept with defaults).
+SKIP_REASONS = ("missing_image", "malformed", "small_box", "bad_side", "no_labels")
+
+
+@dataclass
+class DatasetReport:
+    """Counts per subset and reason, plus the files behind each problem.
+
+    ``counts[subset]["kept"]`` is the number of usable hands; the reasons in
+    ``SKIP_REASONS`` count dropped ones; other reasons (e.g. ``existence_defaulted``)
+    count kept hands whose labels were filled with defaults.
+    """
+
+    counts: dict[str, Counter] = field(default_factory=lambda: defaultdict(Counter))
+    problems: list[tuple[str, str, str, str]] = field(default_factory=list)  # (subset, reason, path, detail)
+
+    def add(self, subset: str, reason: str, path: str | Path | None = None, detail: str = "") -> None:
+        self.counts[subset][reason] += 1
+        if path is not None and reason != "kept":
+            self.problems.append((subset, reason, str(path), detail))
+
+    def total(self, reason: str) -> int:
+        return sum(c[reason] for c in self.counts.values())
+
+    def kept(self, subset: str | None = None) -> int:
+        return self.total("kept") if subset is None else self.counts[subset]["kept"]
+
+    def files(self, reason: str) -> list[str]:
+        """Paths recorded for ``reason`` (e.g. every malformed JSON)."""
+        return [p for _, r, p, _ in self.problems if r == reason]
+
+    def merge(self, other: "DatasetReport") -> None:
+        for subset, c in other.counts.items():
+            self.counts[subset].update(c)
+        self.problems.extend(other.problems)
+
+    def summary(self) -> str:
+        """A small table: one line per subset, ``reason=count`` pairs."""
+        lines = []
+        for subset in sorted(self.counts):
+            c = self.counts[subset]
+            rest = ", ".join(f"{k}={v}" for k, v in sorted(c.items()) if k != "kept" and v)
+            lines.append(f"{subset}: kept={c['kept']}" + (f" ({rest})" if rest else ""))
+        return "\n".join(lines)
+
+    def one_line(self) -> str:
+        """Everything that was not simply kept, in one line ('' if nothing)."""
+        totals: Counter = Counter()
+        for c in self.counts.values():
+            totals.update({k: v for k, v in c.items() if k != "kept"})
+        if not +totals:
+            return ""
+        parts = ", ".join(f"{k}={v}" for k, v in sorted(totals.items()) if v)
+        return f"kept {self.total('kept')} hands; {parts}"
+
+    def warn(self, what: str) -> None:
+        """Emit the one-line summary as a ``DatasetWarning`` if anything was skipped or defaulted."""
+        line = self.one_line()
+        if line:
+            warnings.warn(f"{what}: {line} (see .report.summary())", DatasetWarning, stacklevel=3)
+
+
+def read_image_rgb(path: str | Path) -> np.ndarray:
+    """Read an image file as (H, W, 3) uint8 RGB, or raise ImageReadError naming it."""
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        reason = "no such file" if not Path(path).exists() else "cannot decode"
+        raise ImageReadError(f"cannot read image ({reason})", path=path, field="image")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def find_image(folder: Path, stem: str, names: set[str]) -> Path | None:
+    """The image next to an annotation: ``stem`` + the first known extension present in ``names``."""
+    for ext in IMAGE_EXTENSIONS:
+        if stem + ext in names:
+            return folder / (stem + ext)
+    return None
+
+
+class HandCropDataset(Dataset):
+    """A torch Dataset over ``HandRecord``s that yields crop samples (see the module docstring).
+
+    Args:
+        records: the hands.
+        report: what was kept and skipped while building ``records``.
+        augment: an AugmentConfig (None or ``.none()``: no augmentation).
+        seed: augmentation seed; combined with the epoch (``set_epoch``) and the sample index.
+        normalize: False returns the uint8 (S, S, 3) crop instead of the normalised tensor.
+    """
+
+    def __init__(self, records: Sequence[HandRecord], report: DatasetReport | None = None, *,
+                 augment: AugmentConfig | None = None, seed: int = 0, normalize: bool = True,
+                 size: int = CROP_SIZE, expand: float = EXPAND):
+        self.records = list(records)
+        self.report = report if report is not None else DatasetReport()
+        self.augment = augment if augment is not None else AugmentConfig.none()
+        self.seed = int(seed)
+        self.epoch = 0
+        self.normalize = normalize
+        self.size = size
+        self.expand = expand
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Change the augmentation draws; call it before each epoch (workers copy it when they start)."""
+        self.epoch = int(epoch)
+
+    def summary(self) -> str:
+        return self.report.summary()
+
+    @property
+    def subsets(self) -> list[str]:
+        return sorted({r.subset for r in self.records})
+
+    def labels(self) -> dict[str, Any]:
+        """All labels without reading images: target/mask/presence (N, 21), is_right (N,), ids, subsets."""
+        n = len(self.records)
+        empty = np.zeros((0, NUM_JOINTS), np.float32)
+        return {
+            "target": np.stack([r.target for r in self.records]) if n else empty,
+            "mask": np.stack([r.mask for r in self.records]) if n else empty,
+            "presence": np.stack([r.presence for r in self.records]) if n else empty,
+            "is_right": np.array([r.is_right for r in self.records], dtype=bool),
+            "id": [r.id for r in self.records],
+            "subset": [r.subset for r in self.records],
+        }
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        rec = self.records[index]
+        image = read_image_rgb(rec.image_path)
+        box = rec.box
+        rng = rng_for(self.seed, self.epoch, index) if self.augment.enabled else None
+        if rng is not None:
+            box = jitter_box(box, rng, self.augment.bbox_shift, self.augment.bbox_scale)
+        try:
+            crop, window = crop_hand(image, box, rec.is_right, size=self.size, expand=self.expand)
+        except BoxError:
+            if box is rec.box:
+                raise BoxError(f"box {rec.box.tolist()} does not fit its image", path=rec.source, field="bbox")
+            # The jitter pushed the box off the image: fall back to the annotated box.
+            crop, window = crop_hand(image, rec.box, rec.is_right, size=self.size, expand=self.expand)
+        if rec.keypoints is not None:
+            kp = image_to_crop(rec.keypoints, window).astype(np.float32)
+        else:
+            kp = None
+        if rng is not None:
+            crop, kp = augment_crop(crop, rng, self.augment, kp)
+        if kp is None:
+            kp = np.full((NUM_JOINTS, 2), np.nan, np.float32)
+        img = to_tensor(crop)[0] if self.normalize else torch.from_numpy(np.ascontiguousarray(crop))
+        return {
+            "image": img,
+            "target": torch.from_numpy(rec.target.astype(np.float32)),
+            "mask": torch.from_numpy(rec.mask.astype(np.float32)),
+            "presence": torch.from_numpy(rec.presence.astype(np.float32)),
+            "keypoints": torch.from_numpy(np.asarray(kp, np.float32)),
+            "meta": {
+                "id": rec.id, "subset": rec.subset, "index": int(index), "name": rec.name,
+                "image": rec.image_path, "source": rec.source, "is_right": bool(rec.is_right),
+                "box": [float(v) for v in rec.box],
+            },
+        }
+
+
+def collate(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Stack the tensors of a list of samples; ``meta`` becomes a list of the samples' meta dicts."""
+    if not samples:
+        raise ValueError("collate needs at least one sample")
+    out: dict[str, Any] = {}
+    for key in samples[0]:
+        values = [s[key] for s in samples]
+        out[key] = torch.stack(values) if isinstance(values[0], torch.Tensor) else list(values)
+    return out
+
+
+DATASET_KINDS = ("hint", "coco", "jsonl")
+
+
+def build_dataset(kind: str, root: str | Path, subsets: Sequence[str] | str | None = None,
+                  **kwargs) -> HandCropDataset:
+    """Build a dataset by kind.
+
+    - ``hint``: ``root`` holds ``<subset>/<base>.{json,jpg}`` (``HIntDataset``);
+    - ``coco``: ``root`` is a COCO folder (``annotations/*wholebody*<split>*.json`` and
+      ``<subset>/`` images, subsets like ``val2017``) or one annotation JSON (``CocoWholeBodyHands``);
+    - ``jsonl``: ``root`` is a ``.jsonl`` file or a folder of ``<subset>.jsonl`` files (``JsonlHands``).
+
+    Other keyword arguments (augment, seed, normalize, strict, ...) go to the dataset.
+    """
+    if isinstance(subsets, str):
+        subsets = [subsets]
+    if kind == "hint":
+        from .hint import HIntDataset
+        return HIntDataset(root, subsets, **kwargs)
+    if kind in ("coco", "coco_wholebody"):
+        from .coco_wholebody import CocoWholeBodyHands
+        return CocoWholeBodyHands.from_root(root, subsets, **kwargs)
+    if kind == "jsonl":
+        from .jsonl import JsonlHands
+        return JsonlHands.from_root(root, subsets, **kwargs)
+    raise ConfigError(f"unknown dataset kind {kind!r}; choose one of {list(DATASET_KINDS)}", field="kind")
+
+
+def float_array(value: Any, shape: tuple[int, ...] | None, *, path: str, field_name: str) -> np.ndarray:
+    """``value`` as a finite float64 array (reshaped to ``shape`` if given), or raise AnnotationError."""
+    if isinstance(value, (str, bytes, dict)) or value is None:
+        raise AnnotationError(f"expected numbers, got {type(value).__name__}", path=path, field=field_name)
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise AnnotationError("expected numbers", path=path, field=field_name) from None
+    if arr.dtype == object or not np.all(np.isfinite(arr)):
+        raise AnnotationError("expected finite numbers", path=path, field=field_name)
+    if shape is not None:
+        if arr.size != int(np.prod(shape)):
+            raise AnnotationError(f"expected {int(np.prod(shape))} numbers, got {arr.size}", path=path,
+                                  field=field_name)
+        arr = arr.reshape(shape)
+    return arr
+
+
+def check_box_xyxy(box: np.ndarray, *, path: str, field_name: str = "bbox") -> np.ndarray:
+    """Raise AnnotationError unless x1 > x0 and y1 > y0."""
+    if not (box[2] > box[0] and box[3] > box[1]):
+        raise AnnotationError(f"box {box.tolist()} needs x1 > x0 and y1 > y0", path=path, field=field_name)
+    return box
