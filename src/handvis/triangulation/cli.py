@@ -1,0 +1,58 @@
+"""`handvis triangulate`: compare visibility weighting schemes for multi-view triangulation."""
+from __future__ import annotations
+
+import argparse
+
+from handvis.errors import ConfigError
+
+HELP = "triangulate multi-view 2D keypoints with visibility weights and compare weighting schemes"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.description = (
+        "Triangulate 2D keypoints (unweighted, detector-confidence, predicted-visibility and oracle weights) "
+        "and write triangulation.csv/.json/.md and a box plot. Inputs: a predictions NPZ with cameras, "
+        "a dataset with --dataset/--root/--predictions, or the synthetic benchmark with --simulate N.")
+    parser.add_argument("predictions_npz", nargs="?", help="predictions NPZ (handvis-multiview format) with cameras")
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--dataset", choices=("dexycb", "ho3d", "h2o", "multiview"),
+                        help="read cameras and ground truth from this dataset")
+    parser.add_argument("--root", help="dataset root (for multiview: the scene folder)")
+    parser.add_argument("--predictions", help="predictions NPZ aligned with the dataset's frames")
+    parser.add_argument("--simulate", type=int, metavar="N", help="run the synthetic study with N frames per setting")
+    parser.add_argument("--views", type=int, default=8, help="cameras in the synthetic rig (default 8)")
+    parser.add_argument("--auc", type=float, nargs="+", default=[0.67, 0.8, 0.94, 1.0],
+                        help="visibility AUCs of the synthetic settings")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--method", choices=("svd", "eigh"), default="svd")
+    parser.add_argument("--depth-reweight", action="store_true", help="second DLT pass with rows / depth")
+    parser.add_argument("--min-views", type=int, default=2)
+    parser.add_argument("--occluded-weight", type=float, default=0.02, help="oracle weight of occluded joints")
+    parser.add_argument("--frame-step", type=int, default=1, help="use every k-th dataset frame")
+    parser.add_argument("--no-plot", action="store_true", help="skip the box plot")
+
+
+def run(args: argparse.Namespace) -> int:
+    from handvis.triangulation import study
+
+    kw = dict(method=args.method, depth_reweight=args.depth_reweight, min_views=args.min_views,
+              occluded_weight=args.occluded_weight)
+    modes = sum(x is not None for x in (args.predictions_npz, args.dataset, args.simulate))
+    if modes != 1:
+        raise ConfigError("give exactly one of: PRED.npz, --dataset (with --root and --predictions), --simulate N",
+                          field="arguments")
+    if args.simulate is not None:
+        if args.simulate < 1:
+            raise ConfigError("must be >= 1", field="--simulate")
+        comps = study.run_simulation(args.simulate, num_views=args.views, seed=args.seed, aucs=args.auc, **kw)
+    elif args.dataset is not None:
+        if not args.root or not args.predictions:
+            raise ConfigError("--dataset needs --root and --predictions", field="--dataset")
+        reader_kwargs = {} if args.dataset == "multiview" else {"frame_step": args.frame_step}
+        comps = [study.run_dataset(args.dataset, args.root, args.predictions, reader_kwargs=reader_kwargs, **kw)]
+    else:
+        comps = [study.run_predictions(args.predictions_npz, **kw)]
+    paths = study.write_outputs(comps, args.out, plot=not args.no_plot, params=vars(args))
+    print(open(paths["md"]).read())
+    print("wrote " + ", ".join(str(p) for p in paths.values()))
+    return 0
