@@ -148,6 +148,8 @@ class VisibilityNet(nn.Module):
             out = []
             for i in range(0, len(boxes), max(int(batch_size), 1)):
                 crops = crop.crop_hands(image_rgb, boxes[i:i + batch_size], sides[i:i + batch_size])
+                if isinstance(crops, tuple):  # (crops, windows)
+                    crops = crops[0]
                 out.append(self.predict_proba(crop.to_tensor(crops)).cpu().numpy())
         finally:
             self.train(was_training)

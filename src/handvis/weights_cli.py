@@ -1,0 +1,81 @@
+"""Command-line verbs for weights: ``handvis download`` and ``handvis convert``.
+
+Each of ``download`` and ``convert`` is a verb object with HELP,
+add_arguments(parser) and run(args), as cli.py expects.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from handvis.errors import ConfigError
+
+
+class download:
+    HELP = "fetch a published weight file (best.pt, wilor_final.ckpt, hamer.ckpt, ...) into the cache"
+
+    @staticmethod
+    def add_arguments(parser: argparse.ArgumentParser) -> None:
+        from handvis import hub
+
+        parser.add_argument("names", nargs="*", metavar="NAME",
+                            help=f"weight names ({', '.join(sorted(hub.REGISTRY))}); 'wilor' and 'hamer' fetch "
+                                 "everything that model needs")
+        parser.add_argument("--force", action="store_true", help="download again even if cached")
+        parser.add_argument("--list", action="store_true", help="list known names, their sources and cache state")
+
+    @staticmethod
+    def run(args: argparse.Namespace) -> int:
+        from handvis import hub
+
+        bundles = {"wilor": ["best.pt", "wilor_final.ckpt", "mano_mean_params.npz"],
+                   "hamer": ["best_hamer.pt", "hamer.ckpt"]}
+        if args.list or not args.names:
+            print(f"cache: {hub.cache_dir()}")
+            for name, e in sorted(hub.REGISTRY.items()):
+                state = "cached" if hub.local_path(name).exists() else "missing"
+                print(f"  {name:22s} {state:8s} {e.sources[0].describe()}  [{e.licence}]")
+            return 0
+        names = [n for a in args.names for n in bundles.get(a, [a])]
+        for name in names:
+            path = hub.download(name, force=args.force)
+            print(f"{name}: {path}")
+        return 0
+
+
+class convert:
+    HELP = "convert a published checkpoint (best.pt / best_hamer.pt) into a handvis model folder"
+
+    @staticmethod
+    def add_arguments(parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("src", help="the checkpoint (path or hub name, e.g. best.pt), or a handvis folder")
+        parser.add_argument("--out", required=True, help="output folder (model.safetensors + config.json)")
+        parser.add_argument("--backbone", default=None,
+                            help="backbone weights (path or hub name; default: the backbone's published file)")
+        parser.add_argument("--include-backbone", action="store_true",
+                            help="store the backbone weights too (large) instead of a reference to them")
+        parser.add_argument("--trust-checkpoint", action="store_true",
+                            help="allow full unpickling of checkpoints that need it (runs code from the file)")
+        parser.add_argument("--backbone-kwargs", default=None,
+                            help="JSON dict of encoder sizes for non-standard models, e.g. '{\"depth\": 2}'")
+
+    @staticmethod
+    def run(args: argparse.Namespace) -> int:
+        from handvis.models.net import load_model
+
+        kwargs = None
+        if args.backbone_kwargs:
+            try:
+                kwargs = json.loads(args.backbone_kwargs)
+                assert isinstance(kwargs, dict)
+            except (json.JSONDecodeError, AssertionError):
+                raise ConfigError("must be a JSON object", field="--backbone-kwargs") from None
+        net = load_model(args.src, backbone=args.backbone, trust_checkpoint=args.trust_checkpoint,
+                         backbone_kwargs=kwargs)
+        prov = dict(net.provenance)
+        prov["converted_from"] = str(args.src)
+        out = net.save_pretrained(Path(args.out), include_backbone=args.include_backbone, provenance=prov)
+        print(f"wrote {out} (backbone {net.config.backbone}, head {net.config.head}, "
+              f"{'with' if args.include_backbone else 'without'} backbone weights)")
+        return 0
