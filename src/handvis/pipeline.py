@@ -109,14 +109,13 @@ class HandVisibilityPipeline:
         self.device = torch.device(device)
         self.dtype = resolve_dtype(dtype)
         if isinstance(model, torch.nn.Module):
-            net = model
+            net = model.to(self.device)
+            if self.dtype is not None:  # VisibilityNet casts only its backbone; the head stays float32
+                net = net.to_dtype(self.dtype) if hasattr(net, "to_dtype") else net.to(self.dtype)
         else:
             from .models.net import load_model  # noqa: PLC0415 (heavy; only when loading by name)
 
             net = load_model(model, device=str(self.device), dtype=self.dtype)
-        net = net.to(self.device)
-        if self.dtype is not None:
-            net = net.to(self.dtype)
         self.net = net.eval()
         self.detector = detector
         if not (keypoints in ("detector", "none", None) or callable(keypoints)):

@@ -1,0 +1,41 @@
+"""`handvis serve`: the web demo (see app.py), offline, on 127.0.0.1 by default."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+HELP = "web demo: upload an image or a short video, see the overlay and per-joint visibility"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", default="synth", help="'synth' (embedded offline model), a model name or folder")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
+    p.add_argument("--port", type=int, default=7860, help="port (default 7860; 0 picks a free one)")
+    p.add_argument("--detector", choices=("auto", "mediapipe", "whole"), default="auto",
+                   help="auto: MediaPipe when installed, else the whole image as one hand")
+    p.add_argument("--max-upload-mb", type=float, default=20.0, help="largest upload in MB (default 20)")
+    p.add_argument("--max-frames", type=int, default=60, help="videos: most frames processed (default 60)")
+    p.add_argument("--conf", type=float, default=0.5, help="minimum detector score (default 0.5)")
+    p.add_argument("--device", default="cpu", help="torch device")
+    p.add_argument("--dtype", choices=("fp32", "bf16", "fp16"), default=None, help="backbone precision")
+
+
+def run(args: argparse.Namespace) -> int:
+    from .app import DemoApp, default_detector, make_server  # noqa: PLC0415
+    from .pipeline import HandVisibilityPipeline  # noqa: PLC0415
+
+    detector, label = default_detector(args.detector)
+    pipe = HandVisibilityPipeline(args.model, detector, device=args.device, dtype=args.dtype, conf=args.conf)
+    app = DemoApp(pipe, detector_label=label, model_label=str(args.model),
+                  max_upload_bytes=int(args.max_upload_mb * (1 << 20)), max_video_frames=args.max_frames)
+    server = make_server(app, args.host, args.port)
+    host, port = server.server_address[:2]
+    print(f"handvis serve: http://{host}:{port}/  (model {args.model}; boxes from {label}; Ctrl+C stops)",
+          file=sys.stderr)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
+    return 0
