@@ -59,6 +59,7 @@ class _RestrictedUnpickler(pickle.Unpickler):
         ("builtins", "set"), ("builtins", "frozenset"), ("builtins", "complex"), ("builtins", "slice"),
         ("builtins", "bytearray"), ("__builtin__", "set"), ("copy_reg", "_reconstructor"),
         ("builtins", "object"), ("__builtin__", "object"),
+        ("_codecs", "encode"),  # protocol-2 pickles of bytes: encode(str, "latin1") only makes bytes
     }
 
     def find_class(self, module: str, name: str) -> Any:
