@@ -169,3 +169,57 @@ def test_shape_errors():
         M.visibility_metrics(np.zeros((3, 21)), np.zeros((3, 20)))
     with pytest.raises(ShapeError):
         M.visibility_metrics(np.zeros((3, 21)), np.zeros((3, 21)), np.zeros((2, 21)))
+
+
+# ---------------------------------------------------------------- plots
+def test_plots_write_files(tmp_path):
+    pytest.importorskip("matplotlib")
+    from handvis import plots
+
+    probs, targets, mask = _data(7, n=120)
+    curves = {"a": (probs[:60], targets[:60], mask[:60]), "b": (probs[60:], targets[60:], mask[60:]),
+              "overall": (probs, targets, mask)}
+    sweep = M.threshold_sweep(probs, targets, mask)
+    ap = M.visibility_metrics(probs, targets, mask)["per_joint_ap"]
+    written = [
+        plots.plot_pr_curves(curves, tmp_path / "pr.png"),
+        plots.plot_roc_curves(curves, tmp_path / "roc.jpg"),
+        plots.plot_threshold_sweep(sweep, tmp_path / "f1.png"),
+        plots.plot_threshold_sweep({"m1": sweep, "m2": sweep}, tmp_path / "f1_two.png"),
+        plots.plot_per_joint_ap(np.stack([ap, ap]), tmp_path / "ap.png", labels=["x", "y"]),
+        plots.plot_calibration(probs, targets, mask, tmp_path / "cal.png"),
+    ]
+    for p in written:
+        assert p.exists() and p.stat().st_size > 1000
+    assert not list(tmp_path.glob(".*tmp*"))  # no temporary files left behind
+    import cv2
+    assert cv2.imread(str(tmp_path / "roc.jpg")) is not None
+
+
+def test_thin_curves():
+    from handvis.plots import thin
+    x = np.arange(5000.0)
+    (a, b) = thin(x, -x)
+    assert len(a) <= 300 and a[0] == 0 and a[-1] == 4999 and np.array_equal(b, -a)
+
+
+def test_example_panels(tmp_path):
+    from handvis import plots
+
+    crops = np.full((3, 64, 64, 3), 30, np.uint8)
+    targets = np.zeros((3, 21))
+    targets[:, :10] = 1
+    probs = np.linspace(0, 1, 21)[None].repeat(3, 0)
+    panel = plots.draw_gt_pred(crops[0], targets[0], probs[0])
+    assert panel.shape == (64, 128, 3)
+    band = panel[-2]  # the strip of joint cells at the bottom
+    assert tuple(band[1]) == plots.vis_color(1.0) == (0, 255, 50)        # GT joint 0 visible: green
+    assert tuple(band[63]) == plots.vis_color(0.0) == (255, 0, 50)       # GT joint 20 occluded: red
+    assert tuple(band[64 + 1]) == (255, 0, 50) and tuple(band[127]) == (0, 255, 50)  # Pred 0 -> 1
+    kp = np.stack([np.linspace(5, 58, 21), np.full(21, 32.0)], axis=1)
+    with_kp = plots.draw_gt_pred(crops[0], targets[0], probs[0], keypoints=kp)
+    assert tuple(with_kp[32, int(round(kp[0, 0]))]) == (0, 255, 50)
+    out = plots.plot_examples(crops, targets, probs, tmp_path / "ex.png", keypoints=np.stack([kp] * 3))
+    import cv2
+    img = cv2.imread(str(out))
+    assert img.shape == (2 * 64 + 4, 2 * 128 + 4, 3)

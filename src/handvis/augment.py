@@ -91,9 +91,22 @@ class AugmentConfig:
         return presets[name](**overrides)
 
 
-def rng_for(seed: int, epoch: int, index: int) -> np.random.Generator:
-    """The random generator of one sample in one epoch, independent of worker count and order."""
-    return np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, int(epoch), int(index)]))
+def rng_for(seed: int, epoch: int, index: int, copy: int = 0) -> np.random.Generator:
+    """The random generator of one sample in one epoch (or one augmented ``copy`` of a feature cache),
+    independent of worker count and reading order."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, int(epoch), int(index), int(copy)]))
+
+
+def resolve(augment: "AugmentConfig | str | None") -> "AugmentConfig":
+    """An AugmentConfig from a config, a preset name ('hint', 'coco', 'none') or None (= none)."""
+    if augment is None:
+        return AugmentConfig.none()
+    if isinstance(augment, str):
+        return AugmentConfig.preset(augment)
+    if isinstance(augment, AugmentConfig):
+        return augment
+    from .errors import ConfigError
+    raise ConfigError(f"expected an AugmentConfig or a preset name, got {type(augment).__name__}", field="augment")
 
 
 # ---------------------------------------------------------------- box jitter

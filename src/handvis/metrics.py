@@ -123,6 +123,12 @@ def _prepare(probs, targets, mask) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return p, t > 0.5, valid
 
 
+def valid_pairs(probs, targets, mask=None) -> tuple[np.ndarray, np.ndarray]:
+    """The flattened valid (sample, joint) pairs: probs (K,) float64, targets (K,) bool."""
+    p, t, valid = _prepare(probs, targets, mask)
+    return p[valid], t[valid]
+
+
 def _counts_at(p: np.ndarray, t: np.ndarray, thresholds: np.ndarray) -> tuple[np.ndarray, ...]:
     """tp, fp, fn, tn (K,) for 1-D valid probs/targets at each of K thresholds."""
     pred = p[None, :] >= thresholds[:, None]

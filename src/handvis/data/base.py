@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..augment import AugmentConfig, augment_crop, jitter_box, rng_for
+from ..augment import AugmentConfig, augment_crop, jitter_box, resolve, rng_for
 from ..crop import CROP_SIZE, EXPAND, crop_hand, image_to_crop, to_tensor
 from ..errors import AnnotationError, BoxError, ConfigError, ImageReadError
 from ..joints import NUM_JOINTS
@@ -153,18 +153,20 @@ class HandCropDataset(Dataset):
     Args:
         records: the hands.
         report: what was kept and skipped while building ``records``.
-        augment: an AugmentConfig (None or ``.none()``: no augmentation).
-        seed: augmentation seed; combined with the epoch (``set_epoch``) and the sample index.
+        augment: an AugmentConfig or a preset name ('hint', 'coco', 'none'; None = 'none').
+        seed: augmentation seed; combined with the epoch (``set_epoch``), the sample index and ``copy``.
+        copy: which augmented copy (feature caches store several draws per sample).
         normalize: False returns the uint8 (S, S, 3) crop instead of the normalised tensor.
     """
 
     def __init__(self, records: Sequence[HandRecord], report: DatasetReport | None = None, *,
-                 augment: AugmentConfig | None = None, seed: int = 0, normalize: bool = True,
-                 size: int = CROP_SIZE, expand: float = EXPAND):
+                 augment: AugmentConfig | str | None = None, seed: int = 0, copy: int = 0,
+                 normalize: bool = True, size: int = CROP_SIZE, expand: float = EXPAND):
         self.records = list(records)
         self.report = report if report is not None else DatasetReport()
-        self.augment = augment if augment is not None else AugmentConfig.none()
+        self.augment = resolve(augment)
         self.seed = int(seed)
+        self.copy = int(copy)
         self.epoch = 0
         self.normalize = normalize
         self.size = size
@@ -184,6 +186,10 @@ class HandCropDataset(Dataset):
     def subsets(self) -> list[str]:
         return sorted({r.subset for r in self.records})
 
+    def sample_ids(self) -> list[str]:
+        """The stable id of every sample, in order (without reading images)."""
+        return [r.id for r in self.records]
+
     def labels(self) -> dict[str, Any]:
         """All labels without reading images: target/mask/presence (N, 21), is_right (N,), ids, subsets."""
         n = len(self.records)
@@ -201,7 +207,7 @@ class HandCropDataset(Dataset):
         rec = self.records[index]
         image = read_image_rgb(rec.image_path)
         box = rec.box
-        rng = rng_for(self.seed, self.epoch, index) if self.augment.enabled else None
+        rng = rng_for(self.seed, self.epoch, index, self.copy) if self.augment.enabled else None
         if rng is not None:
             box = jitter_box(box, rng, self.augment.bbox_shift, self.augment.bbox_scale)
         try:
