@@ -13,9 +13,7 @@ from handvis.triangulation import Camera, CameraRig, compare_schemes, reprojecti
 from handvis.triangulation.robust import triangulate_irls, triangulate_ransac
 from handvis.triangulation.simulate import ring_rig, simulate
 
-CALIB = Path("/work/shared/data/calib-12cam-aniposelib.toml")
-if not CALIB.exists():  # the repository copy, if the shared folder is not mounted
-    CALIB = Path(__file__).parent / "data" / "calib-12cam-aniposelib.toml"
+CALIB = Path(__file__).parent / "data" / "calib-12cam-aniposelib.toml"  # real rig, see tests/data/README.md
 
 
 def ring(V=6, seed=0):
@@ -25,8 +23,6 @@ def ring(V=6, seed=0):
 
 @pytest.fixture(scope="module")
 def real_rig():
-    if not CALIB.exists():
-        pytest.skip("real 12-camera calibration not available")
     return CameraRig.from_aniposelib_toml(CALIB)
 
 
