@@ -6,7 +6,6 @@ or a function works as well as a class.
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, Sequence, runtime_checkable
@@ -74,15 +73,14 @@ class WholeImageDetector:
 
 
 def cache_dir() -> Path:
-    """handvis's cache folder: $HANDVIS_CACHE, else $XDG_CACHE_HOME/handvis, else ~/.cache/handvis."""
-    if os.environ.get("HANDVIS_CACHE"):
-        return Path(os.environ["HANDVIS_CACHE"])
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "handvis"
+    """handvis's cache folder (``$HANDVIS_CACHE`` or ``~/.cache/handvis``; the same as handvis.hub)."""
+    from ..hub import cache_dir as _hub_cache_dir  # noqa: PLC0415
+
+    return _hub_cache_dir()
 
 
 def resolve_weight_file(filename: str, explicit: str | Path | None = None, *, hint: str = "") -> Path:
-    """Find a weight file: an explicit path, else handvis's weights resolver, else the cache.
+    """Find a weight file: an explicit path, else handvis.hub (cache, then download), else the cache.
 
     Raises WeightsNotFoundError naming the file and where to get it.
     """
@@ -93,18 +91,15 @@ def resolve_weight_file(filename: str, explicit: str | Path | None = None, *, hi
         if p.is_file():
             return p
         raise WeightsNotFoundError(f"weight file not found. {hint}".strip(), path=p)
-    try:  # the shared resolver (local cache, then the Hub) when the weights module provides one
-        from .. import weights as _weights  # noqa: PLC0415
-
-        for fn_name in ("resolve", "resolve_weights", "resolve_file", "get_file"):
-            fn = getattr(_weights, fn_name, None)
-            if callable(fn):
-                found = fn(filename)
-                if found is not None and Path(found).is_file():
-                    return Path(found)
-                break
+    try:  # the shared resolver: the cache, then a verified download (unless offline)
+        from .. import hub  # noqa: PLC0415
     except ImportError:
-        pass
+        hub = None
+    if hub is not None and filename in getattr(hub, "REGISTRY", {}):
+        found = hub.resolve(filename)  # raises WeightsNotFoundError with the file's sources
+        if hint and not Path(found).is_file():
+            raise WeightsNotFoundError(f"'{filename}' is not a file. {hint}", path=found)
+        return Path(found)
     for cand in (cache_dir() / filename, cache_dir() / "wilor" / filename, cache_dir() / "pretrained_models" / filename):
         if cand.is_file():
             return cand

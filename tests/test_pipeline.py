@@ -1,0 +1,326 @@
+"""Pipeline mechanics with a small random test net (never a real model), detectors, `handvis predict`."""
+from __future__ import annotations
+
+import argparse
+import json
+import warnings
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from handvis.detectors import (BoxesFileDetector, Detection, WholeImageDetector, make_detector,
+                               mediapipe_available, ultralytics_available)
+from handvis.detectors.mediapipe_hands import detection_from_landmarks
+from handvis.errors import AnnotationError, ConfigError, WeightsNotFoundError
+from handvis.joints import JOINT_NAMES
+from handvis.models.net import ModelConfig, build_model
+from handvis.pipeline import HandResult, HandVisibilityPipeline
+
+
+def tiny_net(presence: bool = False, seed: int = 0):
+    torch.manual_seed(seed)
+    return build_model(ModelConfig(backbone="tiny_cnn", presence=presence), pretrained=False).eval()
+
+
+def draw_hand(img: np.ndarray, cx: float, cy: float, scale: float = 1.0, right: bool = True) -> np.ndarray:
+    """A cartoon hand (palm ellipse + 5 fingers) drawn in place; returns its (4,) box."""
+    s = scale
+    skin = (224, 172, 140)
+    cv2.ellipse(img, (int(cx), int(cy)), (int(28 * s), int(34 * s)), 0, 0, 360, skin, -1)
+    sign = 1 if right else -1
+    tips = [(-40, -10), (-20, -75), (0, -82), (18, -76), (34, -60)]
+    for k, (dx, dy) in enumerate(tips):
+        base = (int(cx + sign * (dx * 0.5) * s), int(cy - 20 * s))
+        if k == 0:
+            base = (int(cx - sign * 22 * s), int(cy + 5 * s))
+        cv2.line(img, base, (int(cx + sign * dx * s), int(cy + dy * s)), skin, max(int(11 * s), 2))
+    return np.array([cx - 50 * s, cy - 90 * s, cx + 50 * s, cy + 40 * s])
+
+
+def scene(seed: int, n_hands: int = 2, size=(240, 320)):
+    rng = np.random.default_rng(seed)
+    img = np.full((*size, 3), rng.integers(30, 90), np.uint8)
+    boxes, sides = [], []
+    for k in range(n_hands):
+        cx = 80 + 160 * k + rng.uniform(-10, 10)
+        boxes.append(draw_hand(img, cx, 140 + rng.uniform(-10, 10), 0.9, right=bool(k % 2 == 0)))
+        sides.append(k % 2 == 0)
+    return img, np.array(boxes), np.array(sides)
+
+
+def boxes_json(tmp_path, entries: dict) -> str:
+    path = tmp_path / "boxes.json"
+    path.write_text(json.dumps(entries))
+    return str(path)
+
+
+def _entries(name, boxes, sides, keypoints=None):
+    out = []
+    for i, (b, s) in enumerate(zip(boxes, sides)):
+        e = {"box": [float(v) for v in b], "is_right": bool(s), "score": 0.9}
+        if keypoints is not None:
+            e["keypoints"] = keypoints[i].tolist()
+        out.append(e)
+    return {name: out}
+
+
+# --------------------------------------------------------------------------------- pipeline
+
+def test_pipeline_on_drawn_images_with_the_boxes_file_detector(tmp_path):
+    img, boxes, sides = scene(0)
+    kp = np.stack([np.column_stack([np.linspace(b[0], b[2], 21), np.linspace(b[1], b[3], 21)]) for b in boxes])
+    det = BoxesFileDetector(boxes_json(tmp_path, _entries("a.png", boxes, sides, kp)))
+    pipe = HandVisibilityPipeline(tiny_net(presence=True), det)
+    hands = pipe(img, name="dir/a.png")  # looked up by file name
+    assert len(hands) == 2
+    for h, b, s, k in zip(hands, boxes, sides, kp):
+        assert isinstance(h, HandResult) and h.is_right == s
+        np.testing.assert_allclose(h.box, b)
+        np.testing.assert_allclose(h.keypoints, k)
+        assert h.visibility.shape == (21,) and np.all((h.visibility > 0) & (h.visibility < 1))
+        assert h.presence is not None and h.presence.shape == (21,)
+    d = json.loads(json.dumps(hands[0].to_dict(threshold=0.5)))
+    assert d["joint_names"] == list(JOINT_NAMES)
+    assert d["visible"] == [v >= 0.5 for v in d["visibility"]]
+    assert len(d["keypoints"]) == 21 and "presence" in d
+    again = HandResult.from_dict(d)
+    np.testing.assert_allclose(again.visibility, hands[0].visibility, atol=1e-4)
+    assert pipe(img, name="unknown.png") == []  # not in the file: no hands
+
+
+def test_one_forward_over_several_images_equals_per_image_calls(tmp_path):
+    images, entries = [], {}
+    for i in range(3):
+        img, boxes, sides = scene(i, n_hands=1 + i % 2)
+        images.append(img)
+        entries.update(_entries(f"im{i}.png", boxes, sides))
+    det = BoxesFileDetector(boxes_json(tmp_path, entries))
+    pipe = HandVisibilityPipeline(tiny_net(), det, batch_size=3)  # 4 hands in 3 images: chunks 3 + 1
+    calls = []
+    orig = pipe.net.forward_outputs
+    pipe.net.forward_outputs = lambda x: (calls.append(len(x)), orig(x))[1]
+    batched = pipe.predict_batch(images, names=[f"im{i}.png" for i in range(3)])
+    assert calls == [3, 1]  # hands of different images share a forward pass
+    single = [pipe(img, name=f"im{i}.png") for i, img in enumerate(images)]
+    assert [len(b) for b in batched] == [1, 2, 1]
+    for b_hands, s_hands in zip(batched, single):
+        for b, s in zip(b_hands, s_hands):
+            np.testing.assert_allclose(b.visibility, s.visibility, atol=1e-5)
+
+
+def test_left_hands_are_mirrored_before_the_net():
+    img, boxes, _ = scene(3, n_hands=1)
+    pipe = HandVisibilityPipeline(tiny_net(), None)
+    right = pipe.predict_boxes(img, boxes, [True])[0].visibility
+    left = pipe.predict_boxes(img, boxes, [False])[0].visibility
+    flipped = np.ascontiguousarray(img[:, ::-1])
+    assert not np.allclose(right, left, atol=1e-6)  # the side changes the crop
+    # a crop flipped by mirroring the whole image and the side, for a box that is symmetric under the flip
+    w = img.shape[1]
+    sym = np.array([w / 2 - 60, 40, w / 2 + 60, 200])
+    a = pipe.predict_boxes(img, sym, [True])[0].visibility
+    b = pipe.predict_boxes(flipped, sym, [False])[0].visibility
+    np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_degenerate_boxes_are_dropped_with_a_warning_and_partial_boxes_are_fine():
+    img, boxes, _ = scene(1, n_hands=1)
+
+    def detector(image, name=None):
+        return [Detection(boxes[0], True, 0.9),
+                Detection([50, 50, 50, 80], True, 0.9),          # zero width
+                Detection([-100, -100, -10, -10], False, 0.9),    # entirely outside
+                Detection([280, 200, 400, 330], False, 0.9),      # partly outside: kept
+                Detection(boxes[0], True, 0.2)]                   # below conf
+    pipe = HandVisibilityPipeline(tiny_net(), detector, conf=0.5)
+    with pytest.warns(UserWarning, match="dropped a hand box") as rec:
+        hands = pipe(img)
+    assert len(rec) == 2
+    assert len(hands) == 2 and [h.is_right for h in hands] == [True, False]
+
+
+def test_frames_without_hands_and_keypoints_none():
+    pipe = HandVisibilityPipeline(tiny_net(), lambda image, name=None: [], keypoints="none")
+    assert pipe.predict_batch([np.zeros((64, 64, 3), np.uint8)] * 2) == [[], []]
+    with pytest.raises(ConfigError, match="uint8"):
+        pipe.predict_detections([np.zeros((64, 64), np.float32)], [[]])
+
+
+def test_dtypes_bf16_on_cpu_is_close_to_fp32():
+    img, boxes, sides = scene(2, n_hands=2)
+    fp32 = HandVisibilityPipeline(tiny_net(), None).predict_boxes(img, boxes, sides)
+    bf16 = HandVisibilityPipeline(tiny_net(), None, dtype="bf16")
+    assert next(bf16.net.backbone.parameters()).dtype == torch.bfloat16
+    got = bf16.predict_boxes(img, boxes, sides)
+    for a, b in zip(fp32, got):
+        np.testing.assert_allclose(a.visibility, b.visibility, atol=0.05)
+    with pytest.raises(ConfigError, match="dtype"):
+        HandVisibilityPipeline(tiny_net(), None, dtype="int8")
+
+
+def test_whole_image_detector_covers_the_image():
+    det = WholeImageDetector(is_right=False)(np.zeros((100, 200, 3), np.uint8))[0]
+    side = 1.25 * (det.box[2] - det.box[0])
+    assert det.is_right is False and side == pytest.approx(200)
+
+
+# --------------------------------------------------------------------------------- detectors
+
+def test_boxes_file_errors_name_the_file_and_the_field(tmp_path):
+    cases = {
+        '{"a.png": [{"box": [0, 0, 10], "is_right": true}]}': "a.png[0].box",
+        '{"a.png": [{"box": [0, 0, 10, 10]}]}': "a.png[0].is_right",
+        '{"a.png": [{"box": [10, 0, 5, 10], "is_right": true}]}': "a.png[0].box",
+        '{"a.png": [{"box": [0, 0, 10, 10], "is_right": true, "keypoints": [[1, 2]]}]}': "a.png[0].keypoints",
+        '{"a.png": [{"box": [0, 0, 10, 10], "is_right": true, "score": "high"}]}': "a.png[0].score",
+        '{"a.png": {"box": [0, 0, 10, 10]}}': "a.png",
+        '[1, 2]': "top level",
+        '{"a.png": [': "JSON",
+    }
+    for i, (text, where) in enumerate(cases.items()):
+        path = tmp_path / f"b{i}.json"
+        path.write_text(text)
+        with pytest.raises(AnnotationError) as exc:
+            BoxesFileDetector(path)
+        assert str(path) in str(exc.value) and where in str(exc.value), (text, str(exc.value))
+    with pytest.raises(AnnotationError, match="not found"):
+        BoxesFileDetector(tmp_path / "missing.json")
+
+
+def test_boxes_file_video_frames_fall_back_to_the_whole_video(tmp_path):
+    det = BoxesFileDetector(boxes_json(tmp_path, {
+        "clip.mp4": [{"box": [0, 0, 10, 10], "is_right": True}],
+        "clip.mp4#3": [{"box": [5, 5, 30, 30], "is_right": False}, {"box": [1, 1, 9, 9], "is_right": True}]}))
+    img = np.zeros((40, 40, 3), np.uint8)
+    assert len(det(img, name="clip.mp4#0")) == 1
+    assert len(det(img, name="/data/clip.mp4#3")) == 2
+    assert det(img, name="clip.mp4#3")[0].is_right is False
+
+
+def test_mediapipe_handedness_is_swapped_for_ordinary_photos():
+    kp = np.column_stack([np.linspace(100, 200, 21), np.linspace(50, 150, 21)])
+    d = detection_from_landmarks(kp, "Left", 0.8)  # MediaPipe assumes a mirrored selfie
+    assert d.is_right is True and d.score == 0.8
+    assert d.box[0] < 100 and d.box[2] > 200  # grown beyond the landmarks
+    assert detection_from_landmarks(kp, "Left", 0.8, mirrored=True).is_right is False
+    np.testing.assert_allclose(d.keypoints, kp)
+
+
+@pytest.mark.skipif(not mediapipe_available(), reason="mediapipe (handvis[mediapipe]) is not installed")
+def test_mediapipe_finds_a_drawn_hand():
+    img = np.full((480, 640, 3), 40, np.uint8)
+    draw_hand(img, 320, 300, scale=2.0)
+    dets = make_detector("mediapipe")(img)
+    assert len(dets) >= 1 and dets[0].keypoints.shape == (21, 2)
+
+
+def test_missing_optional_detectors_give_install_hints(monkeypatch, tmp_path):
+    monkeypatch.setenv("HANDVIS_CACHE", str(tmp_path))
+    monkeypatch.setenv("HANDVIS_OFFLINE", "1")
+    if not mediapipe_available():
+        with pytest.raises(ConfigError, match=r"handvis\[mediapipe\]"):
+            make_detector("mediapipe")
+        with pytest.raises(ConfigError, match="--boxes"):
+            make_detector(None)
+    with pytest.raises(WeightsNotFoundError, match="detector.pt"):
+        make_detector("yolo")  # the weights are looked for first, offline
+    with pytest.raises(ConfigError, match="needs --boxes"):
+        make_detector("boxes")
+
+
+@pytest.mark.skipif(not ultralytics_available(), reason="ultralytics (handvis[detect]) is not installed")
+def test_yolo_detector_runs_on_a_random_yolo(tmp_path, monkeypatch):
+    monkeypatch.setenv("YOLO_CONFIG_DIR", str(tmp_path / "yolo_cfg"))
+    from ultralytics import YOLO
+
+    from handvis.detectors import YoloHandDetector
+
+    path = tmp_path / "detector.pt"
+    YOLO("yolov8n.yaml").save(str(path))
+    out = YoloHandDetector(path, conf=0.01)(np.zeros((128, 128, 3), np.uint8))
+    assert all(isinstance(d, Detection) for d in out)
+
+
+def test_wilor_keypoints_name_the_licensed_mano_file(monkeypatch, tmp_path):
+    monkeypatch.setenv("HANDVIS_CACHE", str(tmp_path))
+    from handvis.detectors.wilor_keypoints import WiLoRKeypoints
+
+    with pytest.raises(WeightsNotFoundError) as exc:
+        WiLoRKeypoints()
+    assert "MANO_RIGHT.pkl" in str(exc.value) and "mano.is.tue.mpg.de" in str(exc.value)
+
+
+# --------------------------------------------------------------------------------- handvis predict
+
+def _predict_args(paths, out, **kw):
+    from handvis import predict_cli
+
+    p = argparse.ArgumentParser()
+    predict_cli.add_arguments(p)
+    argv = [str(x) for x in paths] + ["--out", str(out)]
+    for k, v in kw.items():
+        flag = "--" + k.replace("_", "-")
+        argv += [flag] if v is True else [flag, str(v)]
+    return predict_cli, p.parse_args(argv)
+
+
+def test_predict_cli_on_a_folder_with_a_bad_image(tmp_path, capsys):
+    model_dir = tmp_path / "model"
+    tiny_net().save_pretrained(model_dir, include_backbone=True)
+    src = tmp_path / "imgs"
+    src.mkdir()
+    entries = {}
+    for i in range(2):
+        img, boxes, sides = scene(i)
+        cv2.imwrite(str(src / f"h{i}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        entries.update(_entries(f"h{i}.png", boxes, sides))
+    (src / "broken.jpg").write_bytes(b"\xff\xd8\xff not really a jpeg")
+    (src / "notes.txt").write_text("ignored")
+    cli, args = _predict_args([src], tmp_path / "out", model=model_dir, boxes=boxes_json(tmp_path, entries),
+                              save_crops=True)
+    assert cli.run(args) == 1  # one input failed, the others were written
+    err = capsys.readouterr().err
+    assert "broken.jpg" in err and "not a readable image" in err
+    for i in range(2):
+        rec = json.loads((tmp_path / "out" / f"h{i}.json").read_text())
+        assert rec["file"] == f"h{i}.png" and (rec["width"], rec["height"]) == (320, 240)
+        assert len(rec["hands"]) == 2 and len(rec["hands"][0]["visibility"]) == 21
+        overlay = cv2.imread(str(tmp_path / "out" / f"h{i}.png"))
+        assert overlay.shape == (240, 320, 3)
+        assert (tmp_path / "out" / f"h{i}_crops" / "hand0_R.png").is_file()
+        assert (tmp_path / "out" / f"h{i}_crops" / "hand1_L.png").is_file()
+    assert not (tmp_path / "out" / "broken.json").exists()
+
+
+def test_predict_cli_without_a_detector_says_what_to_do(tmp_path):
+    if mediapipe_available():
+        pytest.skip("mediapipe is installed, so there is a default detector")
+    img, _, _ = scene(0)
+    cv2.imwrite(str(tmp_path / "a.png"), img)
+    cli, args = _predict_args([tmp_path / "a.png"], tmp_path / "out", model=tmp_path)
+    with pytest.raises(ConfigError, match="--boxes"):
+        cli.run(args)
+
+
+def test_predict_cli_missing_path_exits_nonzero(tmp_path, capsys):
+    cli, args = _predict_args([tmp_path / "nope.png"], tmp_path / "out")
+    assert cli.run(args) == 1
+    assert "no such file" in capsys.readouterr().err
+
+
+def test_degenerate_box_in_predict_cli_is_a_warning_not_a_crash(tmp_path, capsys):
+    model_dir = tmp_path / "model"
+    tiny_net().save_pretrained(model_dir, include_backbone=True)
+    img, boxes, sides = scene(0, n_hands=1)
+    cv2.imwrite(str(tmp_path / "a.png"), img)
+    entries = {"a.png": [{"box": [-50, -50, -10, -10], "is_right": True},
+                         {"box": [float(v) for v in boxes[0]], "is_right": True}]}
+    cli, args = _predict_args([tmp_path / "a.png"], tmp_path / "out", model=model_dir,
+                              boxes=boxes_json(tmp_path, entries))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert cli.run(args) == 0
+    assert "dropped a hand box" in capsys.readouterr().err
+    assert len(json.loads((tmp_path / "out" / "a.json").read_text())["hands"]) == 1
