@@ -30,7 +30,7 @@ from handvis.errors import CheckpointError, ShapeError, WeightsNotFoundError
 __all__ = ["MediaPipeHandBackbone", "load_mediapipe_hand_backbone", "crop_to_input", "assets_dir"]
 
 INPUT_SIZE = (224, 224)
-_ACTIVATIONS = {"none": None, "relu": F.relu, "relu6": F.relu6}
+_ACTIVATIONS = {"none": None, "relu": F.relu_, "relu6": lambda t: F.relu6(t, inplace=True)}
 
 
 def assets_dir() -> Path:
@@ -88,6 +88,8 @@ class MediaPipeHandBackbone(nn.Module):
 
     feat_dim = 1152
     input_size = INPUT_SIZE
+    # NHWC activations: oneDNN's depthwise convolutions run about 2x faster on CPU than NCHW
+    channels_last = True
 
     def __init__(self, graph: dict):
         super().__init__()
@@ -129,6 +131,8 @@ class MediaPipeHandBackbone(nn.Module):
     def forward(self, x: torch.Tensor, return_landmarks: bool = False):
         if x.ndim != 4 or x.shape[1] != 3:
             raise ShapeError(f"expected (B, 3, H, W) RGB input, got {tuple(x.shape)}")
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
         env = {"input": x}
         for op, name, inputs, output, act, free in (self._full_program if return_landmarks
                                                     else self._backbone_program):
@@ -148,7 +152,7 @@ class MediaPipeHandBackbone(nn.Module):
             else:  # graph.json is ours; an unknown op means a converter/module mismatch
                 raise CheckpointError(f"unknown op {op!r} in graph.json", path=assets_dir() / "graph.json")
             env[output] = y
-        features = env[self._features]
+        features = env[self._features].contiguous()  # (B, 1152, 7, 7), plain NCHW strides for callers
         if not return_landmarks:
             return features
         b = x.shape[0]
@@ -194,7 +198,7 @@ def load_mediapipe_hand_backbone(device: str | torch.device = "cpu", dtype: torc
     if missing or unexpected:
         raise CheckpointError(f"weights do not fit graph.json (missing {missing[:3]}, unexpected {unexpected[:3]})",
                               path=weights_path)
-    model = model.to(device=device, dtype=dtype or torch.float32).eval()
+    model = model.to(device=device, dtype=dtype or torch.float32, memory_format=torch.channels_last).eval()
     model.requires_grad_(False)
     return model
 
