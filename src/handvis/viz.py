@@ -55,9 +55,9 @@ def draw_hand(img: np.ndarray, hand, *, threshold: float = 0.5, bones: bool = Tr
     label = f"{'R' if hand.is_right else 'L'} {float(hand.score):.2f}"
     if getattr(hand, "track_id", None) is not None:
         label += f" #{hand.track_id}"
-    _label(img, label, (x0, y0))
+    label_bottom = _label(img, label, (x0, y0))
     if hand.keypoints is None:
-        draw_joint_bars(img, vis, box, threshold=threshold)
+        draw_joint_bars(img, vis, box, threshold=threshold, top=max(y0, label_bottom + 2))
         return img
     kp = np.asarray(hand.keypoints, np.float64).reshape(NUM_JOINTS, 2)
     presence = getattr(hand, "presence", None)
@@ -79,9 +79,10 @@ def draw_hand(img: np.ndarray, hand, *, threshold: float = 0.5, bones: bool = Tr
 
 
 def draw_joint_bars(img: np.ndarray, vis: np.ndarray, box: np.ndarray, *, threshold: float = 0.5,
-                    bar_w: int = 4, height: int = 36) -> tuple[int, int, int, int]:
+                    bar_w: int = 4, height: int = 36, top: int | None = None) -> tuple[int, int, int, int]:
     """Draw the 21 probabilities as bars beside ``box`` (in place); return the panel rectangle.
 
+    The panel's top edge is at ``top`` (default: the box's top), kept inside the image.
     Bars are grouped wrist | thumb | index | middle | ring | pinky, left to right.
     """
     h_img, w_img = img.shape[:2]
@@ -92,7 +93,7 @@ def draw_joint_bars(img: np.ndarray, vis: np.ndarray, box: np.ndarray, *, thresh
     x0, y0, x1, _ = (int(round(v)) for v in box)
     px = x1 + 4 if x1 + 4 + width <= w_img else x0 - 4 - width
     px = int(np.clip(px, 0, max(w_img - width, 0)))
-    py = int(np.clip(y0, 0, max(h_img - panel_h, 0)))
+    py = int(np.clip(y0 if top is None else top, 0, max(h_img - panel_h, 0)))
     roi = img[py:py + panel_h, px:px + width]
     roi[:] = (roi.astype(np.float32) * 0.35).astype(np.uint8)  # darken the background for contrast
     x = px + pad
@@ -129,13 +130,15 @@ def draw_legend(img: np.ndarray) -> np.ndarray:
     return img
 
 
-def _label(img: np.ndarray, text: str, corner: tuple[int, int]) -> None:
+def _label(img: np.ndarray, text: str, corner: tuple[int, int]) -> int:
+    """Draw ``text`` above the box corner (inside the image); return the label's bottom row."""
     (tw, th), base = cv2.getTextSize(text, _FONT, 0.5, 1)
     x, y = corner
-    y_top = y - th - base - 4
-    if y_top < 0:  # no room above the box: put the label inside it
-        y_top = y
+    lh = th + base + 4
+    y_top = y - lh
+    if y_top < 0:  # no room above the box: put the label inside it, still on the image
+        y_top = int(np.clip(y, 0, max(img.shape[0] - lh, 0)))
     x = int(np.clip(x, 0, max(img.shape[1] - tw - 4, 0)))
-    cv2.rectangle(img, (x, y_top), (x + tw + 4, y_top + th + base + 4), BOX_COLOR, -1)
+    cv2.rectangle(img, (x, y_top), (x + tw + 4, y_top + lh), BOX_COLOR, -1)
     cv2.putText(img, text, (x + 2, y_top + th + 2), _FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-
+    return y_top + lh
