@@ -321,3 +321,19 @@ def test_model_config_validation():
     assert isinstance(net, VisibilityNet)
     out = net.forward_outputs(torch.randn(1, 3, 256, 256))
     assert out["visible"].shape == out["presence"].shape == (1, 21)
+
+
+def test_mediapipe_backbone_through_the_registry():
+    mp = pytest.importorskip("handvis.models.mediapipe_hand")
+    try:
+        bb = build_backbone("mediapipe_hand")
+    except WeightsNotFoundError:
+        pytest.skip("MediaPipe assets not installed")
+    crops = np.random.default_rng(0).integers(0, 255, (2, 256, 256, 3), dtype=np.uint8)
+    from handvis.crop import to_tensor
+
+    with torch.no_grad():
+        got = bb(to_tensor(crops))
+        want = mp.load_mediapipe_hand_backbone()(mp.crop_to_input(crops))
+    assert got.shape == (2, 1152, 7, 7) and bb.feat_dim == 1152
+    torch.testing.assert_close(got, want, atol=1e-3, rtol=1e-3)

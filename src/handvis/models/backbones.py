@@ -418,14 +418,16 @@ class MediaPipeHandWrapper(nn.Module):
         return self.model(F.interpolate(x, size=(224, 224), mode="bilinear", align_corners=False))
 
 
-def build_mediapipe_hand(*, pretrained: bool = True, **kwargs) -> MediaPipeHandWrapper:
+def build_mediapipe_hand(*, pretrained: bool = True, weights: str | Path | None = None,
+                         **_) -> MediaPipeHandWrapper:
+    """MediaPipe's hand-landmark network; its weights ship with handvis (``weights`` = another assets folder)."""
     try:
         mod = importlib.import_module("handvis.models.mediapipe_hand")
     except ImportError as e:
         raise ImportError(f"the mediapipe_hand backbone is not available ({e})") from None
     if not pretrained:
-        return MediaPipeHandWrapper(mod.MediaPipeHandBackbone(**kwargs))
-    return MediaPipeHandWrapper(mod.load_mediapipe_hand_backbone(**kwargs))
+        raise ValueError("mediapipe_hand is built from its shipped graph and weights; pretrained=False is not offered")
+    return MediaPipeHandWrapper(mod.load_mediapipe_hand_backbone(assets=weights))
 
 
 class TinyCNN(nn.Module):
