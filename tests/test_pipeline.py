@@ -324,3 +324,23 @@ def test_degenerate_box_in_predict_cli_is_a_warning_not_a_crash(tmp_path, capsys
         assert cli.run(args) == 0
     assert "dropped a hand box" in capsys.readouterr().err
     assert len(json.loads((tmp_path / "out" / "a.json").read_text())["hands"]) == 1
+
+
+def test_pipeline_on_rendered_hands_with_keypoints(tmp_path):
+    synthetic = pytest.importorskip("handvis.data.synthetic")
+    from handvis.viz import draw_hands
+
+    rng = np.random.default_rng(5)
+    samples = [synthetic.render_hand_sample(rng, size=160) for _ in range(3)]
+    entries = {f"r{i}.png": [{"box": s.box.tolist(), "is_right": bool(s.is_right),
+                              "keypoints": s.keypoints_2d.tolist()}] for i, s in enumerate(samples)}
+    pipe = HandVisibilityPipeline(tiny_net(), BoxesFileDetector(boxes_json(tmp_path, entries)))
+    results = pipe.predict_batch([s.image for s in samples], names=list(entries))
+    for s, hands in zip(samples, results):
+        (h,) = hands
+        assert h.is_right == s.is_right
+        np.testing.assert_allclose(h.keypoints, s.keypoints_2d)
+        out = draw_hands(s.image, hands, legend=False)
+        inside = [(int(round(x)), int(round(y))) for x, y in s.keypoints_2d if 0 <= x < 159.5 and 0 <= y < 159.5]
+        changed = [not np.array_equal(out[y, x], s.image[y, x]) for x, y in inside]
+        assert inside and all(changed)
