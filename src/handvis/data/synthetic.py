@@ -733,6 +733,39 @@ def _occluders(rng: np.random.Generator, targets_cam: np.ndarray, camera: Camera
     return prims
 
 
+def render_posed_hand(pose: hm.HandPose, R: np.ndarray, T: np.ndarray, camera: Camera, is_right: bool = True,
+                      extra: list | tuple = (), forearm: bool = True, skin: np.ndarray | None = None,
+                      light: Lighting | None = None, background: np.ndarray | None = None,
+                      rng: np.random.Generator | None = None) -> Sample:
+    """Render a given hand pose placed at X_world = R X_hand + T, plus ``extra`` primitives (world frame).
+
+    For constructed cases (tests, figures): the world frame is whatever ``camera`` maps from.
+    joints_3d of the result are in the camera frame.
+    """
+    rng = rng if rng is not None else np.random.default_rng(0)
+    skel = hm.forward_kinematics(pose, is_right)
+    skin = skin if skin is not None else random_skin(rng)
+    scene = hand_scene(skel, R, T, skin, 0, forearm)
+    scene.prims += list(extra)
+    if background is None:
+        background = np.full((camera.height, camera.width, 3), 0.3, np.float32)
+    out = render(scene, camera, light if light is not None else Lighting(np.array([0.3, -0.5, -1.0])),
+                 background, rng)
+    return _labelled(out, skel, R, T, camera, pose.name)
+
+
+def _labelled(out: Render, skel: hm.HandSkeleton, R: np.ndarray, T: np.ndarray, camera: Camera,
+              pose_name: str) -> Sample:
+    joints_w = skel.joints @ R.T + T
+    kp = camera.project(joints_w)
+    centres, radii = joint_spheres(skel)
+    codes = label_joints(kp, camera.to_camera(centres @ R.T + T), radii, camera.K, out.depth, out.part_ids)
+    box = hand_box(kp, out.part_ids)
+    return Sample(out.image, out.depth, out.part_ids, kp, camera.to_camera(joints_w),
+                  (codes == VISIBLE).astype(np.uint8), np.array([LABELS[c] for c in codes]),
+                  box if box is not None else np.zeros(4), skel.is_right, camera.K, pose_name)
+
+
 def render_hand_sample(rng: np.random.Generator, size: int = 256, is_right: bool | None = None,
                        pose: hm.HandPose | None = None, occluders: bool | None = None,
                        max_tries: int = 8) -> Sample:
@@ -770,14 +803,9 @@ def render_hand_sample(rng: np.random.Generator, size: int = 256, is_right: bool
             scene.prims += _occluders(rng, joints_cam, cam, OBJECT_BASE + n_obj, is_right, skin)
         bg = random_background(rng, size, size)
         out = render(scene, cam, random_light(rng), bg, rng)
-        kp = cam.project(joints_cam)
-        centres, radii = joint_spheres(skel)
-        codes = label_joints(kp, centres @ R.T + T, radii, cam.K, out.depth, out.part_ids)
-        box = hand_box(kp, out.part_ids)
-        sample = Sample(out.image, out.depth, out.part_ids, kp, joints_cam, (codes == VISIBLE).astype(np.uint8),
-                        np.array([LABELS[c] for c in codes]), box if box is not None else np.zeros(4),
-                        is_right, cam.K, p.name)
-        if box is not None and min(box[2] - box[0], box[3] - box[1]) >= 24 and (codes != OUTSIDE).sum() >= 6:
+        sample = _labelled(out, skel, R, T, cam, p.name)
+        box = sample.box
+        if min(box[2] - box[0], box[3] - box[1]) >= 24 and (sample.labels != "outside").sum() >= 6:
             break
     return sample
 
@@ -804,7 +832,7 @@ def sample_multiview(rng: np.random.Generator, n_views: int = 4, width: int = 32
 
     World frame: z up, hand near the origin. Cameras sit on a ring 0.4-0.8 m from the hand at
     elevations -20..55 degrees, look at the hand, and have a focal length that makes the
-    hand span 30-60% of the shorter image side. All views share one scene, so labels agree.
+    hand span 45-80% of the shorter image side. All views share one scene, so labels agree.
     """
     if is_right is None:
         is_right = bool(rng.random() < 0.5)
@@ -821,7 +849,7 @@ def sample_multiview(rng: np.random.Generator, n_views: int = 4, width: int = 32
         el = rng.uniform(-0.35, 0.95)
         rho = rng.uniform(0.4, 0.8)
         eye = centre + rho * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-        f = rng.uniform(0.3, 0.6) * min(width, height) * rho / 0.2
+        f = rng.uniform(0.45, 0.8) * min(width, height) * rho / 0.17  # hand ~ 0.17 m across
         cams.append(look_at(eye, centre + rng.normal(0, 0.015, 3), f, width, height))
     skin = random_skin(rng)
     forearm = rng.random() < 0.85 and _forearm_fits(R, T, skel, cams)

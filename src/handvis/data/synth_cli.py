@@ -1,0 +1,65 @@
+"""The ``handvis synth`` verb: write procedural hands with exact per-joint visibility labels."""
+from __future__ import annotations
+
+import argparse
+import os
+import re
+
+from handvis.errors import ConfigError
+
+HELP = "render synthetic hands with exact visibility labels (HInt layout and multi-view scenes)"
+
+
+def _size(text: str) -> tuple[int, int]:
+    m = re.fullmatch(r"(\d+)x(\d+)", text.strip())
+    if not m:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 320x240, got {text!r}")
+    return int(m.group(1)), int(m.group(2))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, help="output folder (created; existing samples are kept)")
+    parser.add_argument("--n", type=int, default=0, help="single-hand images in the HInt layout")
+    parser.add_argument("--multiview-scenes", type=int, default=0, help="multi-view scenes to write")
+    parser.add_argument("--views", type=int, default=4, help="cameras per multi-view scene (2-8)")
+    parser.add_argument("--seed", type=int, default=0, help="seed; each sample is seeded by (seed, index)")
+    parser.add_argument("--workers", type=int, default=1, help="processes (0 = all cores)")
+    parser.add_argument("--size", type=int, default=256, help="side of the square single-hand images")
+    parser.add_argument("--mv-size", type=_size, default=(320, 240), help="multi-view image WIDTHxHEIGHT")
+    parser.add_argument("--val-frac", type=float, default=0.1, help="fraction of images in VAL_synth_img")
+    parser.add_argument("--test-frac", type=float, default=0.1, help="fraction of images in TEST_synth_img")
+    parser.add_argument("--quality", type=int, default=92, help="JPEG quality")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.n < 0:
+        raise ConfigError(f"must be >= 0, got {args.n}", field="--n")
+    if args.multiview_scenes < 0:
+        raise ConfigError(f"must be >= 0, got {args.multiview_scenes}", field="--multiview-scenes")
+    if not 2 <= args.views <= 8:
+        raise ConfigError(f"must be between 2 and 8, got {args.views}", field="--views")
+    if args.size < 32:
+        raise ConfigError(f"must be >= 32, got {args.size}", field="--size")
+    if min(args.mv_size) < 32:
+        raise ConfigError(f"both sides must be >= 32, got {args.mv_size}", field="--mv-size")
+    if not (0 <= args.val_frac and 0 <= args.test_frac and args.val_frac + args.test_frac < 1):
+        raise ConfigError("need 0 <= val, test and val + test < 1", field="--val-frac/--test-frac")
+    if not 1 <= args.quality <= 100:
+        raise ConfigError(f"must be 1-100, got {args.quality}", field="--quality")
+    if args.n == 0 and args.multiview_scenes == 0:
+        raise ConfigError("nothing to do: give --n and/or --multiview-scenes", field="--n")
+    workers = args.workers if args.workers > 0 else (os.cpu_count() or 1)
+
+    from handvis.data import synth_writer  # heavy imports only when the verb runs
+
+    if args.n:
+        new = synth_writer.write_hint_dataset(args.out, args.n, args.seed, args.size, workers,
+                                              args.val_frac, args.test_frac, args.quality)
+        print(f"images: {new} written, {args.n - new} already there -> {args.out}")
+    if args.multiview_scenes:
+        w, h = args.mv_size
+        new = synth_writer.write_multiview_dataset(args.out, args.multiview_scenes, args.views, args.seed,
+                                                   w, h, workers, args.quality)
+        print(f"multi-view scenes: {new} written, {args.multiview_scenes - new} already there "
+              f"-> {os.path.join(args.out, synth_writer.MULTIVIEW_DIR)}")
+    return 0
