@@ -11,11 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from safetensors.numpy import load_file
 
 from handvis.errors import ShapeError, WeightsNotFoundError
 from handvis.models.mediapipe_hand import (
     MediaPipeHandBackbone,
+    SameConv2d,
     _same_pad,
     assets_dir,
     crop_to_input,
@@ -95,6 +97,20 @@ def test_same_padding_is_tflite_asymmetric():
     assert _same_pad(28, 5, 2) == (1, 2)
     assert _same_pad(7, 5, 1) == (2, 2)
     assert _same_pad(225, 3, 2) == (1, 1)
+
+
+@pytest.mark.parametrize("n", [14, 15, 28])
+@pytest.mark.parametrize("k", [3, 5])
+def test_same_conv_equals_explicitly_padded_conv(n, k):
+    torch.manual_seed(n * k)
+    conv = SameConv2d(6, 6, k, 2, 6, "relu6")
+    x = torch.randn(2, 6, n, n)
+    (left, right), (top, bottom) = _same_pad(n, k, 2), _same_pad(n, k, 2)
+    want = F.relu6(F.conv2d(F.pad(x, (left, right, top, bottom)), conv.weight, conv.bias, 2, 0, 1, 6))
+    with torch.no_grad():
+        got = conv(x)
+    assert got.shape == want.shape == (2, 6, -(-n // 2), -(-n // 2))
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
 
 
 @pytest.mark.parametrize("name", ["seed0", "seed1", "hand"])

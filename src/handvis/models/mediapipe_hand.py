@@ -42,8 +42,10 @@ class SameConv2d(nn.Conv2d):
     """Conv2d with TFLite 'SAME' padding and a fused activation.
 
     TFLite pads ``max((ceil(n/s) - 1) * s + k - n, 0)`` pixels per axis and puts the odd one
-    at the end (bottom/right); for stride 2 on even sizes that is (0, 1), which symmetric
-    PyTorch padding cannot express, so those layers pad explicitly.
+    at the end (bottom/right); for stride 2 on even sizes that is (a, a + 1), which symmetric
+    PyTorch padding cannot express.  Rather than copying the input into a padded tensor, those
+    layers pad symmetrically by a + 1 and run a (k+1)x(k+1) kernel whose first row and column
+    are zero: it reads exactly TFLite's window (bit-identical) and is faster than the copy.
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel: int, stride: int, groups: int,
@@ -56,11 +58,18 @@ class SameConv2d(nn.Conv2d):
         self._act = _ACTIVATIONS[activation]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self._explicit_pad:
-            x = F.pad(x, _same_pad(x.shape[-1], self.kernel_size[1], self.stride[1])
-                      + _same_pad(x.shape[-2], self.kernel_size[0], self.stride[0]))
-        x = super().forward(x)
-        return x if self._act is None else self._act(x)
+        if not self._explicit_pad:
+            y = super().forward(x)
+        else:
+            left, right = _same_pad(x.shape[-1], self.kernel_size[1], self.stride[1])
+            top, bottom = _same_pad(x.shape[-2], self.kernel_size[0], self.stride[0])
+            if right == left + 1 and bottom == top + 1:
+                w = F.pad(self.weight, (1, 0, 1, 0))
+                y = F.conv2d(x, w, self.bias, self.stride, (top + 1, left + 1), 1, self.groups)
+            else:
+                y = F.conv2d(F.pad(x, (left, right, top, bottom)), self.weight, self.bias, self.stride,
+                             0, 1, self.groups)
+        return y if self._act is None else self._act(y)
 
 
 def _same_pad(n: int, k: int, s: int) -> tuple[int, int]:
