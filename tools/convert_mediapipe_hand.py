@@ -282,6 +282,7 @@ def write_golden(model_path: str, graph: dict, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".npz", delete=False) as f:
         np.savez_compressed(f, **arrays)
+    Path(f.name).chmod(0o644)
     Path(f.name).replace(path)
 
 
@@ -318,6 +319,8 @@ def main(argv: list[str] | None = None) -> int:
     save_file(weights, str(args.out / "model.safetensors"),
               metadata={"source": TFLITE_MEMBER, "sha256": TFLITE_SHA256, "license": "Apache-2.0"})
     (args.out / "NOTICE").write_text(NOTICE.format(sha=TFLITE_SHA256, version=MEDIAPIPE_VERSION, member=TFLITE_MEMBER))
+    for f in args.out.iterdir():
+        f.chmod(0o644)  # safetensors/tempfile write 0600; package data should be world-readable
     n_params = sum(w.size for w in weights.values())
     print(f"{len(graph['layers'])} layers, {len(weights)} tensors, {n_params} parameters -> {args.out}")
 
