@@ -317,7 +317,9 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "graph.json").write_text(dump_graph(graph))
     save_file(weights, str(args.out / "model.safetensors"),
-              metadata={"source": TFLITE_MEMBER, "sha256": TFLITE_SHA256, "license": "Apache-2.0"})
+              # one key: safetensors orders several keys at random, and re-runs should be byte-identical
+              metadata={"source": f"mediapipe=={MEDIAPIPE_VERSION} {TFLITE_MEMBER} sha256:{TFLITE_SHA256} "
+                                  "Apache-2.0"})
     (args.out / "NOTICE").write_text(NOTICE.format(sha=TFLITE_SHA256, version=MEDIAPIPE_VERSION, member=TFLITE_MEMBER))
     for f in args.out.iterdir():
         f.chmod(0o644)  # safetensors/tempfile write 0600; package data should be world-readable
