@@ -9,9 +9,9 @@ Nothing here needs TFLite or mediapipe: the layer list (``graph.json``) and the 
 weights (``model.safetensors``) ship in ``handvis/assets/mediapipe_hand/`` (Apache-2.0,
 see NOTICE there); ``tools/convert_mediapipe_hand.py`` made them from the .tflite once.
 
-Input: (B, 3, 224, 224) float RGB in [0, 1] (no mean/std normalisation), the range
-MediaPipe's ImageToTensorCalculator feeds this model.  Use :func:`crop_to_input` for the
-project's 256x256 uint8 crops.
+Input: (B, 3, 224, 224) float RGB in [0, 1], i.e. pixel / 255 with no mean/std step: the
+model's own TFLite metadata gives normalisation mean 0, std 255 and input range [0, 1].  Use
+:func:`crop_to_input` for the project's 256x256 uint8 crops.
 """
 
 from __future__ import annotations
