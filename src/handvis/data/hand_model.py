@@ -223,11 +223,9 @@ def hand_surface(skel: HandSkeleton, forearm: bool = True) -> Surface:
     ell_part = [PART_PALM, PART_WRIST]
     ell_pal = [up, up]
     if forearm:
-        # Forearm: a long flattened ellipsoid (wider than thick) that merges into the wrist.
-        ell_c.append(s * np.array([0.0, -0.2, -0.001]))
-        ell_A.append(np.diag([0.034, 0.26, 0.024]) * s)
-        ell_part.append(PART_FOREARM)
-        ell_pal.append(up)
+        # Forearm: a tapered capsule from inside the wrist to the elbow, thickening towards it.
+        cone(s * np.array([0.0, -0.004, -0.001]), s * np.array([0.0, -0.30, -0.002]),
+             0.0205 * s, 0.031 * s, PART_FOREARM, up)
     return Surface(
         np.array(a, float), np.array(b, float), np.array(ra, float), np.array(rb, float),
         np.array(part, int), np.array(palm_dir, float), np.array(nail, bool),

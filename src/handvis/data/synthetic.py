@@ -296,22 +296,18 @@ class Render:
     part_ids: np.ndarray
 
 
-_RAY_CACHE: dict = {}
+def window_rays(K: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+    """Unit ray directions (y1-y0, x1-x0, 3) in the camera frame through those pixel centres."""
+    u, v = np.meshgrid(np.arange(x0, x1, dtype=float), np.arange(y0, y1, dtype=float))
+    pix = np.stack([u, v, np.ones_like(u)], -1)
+    rays = pix @ np.linalg.inv(K).T
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    return rays
 
 
 def camera_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
     """Unit ray directions (H, W, 3) in the camera frame through every pixel centre."""
-    key = (K.tobytes(), width, height)
-    rays = _RAY_CACHE.get(key)
-    if rays is None:
-        u, v = np.meshgrid(np.arange(width, dtype=float), np.arange(height, dtype=float))
-        pix = np.stack([u, v, np.ones_like(u)], -1)
-        rays = pix @ np.linalg.inv(K).T
-        rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
-        if len(_RAY_CACHE) > 64:
-            _RAY_CACHE.clear()
-        _RAY_CACHE[key] = rays
-    return rays
+    return window_rays(K, 0, 0, width, height)
 
 
 def _pixel_box(p, K: np.ndarray, width: int, height: int) -> tuple[int, int, int, int] | None:
@@ -365,19 +361,18 @@ def rasterize(scene: Scene, camera: Camera, cull: bool = True):
     """
     W, H = camera.width, camera.height
     cam_scene = scene.transformed(camera.R, camera.t)
-    rays = camera_rays(camera.K, W, H)
     depth = np.full((H, W), np.inf)
     part = np.zeros((H, W), np.int16)
-    normal = np.zeros((H, W, 3))
-    albedo = np.zeros((H, W, 3))
-    spec = np.zeros((H, W))
-    shin = np.ones((H, W))
+    normal = np.zeros((H, W, 3), np.float32)
+    albedo = np.zeros((H, W, 3), np.float32)
+    spec = np.zeros((H, W), np.float32)
+    shin = np.ones((H, W), np.float32)
     for p in cam_scene.prims:
         win = _pixel_box(p, camera.K, W, H) if cull else (0, 0, W, H)
         if win is None:
             continue
         x0, y0, x1, y1 = win
-        d = rays[y0:y1, x0:x1]
+        d = window_rays(camera.K, x0, y0, x1, y1)
         t, n, s = _intersect(p, d)
         z = t * d[..., 2]
         zb = depth[y0:y1, x0:x1]
@@ -411,12 +406,14 @@ def rasterize(scene: Scene, camera: Camera, cull: bool = True):
     return depth, part, normal, albedo, spec, shin
 
 
-def shade(normal, albedo, spec, shin, part, rays, light: Lighting, background: np.ndarray) -> np.ndarray:
+def shade(normal, albedo, spec, shin, part, K: np.ndarray, light: Lighting, background: np.ndarray) -> np.ndarray:
     """Lambert (wrapped, for a soft skin look) + hemispheric ambient + Blinn specular -> float RGB."""
     fg = part > 0
     n = normal[fg]
-    L = light.direction / np.linalg.norm(light.direction)
-    V = -rays[fg]
+    L = (light.direction / np.linalg.norm(light.direction)).astype(np.float32)
+    yy, xx = np.nonzero(fg)
+    V = -np.stack([xx, yy, np.ones_like(xx)], -1) @ np.linalg.inv(K).T
+    V = (V / np.linalg.norm(V, axis=-1, keepdims=True)).astype(np.float32)
     wrap = 0.25
     lam = np.clip((n @ L + wrap) / (1 + wrap), 0.0, 1.0)
     sky = 0.85 + 0.15 * (-n[:, 1])  # surfaces facing up (image -y) get a little more ambient
@@ -439,7 +436,7 @@ def finish_image(rgb: np.ndarray, part: np.ndarray, rng: np.random.Generator) ->
     rgb[edge] = blurred[edge]
     if rng.random() < 0.3:
         rgb = cv2.GaussianBlur(rgb, (0, 0), float(rng.uniform(0.4, 1.1)))
-    rgb = rgb + rng.normal(0.0, rng.uniform(0.003, 0.02), rgb.shape).astype(np.float32)
+    rgb += rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(rng.uniform(0.003, 0.02))
     return (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
@@ -447,8 +444,7 @@ def render(scene: Scene, camera: Camera, light: Lighting, background: np.ndarray
            rng: np.random.Generator, cull: bool = True) -> Render:
     """Render a scene: image (H, W, 3) uint8, depth (H, W) float32, part ids (H, W) int16."""
     depth, part, normal, albedo, spec, shin = rasterize(scene, camera, cull)
-    rgb = shade(normal, albedo, spec, shin, part, camera_rays(camera.K, camera.width, camera.height),
-                light, background)
+    rgb = shade(normal, albedo, spec, shin, part, camera.K, light, background)
     return Render(finish_image(rgb, part, rng), depth.astype(np.float32), part)
 
 
@@ -557,7 +553,12 @@ def _random_color(rng: np.random.Generator) -> np.ndarray:
 
 
 def random_background(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
-    """A textured background (H, W, 3) float32 in [0, 1]: noise, gradient, stripes, checker, blobs."""
+    """A textured background (H, W, 3) float32 in [0, 1]: noise, gradient, stripes, checker, blobs.
+
+    Drawn at half resolution and upsampled (backgrounds are smooth; this halves the cost).
+    """
+    full_h, full_w = height, width
+    height, width = max(16, (height + 1) // 2), max(16, (width + 1) // 2)
 
     def one(kind: str) -> np.ndarray:
         c1, c2 = _random_color(rng), _random_color(rng)
@@ -579,7 +580,7 @@ def random_background(rng: np.random.Generator, height: int, width: int) -> np.n
             if rng.random() < 0.5:
                 w = (w > 0.5).astype(np.float32)
         elif kind == "checker":
-            cell = rng.uniform(8, 48) / max(height, width)
+            cell = rng.uniform(4, 24) / max(height, width)
             ortho = (-xx * np.sin(ang) + yy * np.cos(ang)) / max(height, width)
             w = ((np.floor(along / cell) + np.floor(ortho / cell)) % 2)[..., None].astype(np.float32)
         else:  # blobs
@@ -597,8 +598,11 @@ def random_background(rng: np.random.Generator, height: int, width: int) -> np.n
     if rng.random() < 0.5:
         bg = bg * (1 - 0.4) + one(kinds[int(rng.integers(len(kinds)))]) * 0.4
     if rng.random() < 0.4:
-        bg = cv2.GaussianBlur(bg, (0, 0), rng.uniform(0.8, 3.0))
-    return np.clip(bg * rng.uniform(0.6, 1.1), 0, 1).astype(np.float32)
+        bg = cv2.GaussianBlur(bg, (0, 0), rng.uniform(0.5, 1.5))
+    bg = np.clip(bg * rng.uniform(0.6, 1.1), 0, 1).astype(np.float32)
+    if (bg.shape[0], bg.shape[1]) != (full_h, full_w):
+        bg = cv2.resize(bg, (full_w, full_h), interpolation=cv2.INTER_LINEAR)
+    return bg
 
 
 def random_light(rng: np.random.Generator) -> Lighting:
@@ -706,7 +710,7 @@ def _place_hand(rng: np.random.Generator, skel: hm.HandSkeleton, f: float, width
 
 def _forearm_fits(R: np.ndarray, T: np.ndarray, skel: hm.HandSkeleton, cameras: list[Camera]) -> bool:
     """The forearm stays well in front of every camera (else leave it out)."""
-    far = R @ (np.array([0.0, -0.46, 0.0]) * skel.scale) + T
+    far = R @ (np.array([0.0, -0.34, 0.0]) * skel.scale) + T
     near = R @ (np.array([0.0, -0.05, 0.0]) * skel.scale) + T
     return all(min(c.to_camera(far)[2], c.to_camera(near)[2]) > 0.12 for c in cameras)
 
@@ -787,7 +791,7 @@ def render_hand_sample(rng: np.random.Generator, size: int = 256, is_right: bool
                      np.eye(3), np.zeros(3), size, size)
         r = rng.random()
         frac = rng.uniform(0.35, 0.85) if r < 0.72 else (rng.uniform(0.15, 0.35) if r < 0.88 else rng.uniform(0.85, 1.3))
-        spread = 0.25 if rng.random() < 0.8 else 0.6
+        spread = 0.25 if rng.random() < 0.8 else 0.45
         centre_px = (size - 1) * (0.5 + rng.uniform(-spread, spread, 2))
         R, T = _place_hand(rng, skel, f, size, size, frac, centre_px)
         skin = random_skin(rng)
