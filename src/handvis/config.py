@@ -45,6 +45,7 @@ class ModelSection:
     dropout: float = 0.1
     presence: bool = False              # second 21-logit output: "inside the image"
     freeze_backbone: bool = True
+    backbone_kwargs: dict = field(default_factory=dict)
 
 
 @dataclass

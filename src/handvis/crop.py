@@ -126,14 +126,19 @@ def crop_hands(image_rgb: np.ndarray, boxes, is_right, *, size: int = CROP_SIZE,
 
 
 def to_tensor(crops_rgb: np.ndarray | torch.Tensor) -> torch.Tensor:
-    """(N, S, S, 3) uint8 RGB crops -> (N, 3, S, S) float32, ImageNet-normalised."""
-    x = torch.as_tensor(np.ascontiguousarray(crops_rgb) if isinstance(crops_rgb, np.ndarray) else crops_rgb)
+    """(N, S, S, 3) uint8 RGB crops -> (N, 3, S, S) float32, ImageNet-normalised.
+
+    Computed in numpy float32 as (x / 255 - mean) / std, the published order of operations.
+    """
+    x = crops_rgb.numpy() if isinstance(crops_rgb, torch.Tensor) else np.asarray(crops_rgb)
     if x.ndim == 3:
         x = x[None]
-    x = x.permute(0, 3, 1, 2).to(torch.float32) / 255.0
-    mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD, dtype=torch.float32).view(1, 3, 1, 1)
-    return (x - mean) / std
+    x = (x.astype(np.float32) / np.float32(255.0) - _MEAN32) / _STD32
+    return torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
+
+
+_MEAN32 = np.array(IMAGENET_MEAN, dtype=np.float32)
+_STD32 = np.array(IMAGENET_STD, dtype=np.float32)
 
 
 def to_uint8(x: torch.Tensor) -> np.ndarray:

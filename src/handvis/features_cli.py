@@ -17,12 +17,11 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from .config import load_config
-    from .models.net import build_model
-    from .train import _model_config, prepare_cache, resolve_device
+    from .train import build_net, prepare_cache, resolve_device
 
     cfg = load_config(args.config, args.overrides)
     device = resolve_device(cfg.train.device)
-    net = build_model(_model_config(cfg)).to(device).eval()
+    net = build_net(cfg).to(device).eval()
     root = Path(cfg.train.cache_dir) if cfg.train.cache_dir else Path(cfg.out) / "features"
     for split in [s for s in args.splits.split(",") if s]:
         cache = prepare_cache(net, cfg, split, root / split, device=device, progress=not args.quiet)

@@ -108,21 +108,27 @@ class Trainer:
         from .weights import save_pretrained
 
         frozen = self.cfg.model.freeze_backbone
-        save_pretrained(self.net, folder, include_backbone=not frozen,
-                        extra={"experiment": to_dict(self.cfg), "epoch": epoch, "best_" + self.cfg.train.select_metric: self.best})
+        provenance = {"experiment": to_dict(self.cfg), "epoch": epoch + 1,
+                      "best_" + self.cfg.train.select_metric: self.best,
+                      "last_metrics": self.history[-1] if self.history else {}}
+        save_pretrained(self.net, folder, include_backbone=not frozen, provenance=provenance)
         state = {"epoch": epoch, "best": self.best, "optimizer": self.opt.state_dict(),
                  "scaler": self.scaler.state_dict(), "history": json.dumps(self.history)}
         with atomic_path(folder / TRAINER_STATE) as tmp:
             torch.save(state, tmp)
 
     def try_resume(self) -> bool:
-        from .weights import load_state_into
+        from .weights import read_pretrained
 
         last = self.out / "last"
         if not (last / TRAINER_STATE).exists():
             return False
         state = torch.load(last / TRAINER_STATE, map_location="cpu", weights_only=True)
-        load_state_into(self.net, last)
+        _, weights = read_pretrained(last)
+        missing, unexpected = self.net.load_state_dict(weights, strict=False)
+        if unexpected or any(k.startswith("head.") for k in missing):
+            raise HandvisError(f"cannot resume: checkpoint keys do not match the model "
+                               f"(missing {missing[:3]}, unexpected {unexpected[:3]})", path=last)
         self.opt.load_state_dict(state["optimizer"])
         self.scaler.load_state_dict(state["scaler"])
         self.start_epoch, self.best = int(state["epoch"]) + 1, float(state["best"])
@@ -160,7 +166,7 @@ class Trainer:
                 torch.nn.utils.clip_grad_norm_(self.params, self.cfg.train.grad_clip)
             self.scaler.step(self.opt)
             self.scaler.update()
-            total += float(loss) * len(b.target)
+            total += float(loss.detach()) * len(b.target)
             count += len(b.target)
             bar.set_postfix(loss=f"{total / max(count, 1):.4f}")
         return total / max(count, 1)
@@ -229,7 +235,15 @@ def _model_config(cfg: ExperimentConfig):
 
     m = cfg.model
     return ModelConfig(backbone=m.backbone, head=m.head, hidden_dim=m.hidden_dim, dropout=m.dropout,
-                       presence=m.presence, freeze_backbone=m.freeze_backbone, backbone_weights=m.backbone_weights)
+                       presence=m.presence, freeze_backbone=m.freeze_backbone,
+                       backbone_kwargs=dict(m.backbone_kwargs))
+
+
+def build_net(cfg: ExperimentConfig):
+    """The network of an experiment: pretrained backbone (from ``model.backbone_weights``) + a fresh head."""
+    from .models.net import build_model
+
+    return build_model(_model_config(cfg), backbone_weights=cfg.model.backbone_weights)
 
 
 def build_datasets(cfg: ExperimentConfig, split: str, *, augment: bool, copy: int = 0, seed: int = 0):
@@ -272,8 +286,6 @@ def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, devic
 def run_training(cfg: ExperimentConfig, *, seed: int | None = None, progress: bool = True,
                  resume: bool = True) -> Path:
     """Train one seed of an experiment; return its run folder (``<out>/seed<k>``)."""
-    from .models.net import build_model
-
     seed = cfg.train.seed if seed is None else seed
     cfg.train.seed = seed
     root = Path(cfg.out)
@@ -283,7 +295,7 @@ def run_training(cfg: ExperimentConfig, *, seed: int | None = None, progress: bo
     device = resolve_device(cfg.train.device)
     torch.manual_seed(seed)
     np.random.seed(seed)
-    net = build_model(_model_config(cfg)).to(device)
+    net = build_net(cfg).to(device)
     t = cfg.train
     cached = t.cache and cfg.model.freeze_backbone
     if cached:

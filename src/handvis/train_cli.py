@@ -24,6 +24,6 @@ def run(args: argparse.Namespace) -> int:
     for seed in seeds:
         out = run_training(cfg, seed=seed, progress=not args.quiet, resume=not args.no_resume)
         best = out / "best" / "config.json"
-        summary = json.loads(best.read_text()).get("training", {}) if best.exists() else {}
+        summary = json.loads(best.read_text()).get("provenance", {}) if best.exists() else {}
         print(f"seed {seed}: {out} (best {cfg.train.select_metric} = {summary.get('best_' + cfg.train.select_metric)})")
     return 0

@@ -438,6 +438,12 @@ class TinyCNN(nn.Module):
         chans = [3, 8, 16, 16, 32, feat_dim]
         self.body = nn.Sequential(*(m for a, b in zip(chans, chans[1:])
                                     for m in (nn.Conv2d(a, b, 3, 2, 1), nn.ReLU())))
+        # He init keeps the activations' spread through the ReLUs, so even a random
+        # net gives features that vary with the input (PyTorch's default init collapses them).
+        for m in self.body:
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+                nn.init.zeros_(m.bias)
         self.feat_dim = feat_dim
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
