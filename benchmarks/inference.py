@@ -94,22 +94,36 @@ def _sync(device):
         torch.cuda.synchronize()
 
 
-def time_config(net, x, reps: int, warmup: int, device: str, autocast_dtype=None):
-    """Seconds per batch (median of ``reps``) and the peak memory during the runs."""
-    if device.startswith("cuda"):
-        torch.cuda.reset_peak_memory_stats()
-    times = []
-    with PeakRSS() as mem, torch.inference_mode():
-        for i in range(warmup + reps):
-            _sync(device)
-            t0 = time.perf_counter()
-            net(x)
-            _sync(device)
-            if i >= warmup:
-                times.append(time.perf_counter() - t0)
-    peak = torch.cuda.max_memory_allocated() if device.startswith("cuda") else mem.peak
-    times.sort()
-    return times[len(times) // 2], peak
+def time_round_robin(net, x, impls: list[str], reps: int, warmup: int, device: str):
+    """Per attention path: (best, median) seconds per batch and the peak memory.
+
+    The paths take turns, one batch each, so that load from other processes on
+    a shared machine hits them alike.
+    """
+    enc = net.backbone.encoder
+    times: dict[str, list[float]] = {i: [] for i in impls}
+    peaks: dict[str, int] = {i: 0 for i in impls}
+    with torch.inference_mode():
+        for r in range(warmup + reps):
+            for impl in impls:
+                enc.set_attention(impl)
+                if device.startswith("cuda"):
+                    torch.cuda.reset_peak_memory_stats()
+                with PeakRSS() as mem:
+                    _sync(device)
+                    t0 = time.perf_counter()
+                    net(x)
+                    _sync(device)
+                    dt = time.perf_counter() - t0
+                peak = torch.cuda.max_memory_allocated() if device.startswith("cuda") else mem.peak
+                peaks[impl] = max(peaks[impl], peak)
+                if r >= warmup:
+                    times[impl].append(dt)
+    out = {}
+    for impl, t in times.items():
+        t.sort()
+        out[impl] = (t[0], t[len(t) // 2], peaks[impl])
+    return out
 
 
 def main(argv=None) -> int:
@@ -139,36 +153,34 @@ def main(argv=None) -> int:
     print(f"build: peak RSS {build_mem.peak / 2**30:.2f} GiB (process before build {rss0 / 2**30:.2f} GiB; "
           f"fp32 weights are {n_params * 4 / 2**30:.2f} GiB)")
 
-    plans = []
-    if not args.no_baseline:
-        plans.append(("reference-style (explicit softmax)", "math", "fp32"))
-    for d in dtypes:
-        plans.append(("handvis (SDPA)", "sdpa", d))
     rows = []
     base = {}
-    cast = None
-    for label, impl, dt in plans:
-        if dt == "bf16" and cast != torch.bfloat16:
-            net.to_dtype(torch.bfloat16)   # in place: no second copy
-            cast = torch.bfloat16
-        net.backbone.encoder.set_attention(impl)
+    for dt in dtypes:
+        if dt == "bf16":
+            net.to_dtype(torch.bfloat16)   # in place: no second copy (fp32 rows run first)
+        elif dt != "fp32":
+            raise SystemExit(f"unknown dtype {dt!r}")
+        impls = (["math"] if (dt == "fp32" and not args.no_baseline) else []) + ["sdpa"]
         for b in batches:
             x = torch.randn(b, 3, 256, 256, device=args.device)
-            sec, peak = time_config(net, x, args.reps, args.warmup, args.device)
-            cps = b / sec
-            if impl == "math" and dt == "fp32":
-                base[b] = cps
-            rows.append((label, dt, b, sec, cps, peak))
-            print(f"  .. {label} {dt} batch {b}: {cps:.2f} crops/s", flush=True)
+            res = time_round_robin(net, x, impls, args.reps, args.warmup, args.device)
+            for impl in impls:
+                best, med, peak = res[impl]
+                label = "reference-style (explicit softmax)" if impl == "math" else "handvis (SDPA)"
+                if impl == "math":
+                    base[b] = b / best
+                rows.append((label, dt, b, best, med, b / best, peak))
+                print(f"  .. {label} {dt} batch {b}: {b / best:.2f} crops/s", flush=True)
 
     mem_name = "peak GPU alloc" if args.device.startswith("cuda") else "peak RSS"
     print()
-    print(f"| path | dtype | batch | s/batch | crops/s | vs baseline | {mem_name} GiB |")
-    print("|---|---|---:|---:|---:|---:|---:|")
-    for label, dt, b, sec, cps, peak in rows:
+    print(f"| path | dtype | batch | best s/batch | median s/batch | crops/s (best) | vs baseline | {mem_name} GiB |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    for label, dt, b, best, med, cps, peak in rows:
         rel = f"{cps / base[b]:.2f}x" if b in base else "-"
-        print(f"| {label} | {dt} | {b} | {sec:.3f} | {cps:.2f} | {rel} | {peak / 2**30:.2f} |")
-    print(f"\nmedian of {args.reps} rep(s) after {args.warmup} warm-up; baseline = explicit softmax, fp32, same run")
+        print(f"| {label} | {dt} | {b} | {best:.3f} | {med:.3f} | {cps:.2f} | {rel} | {peak / 2**30:.2f} |")
+    print(f"\n{args.reps} timed rep(s) after {args.warmup} warm-up; fp32 paths take turns batch by batch; "
+          "baseline = explicit softmax, fp32, same run")
     return 0
 
 
