@@ -13,7 +13,7 @@ import sys
 from . import __version__
 from .errors import HandvisError
 
-# verb -> (module, attribute prefix or "" for module-level HELP/add_arguments/run)
+# verb -> (module, object holding HELP/add_arguments/run, or "" for the module itself)
 VERBS: dict[str, tuple[str, str]] = {
     "demo": ("handvis.demo", ""),
     "predict": ("handvis.predict_cli", ""),
@@ -22,17 +22,18 @@ VERBS: dict[str, tuple[str, str]] = {
     "extract": ("handvis.features_cli", ""),
     "synth": ("handvis.data.synth_cli", ""),
     "triangulate": ("handvis.triangulation.cli", ""),
-    "download": ("handvis.weights_cli", "download_"),
-    "convert": ("handvis.weights_cli", "convert_"),
+    "download": ("handvis.weights_cli", "download"),
+    "convert": ("handvis.weights_cli", "convert"),
     "serve": ("handvis.serve_cli", ""),
 }
 
 
 def _load(verb: str):
-    module_name, prefix = VERBS[verb]
-    module = importlib.import_module(module_name)
-    return (getattr(module, prefix + "HELP"), getattr(module, prefix + "add_arguments"),
-            getattr(module, prefix + "run"))
+    module_name, attr = VERBS[verb]
+    obj = importlib.import_module(module_name)
+    if attr:
+        obj = getattr(obj, attr)
+    return obj.HELP, obj.add_arguments, obj.run
 
 
 def build_parser(verbs: list[str] | None = None) -> argparse.ArgumentParser:

@@ -38,11 +38,12 @@ _DTYPES = {"float16": np.float16, "float32": np.float32, "bfloat16": np.uint16}
 def module_fingerprint(module: torch.nn.Module) -> str:
     """sha256 over a module's parameter and buffer bytes (names included), hex, first 16 chars."""
     h = hashlib.sha256()
-    for name, t in sorted(module.state_dict().items()):
+    for name, tensor in sorted(module.state_dict().items()):
         h.update(name.encode())
-        t = t.detach().cpu().contiguous()
-        h.update(str(tuple(t.shape)).encode() + str(t.dtype).encode())
-        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        h.update(str(tuple(tensor.shape)).encode() + str(tensor.dtype).encode())
+        # A plain copy: channels_last (or otherwise strided) weights hash like their dense values.
+        flat = tensor.detach().cpu().clone(memory_format=torch.contiguous_format).reshape(-1)
+        h.update(flat.view(torch.uint8).numpy().tobytes() if flat.numel() else b"")
     return h.hexdigest()[:16]
 
 

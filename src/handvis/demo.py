@@ -1,0 +1,184 @@
+"""`handvis demo`: the whole method end to end, offline, on rendered multi-view scenes.
+
+1. Render ``--scenes`` synthetic hands, each seen by a calibrated ring of ``--views`` cameras
+   (exact per-joint visibility labels from the renderer's z-buffer).
+2. Run the real pipeline with the embedded model on every view (ground-truth boxes: the
+   scene has no detector to run), write an overlay per view and a JSON of results.
+3. Triangulate 2D keypoints from all views, unweighted and weighted by the predicted
+   visibility (and by ground-truth visibility, the oracle), and compare against ground truth.
+
+The 2D keypoints are a *simulated* detector: ground truth plus noise that is small for visible
+joints and large, with gross errors, for occluded ones (the synthetic benchmark of the
+triangulation reference). No keypoint model of ours is accurate on these renders, and the
+point of the demo is the visibility weighting, which uses the real model's output.
+
+``--image PATH`` runs the model on your own image instead (boxes from ``--boxes`` or a detector).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+HELP = "run handvis end to end offline: render scenes, predict visibility, overlays, weighted triangulation"
+
+# Simulated 2D detector noise (triangulation reference, section 7).
+VISIBLE_SIGMA, OCCLUDED_SIGMA = 2.0, 12.0
+VISIBLE_GROSS, OCCLUDED_GROSS, GROSS_RANGE = 0.02, 0.30, (25.0, 70.0)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="handvis-demo", help="output folder (default: ./handvis-demo)")
+    p.add_argument("--scenes", type=int, default=12, help="number of rendered multi-view scenes")
+    p.add_argument("--views", type=int, default=6, help="cameras per scene (2-8)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--model", default="synth", help="model name or folder (default: the embedded 'synth')")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threshold", type=float, default=0.5, help="probability above which a joint is 'visible'")
+    p.add_argument("--image", default=None, help="run on this image instead of rendered scenes")
+    p.add_argument("--boxes", default=None, help="with --image: a boxes JSON (see docs/json_schema.md)")
+
+
+def simulate_detections(gt_2d: np.ndarray, gt_vis: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Noisy 2D keypoints (..., J, 2) from ground truth, worse where the joint is occluded."""
+    occluded = gt_vis < 0.5
+    sigma = np.where(occluded, OCCLUDED_SIGMA, VISIBLE_SIGMA)[..., None]
+    pts = gt_2d + rng.normal(size=gt_2d.shape) * sigma
+    gross = rng.random(gt_vis.shape) < np.where(occluded, OCCLUDED_GROSS, VISIBLE_GROSS)
+    angle = rng.uniform(0, 2 * np.pi, gt_vis.shape)
+    radius = rng.uniform(*GROSS_RANGE, gt_vis.shape)
+    pts[gross] += np.stack([np.cos(angle), np.sin(angle)], -1)[gross] * radius[gross, None]
+    return pts
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.image:
+        return _run_image(args)
+    if not 2 <= args.views <= 8:
+        from .errors import ConfigError
+        raise ConfigError(f"--views must be 2-8, got {args.views}", field="views")
+    import cv2
+
+    from .atomic import atomic_path, write_json, write_text
+    from .data.synthetic import sample_multiview
+    from .joints import JOINT_NAMES
+    from .metrics import visibility_metrics
+    from .pipeline import HandVisibilityPipeline
+    from .triangulation import compare_schemes
+    from .viz import draw_hands
+
+    start = time.perf_counter()
+    out = Path(args.out)
+    (out / "overlays").mkdir(parents=True, exist_ok=True)
+    pipe = HandVisibilityPipeline(model=args.model, detector=None, keypoints="none", device=args.device)
+    F, V, J = args.scenes, args.views, len(JOINT_NAMES)
+    rng = np.random.default_rng(args.seed)
+    gt_2d = np.full((F, V, J, 2), np.nan)
+    gt_vis = np.zeros((F, V, J))
+    pred_vis = np.full((F, V, J), np.nan)
+    pred_presence = np.full((F, V, J), np.nan)
+    in_view = np.zeros((F, V), bool)
+    projections = np.zeros((F, V, 3, 4))
+    joints_3d = np.zeros((F, J, 3))
+    records = []
+    for f in range(F):
+        scene = sample_multiview(np.random.default_rng([args.seed, f]), n_views=V)
+        joints_3d[f] = scene.joints_3d
+        scene_rec = {"scene": f, "is_right": bool(scene.is_right), "pose": scene.pose_name, "views": []}
+        for v, (cam, view) in enumerate(zip(scene.cameras, scene.views)):
+            projections[f, v] = cam.K @ np.hstack([cam.R, np.asarray(cam.t).reshape(3, 1)])
+            gt_2d[f, v] = view["keypoints_2d"]
+            gt_vis[f, v] = view["visibility"]
+            hands = []
+            if view["box"] is not None:
+                hands = pipe.predict_boxes(view["image"], [view["box"]], [scene.is_right])
+            if hands:
+                hand = hands[0]
+                hand.keypoints = np.asarray(view["keypoints_2d"], np.float64)  # ground truth, for drawing only
+                in_view[f, v] = True
+                pred_vis[f, v] = hand.visibility
+                if hand.presence is not None:
+                    pred_presence[f, v] = hand.presence
+            name = f"scene{f:02d}_cam{v}.png"
+            overlay = draw_hands(view["image"], hands, threshold=args.threshold)
+            with atomic_path(out / "overlays" / name) as tmp:
+                cv2.imwrite(str(tmp), overlay[..., ::-1])
+            scene_rec["views"].append({
+                "overlay": f"overlays/{name}", "box": None if view["box"] is None else np.asarray(view["box"]).tolist(),
+                "hands": [h.to_dict(args.threshold) for h in hands],
+                "gt_visibility": np.asarray(view["visibility"]).astype(int).tolist(),
+                "gt_labels": list(view["labels"])})
+        records.append(scene_rec)
+
+    # 2D keypoints from the simulated detector; views without the hand are missing (NaN).
+    detections = simulate_detections(gt_2d, gt_vis, np.random.default_rng([args.seed, 10_000]))
+    detections[~in_view] = np.nan
+    weights = np.where(in_view[..., None], pred_vis, 0.0)
+    comparison = compare_schemes(detections, projections, visibility=weights, gt_visibility=gt_vis,
+                                 gt_points_2d=gt_2d, gt_joints_3d=joints_3d, dataset="synthetic demo")
+    mask = np.broadcast_to(in_view[..., None], gt_vis.shape)
+    vm = visibility_metrics(np.nan_to_num(pred_vis[mask].reshape(-1, J)), gt_vis[mask].reshape(-1, J),
+                            threshold=args.threshold)
+    write_text(out / "triangulation.md", comparison.to_markdown())
+    write_text(out / "triangulation.csv", comparison.to_csv())
+    write_json(out / "results.json", {
+        "model": args.model, "seed": args.seed, "threshold": args.threshold,
+        "keypoints_2d_source": "simulated detector: ground truth + N(0, 2 px) visible / N(0, 12 px) and "
+                               "30% gross errors occluded", "scenes": records,
+        "visibility_metrics": {k: float(v) for k, v in vm.items() if np.isscalar(v)},
+        "triangulation": comparison.rows})
+    with atomic_path(out / "detections.npz") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, points_2d=detections, visibility=weights, gt_points_2d=gt_2d, gt_visibility=gt_vis,
+                     gt_joints_3d=joints_3d, P=projections)
+    _print_summary(comparison, vm, F, V, in_view, out, time.perf_counter() - start)
+    return 0
+
+
+def _print_summary(comparison, vm, F, V, in_view, out: Path, seconds: float) -> None:
+    print(f"handvis demo: {F} rendered scenes x {V} cameras, {int(in_view.sum())} hand views, "
+          f"{seconds:.1f} s")
+    print(f"visibility of the embedded model on these views: mAP {vm['mAP']:.3f}, F1 {vm['f1']:.3f}, "
+          f"accuracy {vm['accuracy']:.3f}")
+    print("triangulation of simulated 2D detections (errors against ground truth):")
+    cols = [("scheme", "scheme", "{}"), ("gt_mean", "reproj px (mean)", "{:.2f}"),
+            ("gt_median", "median", "{:.2f}"), ("gt_visible_mean", "visible", "{:.2f}"),
+            ("gt_occluded_mean", "occluded", "{:.2f}"), ("mpjpe_mean_mm", "MPJPE mm", "{:.1f}"),
+            ("gt_mean_change_pct", "vs unweighted", "{:+.1f}%")]
+    rows = comparison.rows
+    present = [c for c in cols if rows and c[0] in rows[0]]
+    table = [[c[1] for c in present]]
+    for r in rows:
+        table.append([c[2].format(r[c[0]]) if r.get(c[0]) is not None else "-" for c in present])
+    widths = [max(len(row[i]) for row in table) for i in range(len(present))]
+    for row in table:
+        print("  " + "  ".join(cell.rjust(w) for cell, w in zip(row, widths)))
+    print(f"wrote {out}/overlays/*.png, {out}/results.json, {out}/triangulation.md")
+
+
+def _run_image(args: argparse.Namespace) -> int:
+    from .data.base import read_image_rgb
+    from .pipeline import HandVisibilityPipeline
+    from .viz import draw_hands
+    from .atomic import atomic_path, write_json
+    from .detectors import make_detector, default_detector_kind
+    import cv2
+
+    image = read_image_rgb(args.image)
+    kind = "boxes" if args.boxes else default_detector_kind()
+    detector = make_detector(kind, boxes=args.boxes)
+    pipe = HandVisibilityPipeline(model=args.model, detector=detector, device=args.device)
+    hands = pipe(image, name=Path(args.image).name)
+    out = Path(args.out)
+    stem = Path(args.image).stem
+    with atomic_path(out / f"{stem}.png") as tmp:
+        cv2.imwrite(str(tmp), draw_hands(image, hands, threshold=args.threshold)[..., ::-1])
+    write_json(out / f"{stem}.json", {"file": str(args.image), "width": image.shape[1], "height": image.shape[0],
+                                      "detector": kind, "hands": [h.to_dict(args.threshold) for h in hands]})
+    print(f"{len(hands)} hand(s) in {args.image} (detector: {kind}); wrote {out / (stem + '.png')}")
+    for i, h in enumerate(hands):
+        print(f"  hand {i}: {'right' if h.is_right else 'left'}, visible joints "
+              f"{int((h.visibility >= args.threshold).sum())}/21")
+    return 0
