@@ -210,10 +210,15 @@ def test_mediapipe_handedness_is_swapped_for_ordinary_photos():
 
 @pytest.mark.skipif(not mediapipe_available(), reason="mediapipe (handvis[mediapipe]) is not installed")
 def test_mediapipe_finds_a_drawn_hand():
-    img = np.full((480, 640, 3), 40, np.uint8)
-    draw_hand(img, 320, 300, scale=2.0)
+    # MediaPipe finds this cartoon on a light background (not on a dark one).
+    img = np.full((480, 640, 3), 220, np.uint8)
+    box = draw_hand(img, 320, 300, scale=2.0)
     dets = make_detector("mediapipe")(img)
     assert len(dets) >= 1 and dets[0].keypoints.shape == (21, 2)
+    # The detected box overlaps the drawn hand.
+    b = dets[0].box
+    inter = max(0, min(b[2], box[2]) - max(b[0], box[0])) * max(0, min(b[3], box[3]) - max(b[1], box[1]))
+    assert inter > 0.3 * (box[2] - box[0]) * (box[3] - box[1])
 
 
 def test_missing_optional_detectors_give_install_hints(monkeypatch, tmp_path):
