@@ -329,3 +329,16 @@ def test_one_pass_tracks_mediapipe_landmarks(mp_hands, mp_net):
     size = (mp_px.max(0) - mp_px.min(0)).max()
     err = np.linalg.norm(second[0].keypoints - mp_px, axis=1).mean()
     assert err < 0.1 * size, f"one-pass landmarks {err:.1f} px from MediaPipe's (hand {size:.0f} px)"
+
+
+def test_forward_thread_count_is_restored(net, image):
+    before = torch.get_num_threads()
+    seen = []
+    addon = mpi.MediaPipeVisibility(net, num_threads=1)
+    orig = addon.net.forward_outputs
+    addon.net.forward_outputs = lambda x: seen.append(torch.get_num_threads()) or orig(x)
+    try:
+        addon(image, legacy_results([(hand_points(150, 120, 90), "Left")]))
+    finally:
+        del addon.net.forward_outputs
+    assert seen == [1] and torch.get_num_threads() == before

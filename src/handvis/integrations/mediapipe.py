@@ -43,6 +43,7 @@ forward of that network on handvis's crop gives the 21 landmarks AND the visibil
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import warnings
 from dataclasses import dataclass
@@ -59,7 +60,8 @@ from ..errors import BoxError, ConfigError, ShapeError
 from ..joints import NUM_JOINTS
 from ..pipeline import HandResult, HandVisibilityPipeline, _check_image
 
-__all__ = ["MediaPipeVisibility", "OnePassTracker", "add_visibility", "parse_results", "MediaPipeHand"]
+__all__ = ["MediaPipeVisibility", "OnePassTracker", "add_visibility", "parse_results", "MediaPipeHand",
+           "torch_threads"]
 
 LABEL_CONVENTIONS = ("selfie", "image")
 API_LABELS = {"solutions": "selfie", "tasks": "image"}  # measured with mediapipe 0.10.14, see module doc
@@ -153,11 +155,15 @@ class MediaPipeVisibility:
             ``extra["person_is_right"]``).
         box_margin: the landmark bounding box grows by this fraction of its longer side on
             each side (as ``MediaPipeHandsDetector`` does) before handvis's 1.25 crop.
+        num_threads: torch CPU threads for the forward (restored afterwards); None keeps
+            torch's setting.  1 by default: the few small crops of a frame gain nothing from
+            more threads, and on a busy CPU (or next to MediaPipe's own threads) torch's
+            multi-threaded kernels were measured 30-70x slower (benchmarks/mediapipe_addon.py).
     """
 
     def __init__(self, model: Any = "synth", *, threshold: float = 0.5, device: str = "cpu",
                  dtype: str | torch.dtype | None = None, labels: str | None = None, mirrored: bool = False,
-                 box_margin: float = 0.12, batch_size: int = 32):
+                 box_margin: float = 0.12, batch_size: int = 32, num_threads: int | None = 1):
         if labels is not None and labels not in LABEL_CONVENTIONS:
             raise ConfigError(f"labels must be one of {LABEL_CONVENTIONS} or None, got {labels!r}", field="labels")
         self.pipeline = HandVisibilityPipeline(model=_as_model(model), device=device, dtype=dtype,
@@ -167,6 +173,7 @@ class MediaPipeVisibility:
         self.labels = labels
         self.mirrored = bool(mirrored)
         self.box_margin = float(box_margin)
+        self.num_threads = num_threads
         self.has_presence: bool | None = _model_has_presence(self.net)
 
     def detections(self, image_rgb: np.ndarray, results: Any) -> tuple[list[MediaPipeHand], list[Detection]]:
@@ -201,7 +208,8 @@ class MediaPipeVisibility:
                 warnings.warn(f"MediaPipe hand {i}: {exc}; its joints are all outside the image", stacklevel=2)
                 continue
             usable.append(i)
-        predicted = self.pipeline.predict_detections([image_rgb], [[dets[i] for i in usable]])[0]
+        with torch_threads(self.num_threads):
+            predicted = self.pipeline.predict_detections([image_rgb], [[dets[i] for i in usable]])[0]
         by_index = dict(zip(usable, predicted))
         out = []
         for i, (hand, det) in enumerate(zip(hands, dets)):
@@ -217,6 +225,19 @@ class MediaPipeVisibility:
             _write(hand.landmarks, res.visibility, res.presence)
             out.append(res)
         return (results, out) if return_hands else results
+
+
+@contextlib.contextmanager
+def torch_threads(n: int | None):
+    """Run the block with ``n`` torch CPU threads (None: unchanged), then restore the old count."""
+    old = torch.get_num_threads()
+    if n is not None and n != old:
+        torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != old:
+            torch.set_num_threads(old)
 
 
 def _write(landmarks: Sequence[Any], visibility: np.ndarray, presence: np.ndarray | None) -> None:
@@ -279,13 +300,15 @@ class OnePassTracker:
             find hands; its handedness sets each track's side.
         min_hand_flag: a track ends when MediaPipe's hand-flag head falls below this.
         redetect_every: also run ``detect`` every N frames to pick up new hands (0 = never).
+        num_threads: torch CPU threads for the forward (see MediaPipeVisibility).
     """
 
     def __init__(self, model: Any = "synth", detect: Callable[[np.ndarray], Any] | None = None, *,
                  device: str = "cpu", threshold: float = 0.5, min_hand_flag: float = 0.5, redetect_every: int = 0,
-                 labels: str | None = None, mirrored: bool = False, box_margin: float = 0.12):
+                 labels: str | None = None, mirrored: bool = False, box_margin: float = 0.12,
+                 num_threads: int | None = 1):
         self.addon = MediaPipeVisibility(model, device=device, threshold=threshold, labels=labels,
-                                         mirrored=mirrored, box_margin=box_margin)
+                                         mirrored=mirrored, box_margin=box_margin, num_threads=num_threads)
         self.net = self.addon.net
         backbone = getattr(self.net, "backbone", None)
         if getattr(getattr(self.net, "config", None), "backbone", None) != "mediapipe_hand" \
@@ -334,12 +357,14 @@ class OnePassTracker:
             return []
         crops, windows = crop_hands(image_rgb, boxes, sides)
         net, wrapper = self.net, self.net.backbone
-        x = to_tensor(crops).to(net.device, net.backbone_dtype)
-        # the same input transform as MediaPipeHandWrapper.forward (ImageNet crop -> [0, 1] 224x224)
-        x = (x * wrapper.std.to(x.dtype) + wrapper.mean.to(x.dtype)).clamp(0, 1)
-        x = torch.nn.functional.interpolate(x, size=(224, 224), mode="bilinear", align_corners=False)
-        feats, heads = wrapper.model(x, return_landmarks=True)
-        outs = net.head_outputs(feats)
+        with torch_threads(self.addon.num_threads):
+            x = to_tensor(crops).to(net.device, net.backbone_dtype)
+            # the same input transform as MediaPipeHandWrapper.forward (ImageNet crop -> [0, 1] 224x224)
+            x = (x * wrapper.std.to(x.dtype) + wrapper.mean.to(x.dtype)).clamp(0, 1)
+            x = torch.nn.functional.interpolate(x, size=(224, 224), mode="bilinear", align_corners=False)
+        with torch_threads(self.addon.num_threads):
+            feats, heads = wrapper.model(x, return_landmarks=True)
+            outs = net.head_outputs(feats)
         vis = torch.sigmoid(outs["visible"].float()).cpu().numpy().astype(np.float64)
         pres = outs.get("presence")
         pres = None if pres is None else torch.sigmoid(pres.float()).cpu().numpy().astype(np.float64)
