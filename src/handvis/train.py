@@ -107,11 +107,17 @@ class Trainer:
     def save(self, folder: Path, epoch: int) -> None:
         from .weights import save_pretrained
 
-        frozen = self.cfg.model.freeze_backbone
+        from .models.backbones import BACKBONES, canonical_name
+
+        spec = BACKBONES[canonical_name(self.cfg.model.backbone)]
+        # A frozen backbone is stored by reference, unless nothing could resolve it again
+        # (e.g. a randomly initialised test backbone): then it is stored with the head.
+        resolvable = spec.bundled or spec.default_weights is not None or self.cfg.model.backbone_weights
+        include_backbone = not self.cfg.model.freeze_backbone or not resolvable
         provenance = {"experiment": to_dict(self.cfg), "epoch": epoch + 1,
                       "best_" + self.cfg.train.select_metric: self.best,
                       "last_metrics": self.history[-1] if self.history else {}}
-        save_pretrained(self.net, folder, include_backbone=not frozen, provenance=provenance)
+        save_pretrained(self.net, folder, include_backbone=include_backbone, provenance=provenance)
         state = {"epoch": epoch, "best": self.best, "optimizer": self.opt.state_dict(),
                  "scaler": self.scaler.state_dict(), "history": json.dumps(self.history)}
         with atomic_path(folder / TRAINER_STATE) as tmp:

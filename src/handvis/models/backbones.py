@@ -462,6 +462,7 @@ class BackboneSpec:
     feat_dim: int | None           # None when it depends on kwargs
     default_weights: str | None    # hub name of the default weight file
     published_head: str | None = None   # hub name of the authors' head, if any
+    bundled: bool = False          # weights ship inside handvis (no file to resolve)
 
 
 BACKBONES: dict[str, BackboneSpec] = {
@@ -473,7 +474,7 @@ BACKBONES: dict[str, BackboneSpec] = {
        for s, (_, w) in _CSPNEXT_SIZE.items()},
     **{n: BackboneSpec(lambda n=n, pretrained=True, weights=None, **kw: TorchvisionViT(n, pretrained, weights),
                        d, None) for n, (_, d, _) in _TV_VIT.items()},
-    "mediapipe_hand": BackboneSpec(build_mediapipe_hand, 1152, None),
+    "mediapipe_hand": BackboneSpec(build_mediapipe_hand, 1152, None, bundled=True),
     "tiny_cnn": BackboneSpec(build_tiny_cnn, None, None),
 }
 ALIASES = {"cspnext": "cspnext_m", "vit_b": "vit_b_16", "vit_l": "vit_l_16", "vit_h": "vit_h_14"}

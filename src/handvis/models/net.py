@@ -302,7 +302,8 @@ def _from_folder(folder: Path, backbone: str | Path | None, trust_checkpoint: bo
     else:
         ref = config.get("backbone_weights") or {}
         weights = backbone if backbone is not None else ref.get("name")
-        if weights is None and BACKBONES[mcfg.backbone].default_weights is None:
+        spec = BACKBONES[mcfg.backbone]
+        if weights is None and spec.default_weights is None and not spec.bundled:
             raise CheckpointError(f"the folder stores no backbone and '{mcfg.backbone}' has no default weights; "
                                   "pass backbone=<file>", path=folder)
         if mcfg.backbone == "wilor" and mano_mean is not None:
