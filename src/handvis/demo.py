@@ -61,12 +61,13 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--views must be 2-8, got {args.views}", field="views")
     import cv2
 
-    from .atomic import atomic_path, write_json, write_text
+    from .atomic import atomic_path, write_json
     from .data.synthetic import sample_multiview
     from .joints import JOINT_NAMES
     from .metrics import visibility_metrics
     from .pipeline import HandVisibilityPipeline
     from .triangulation import compare_schemes
+    from .triangulation.study import write_outputs
     from .viz import draw_hands
 
     start = time.perf_counter()
@@ -121,8 +122,7 @@ def run(args: argparse.Namespace) -> int:
     mask = np.broadcast_to(in_view[..., None], gt_vis.shape)
     vm = visibility_metrics(np.nan_to_num(pred_vis[mask].reshape(-1, J)), gt_vis[mask].reshape(-1, J),
                             threshold=args.threshold)
-    write_text(out / "triangulation.md", comparison.to_markdown())
-    write_text(out / "triangulation.csv", comparison.to_csv())
+    write_outputs([comparison], out, params={"scenes": F, "views": V, "seed": args.seed, "model": args.model})
     write_json(out / "results.json", {
         "model": args.model, "seed": args.seed, "threshold": args.threshold,
         "keypoints_2d_source": "simulated detector: ground truth + N(0, 2 px) visible / N(0, 12 px) and "
@@ -155,7 +155,7 @@ def _print_summary(comparison, vm, F, V, in_view, out: Path, seconds: float) -> 
     widths = [max(len(row[i]) for row in table) for i in range(len(present))]
     for row in table:
         print("  " + "  ".join(cell.rjust(w) for cell, w in zip(row, widths)))
-    print(f"wrote {out}/overlays/*.png, {out}/results.json, {out}/triangulation.md")
+    print(f"wrote {out}/overlays/*.png, {out}/results.json, {out}/triangulation.{{md,csv,json,png}}")
 
 
 def _run_image(args: argparse.Namespace) -> int:

@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         comps = [study.run_dataset(args.dataset, args.root, args.predictions, reader_kwargs=reader_kwargs, **kw)]
     else:
         comps = [study.run_predictions(args.predictions_npz, **kw)]
-    paths = study.write_outputs(comps, args.out, plot=not args.no_plot, params=vars(args))
+    paths = study.write_outputs(comps, args.out, plot=not args.no_plot, params={k: v for k, v in vars(args).items() if not k.startswith("_")})
     print(open(paths["md"]).read())
     print("wrote " + ", ".join(str(p) for p in paths.values()))
     return 0
