@@ -204,7 +204,11 @@ def test_mediapipe_handedness_is_swapped_for_ordinary_photos():
     d = detection_from_landmarks(kp, "Left", 0.8)  # MediaPipe assumes a mirrored selfie
     assert d.is_right is True and d.score == 0.8
     assert d.box[0] < 100 and d.box[2] > 200  # grown beyond the landmarks
-    assert detection_from_landmarks(kp, "Left", 0.8, mirrored=True).is_right is False
+    # In a selfie flipped for display the hand still *looks* right (the crop is not mirrored);
+    # only the person's side changes.
+    selfie = detection_from_landmarks(kp, "Left", 0.8, mirrored=True)
+    assert selfie.is_right is True and selfie.extra["person_is_right"] is False
+    assert d.extra["person_is_right"] is True
     np.testing.assert_allclose(d.keypoints, kp)
 
 

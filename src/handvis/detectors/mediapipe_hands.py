@@ -3,10 +3,10 @@
 Needs mediapipe 0.10.14..0.10.21 (the last versions with ``mp.solutions`` and the
 bundled hand models; 0.10.14 is the one that accepts numpy 2). Runs offline.
 
-Handedness: MediaPipe labels hands as if the image were a mirrored selfie, so on an
-ordinary (unmirrored) photo its "Left" is the person's right hand. With
-``mirrored=False`` (the default, for ordinary photos and videos) we swap the label;
-pass ``mirrored=True`` for selfie-camera frames that were flipped for display.
+Handedness: MediaPipe labels hands as if the image were a mirrored selfie, so its "Left"
+always looks like a right hand in the image. ``Detection.is_right`` is how the hand looks
+(it decides whether the crop is mirrored), so the label is always swapped. ``mirrored=True``
+(selfie frames flipped for display) only changes ``extra["person_is_right"]``.
 MediaPipe's 21 landmarks are already in handvis joint order (wrist, thumb..pinky).
 """
 from __future__ import annotations
@@ -88,6 +88,10 @@ def detection_from_landmarks(keypoints: np.ndarray, label: str, score: float, *,
     pad = box_margin * max(float((hi - lo).max()), 1.0)
     box = np.concatenate([lo - pad, hi + pad])
     says_right = label.lower().startswith("r")
-    is_right = says_right if mirrored else not says_right
+    # MediaPipe's label depends only on the pixels: its "Left" always *looks* like a right hand.
+    # ``is_right`` is how the hand looks (it decides the crop's mirroring); ``mirrored`` (a selfie
+    # flipped for display) only changes which of the person's hands that is.
+    is_right = not says_right
     return Detection(box=box, is_right=is_right, score=score, keypoints=kp,
-                     extra={"source": "mediapipe", "mediapipe_label": label})
+                     extra={"source": "mediapipe", "mediapipe_label": label,
+                            "person_is_right": says_right if mirrored else is_right})
