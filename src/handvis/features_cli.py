@@ -17,10 +17,13 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from .config import load_config
-    from .train import build_net, prepare_cache, resolve_device
+    import torch
+
+    from .train import build_net, init_seed, prepare_cache, resolve_device
 
     cfg = load_config(args.config, args.overrides)
     device = resolve_device(cfg.train.device)
+    torch.manual_seed(init_seed(cfg))  # as `handvis train` does, so a random-init backbone matches its cache
     net = build_net(cfg).to(device).eval()
     root = Path(cfg.train.cache_dir) if cfg.train.cache_dir else Path(cfg.out) / "features"
     for split in [s for s in args.splits.split(",") if s]:

@@ -252,11 +252,27 @@ def build_net(cfg: ExperimentConfig):
     return build_model(_model_config(cfg), backbone_weights=cfg.model.backbone_weights)
 
 
+def init_seed(cfg: ExperimentConfig) -> int:
+    """The seed a backbone is built from (``handvis extract`` and every training seed use it)."""
+    return cfg.seeds[0] if cfg.seeds else 0
+
+
+def fresh_head(net) -> None:
+    """Replace ``net.head`` with a newly initialised one (drawn from torch's global RNG)."""
+    from .models.heads import build_head
+
+    m, device = net.config, next(net.head.parameters()).device
+    net.head = build_head(m.head, in_channels=net.feat_dim, hidden_dim=m.hidden_dim, presence=m.presence).to(device)
+
+
 def build_datasets(cfg: ExperimentConfig, split: str, *, augment: bool, copy: int = 0, seed: int = 0):
     """The dataset of ``split`` (train/val/test) per the data section."""
     from .data.base import build_dataset
 
     d = cfg.data
+    if not d.root or not Path(d.root).exists():
+        raise ConfigError("data root does not exist (set data.root=/path/to/dataset)", path=d.root or None,
+                          field="data.root")
     subsets = {"train": d.train_subsets, "val": d.val_subsets, "test": d.test_subsets}[split]
     return build_dataset(d.kind, d.root, subsets=subsets, min_bbox_side=d.min_bbox_side,
                          augment=d.augment if augment else "none", seed=seed, copy=copy)
@@ -273,7 +289,7 @@ def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, devic
         backbone=cfg.model.backbone, weights_fingerprint=module_fingerprint(net.backbone),
         dataset=f"{cfg.data.kind}:{Path(cfg.data.root).resolve()}:{split}", sample_ids_sha=ids_sha(ids),
         crop={"size": 256, "expand": 1.25}, augment=cfg.data.augment if copies else "none", copies=copies,
-        seed=cfg.seeds[0] if cfg.seeds else 0, dtype=cfg.train.cache_dtype)
+        seed=init_seed(cfg), dtype=cfg.train.cache_dtype)
     if (folder / "manifest.json").exists():
         try:
             return FeatureCache(folder, expect=settings)
@@ -299,9 +315,13 @@ def run_training(cfg: ExperimentConfig, *, seed: int | None = None, progress: bo
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "config.yaml")
     device = resolve_device(cfg.train.device)
+    # The backbone is built from the experiment's init seed, not this run's: all seeds share one
+    # feature cache, so a randomly initialised backbone (the test CNN) must be the same in each.
+    torch.manual_seed(init_seed(cfg))
+    net = build_net(cfg).to(device)
     torch.manual_seed(seed)
     np.random.seed(seed)
-    net = build_net(cfg).to(device)
+    fresh_head(net)
     t = cfg.train
     cached = t.cache and cfg.model.freeze_backbone
     if cached:
