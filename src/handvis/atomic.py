@@ -53,6 +53,7 @@ def write_json(path: str | Path, obj: Any, *, indent: int | None = 2) -> None:
 
 
 def _nan_to_none(obj: Any) -> Any:
+    """NaN floats -> None, recursively (JSON has no NaN)."""
     if isinstance(obj, float) and obj != obj:
         return None
     if isinstance(obj, dict):

@@ -59,12 +59,32 @@ def _unavailable(verb, exc):
     return run
 
 
+def _verb_parser(verb: str) -> argparse.ArgumentParser:
+    """A stand-alone parser for one verb, so that its flags and positionals may be intermixed."""
+    try:
+        help_text, add_arguments, run = _load(verb)
+    except ImportError as exc:
+        p = argparse.ArgumentParser(prog=f"handvis {verb}")
+        p.set_defaults(_run=_unavailable(verb, exc), verb=verb)
+        return p
+    p = argparse.ArgumentParser(prog=f"handvis {verb}", description=help_text)
+    add_arguments(p)
+    p.set_defaults(_run=run, verb=verb)
+    return p
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    # Build only the requested verb's parser when one is named: fast and robust.
-    verbs = [argv[0]] if argv and argv[0] in VERBS else None
-    parser = build_parser(verbs)
-    args = parser.parse_args(argv)
+    if argv and argv[0] in VERBS:
+        parser = _verb_parser(argv[0])
+        try:
+            # `handvis train cfg.yaml --quiet key=value` works as well as flags first.
+            args = parser.parse_intermixed_args(argv[1:])
+        except TypeError:  # a verb whose arguments argparse cannot intermix
+            args = parser.parse_args(argv[1:])
+    else:
+        parser = build_parser()
+        args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
         parser.print_help()
         return 0

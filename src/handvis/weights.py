@@ -30,6 +30,7 @@ import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from handvis.atomic import _nan_to_none
 from typing import Any, Mapping
 
 import numpy as np
@@ -361,9 +362,12 @@ def save_pretrained(net: nn.Module, folder: str | Path, *, include_backbone: boo
     }
     folder.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", suffix=".tmp", dir=folder.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes 0700; a model folder is as readable as any other
     try:
         save_file(state, str(tmp / WEIGHTS_FILE), metadata={"format": FORMAT_NAME})
-        (tmp / CONFIG_FILE).write_text(json.dumps(config, indent=2) + "\n")
+        (tmp / CONFIG_FILE).write_text(json.dumps(_nan_to_none(config), indent=2) + "\n")  # NaN -> null: valid JSON
         if not folder.exists():
             os.replace(tmp, folder)
         else:

@@ -1,0 +1,67 @@
+"""The shipped offline model: it loads by name and scores what its model card says on held-out data."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import handvis
+from handvis.data.synth_writer import sample_spec, write_hint_sample
+from handvis.metrics import visibility_metrics
+
+ASSET = Path(handvis.__file__).parent / "assets" / "synth"
+
+
+@pytest.fixture(scope="module")
+def card():
+    return json.loads((ASSET / "config.json").read_text())["provenance"]
+
+
+def test_loads_by_name_and_is_small(card):
+    net = handvis.load_model("synth")
+    assert net.config.backbone == "mediapipe_hand" and net.config.presence
+    assert sum(p.stat().st_size for p in ASSET.iterdir()) < 10e6
+    assert card["test_metrics"]["n_samples"] > 500
+
+
+def test_reaches_the_reported_held_out_map(card, tmp_path):
+    """Re-render the first 120 held-out TEST images (each seeded by its index) and score them."""
+    data = card["data"]
+    indices = [i for i in range(data["n"]) if sample_spec(data["seed"], i, data["val_frac"], data["test_frac"])[0]
+               == "TEST"][:120]
+    for i in indices:
+        write_hint_sample(tmp_path, data["seed"], i, val_frac=data["val_frac"], test_frac=data["test_frac"])
+    ds = handvis.data.base.build_dataset("hint", tmp_path, subsets=["TEST_synth_img"], augment="none")
+    assert len(ds) == len(indices)
+    net = handvis.load_model("synth")
+    import torch
+    with torch.inference_mode():
+        x = torch.stack([torch.as_tensor(ds[i]["image"]) for i in range(len(ds))])
+        out = net.forward_outputs(x)
+    probs = torch.sigmoid(out["visible"]).numpy()
+    labels = ds.labels()
+    m = visibility_metrics(probs, labels["target"], labels["mask"])
+    reported = card["test_metrics"]["mAP"]
+    # 120 of the held-out images: the sampling noise of mAP is about 0.02.
+    assert abs(m["mAP"] - reported) < 0.05, (m["mAP"], reported)
+    prior = float(labels["target"].mean())
+    assert m["mAP"] > prior + 0.1
+
+
+def test_demo_runs_offline_and_writes_its_outputs(tmp_path):
+    out = tmp_path / "demo"
+    env = {"HANDVIS_OFFLINE": "1", "HF_HUB_OFFLINE": "1", "PATH": "/usr/bin:/bin"}
+    proc = subprocess.run([sys.executable, "-m", "handvis", "demo", "--scenes", "3", "--views", "3", "--out", str(out)],
+                          capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "visibility" in proc.stdout and "unweighted" in proc.stdout
+    assert len(list((out / "overlays").glob("*.png"))) == 9
+    results = json.loads((out / "results.json").read_text())
+    assert len(results["scenes"]) == 3 and {r["scheme"] for r in results["triangulation"]} >= {
+        "unweighted", "visibility", "oracle"}
+    for name in ("triangulation.md", "triangulation.csv", "triangulation.png", "detections.npz"):
+        assert (out / name).exists(), name
+    det = np.load(out / "detections.npz")
+    assert det["points_2d"].shape == (3, 3, 21, 2)
