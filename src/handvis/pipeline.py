@@ -117,6 +117,11 @@ class HandVisibilityPipeline:
 
             net = load_model(model, device=str(self.device), dtype=self.dtype)
         self.net = net.eval()
+        if isinstance(detector, str):  # a detector by name: 'mediapipe', 'yolo', 'whole' (or a boxes file path)
+            from .detectors import make_detector  # noqa: PLC0415
+
+            detector = (make_detector("boxes", boxes=detector) if detector.endswith(".json")
+                        else make_detector(detector, device=str(self.device)))
         self.detector = detector
         if not (keypoints in ("detector", "none", None) or callable(keypoints)):
             raise ConfigError(f"keypoints must be 'detector', 'none' or a keypoint source, got {keypoints!r}",
