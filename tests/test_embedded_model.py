@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import handvis
+from handvis.data.base import build_dataset
 from handvis.data.synth_writer import sample_spec, write_hint_sample
 from handvis.metrics import visibility_metrics
 
@@ -33,7 +34,7 @@ def test_reaches_the_reported_held_out_map(card, tmp_path):
                == "TEST"][:120]
     for i in indices:
         write_hint_sample(tmp_path, data["seed"], i, val_frac=data["val_frac"], test_frac=data["test_frac"])
-    ds = handvis.data.base.build_dataset("hint", tmp_path, subsets=["TEST_synth_img"], augment="none")
+    ds = build_dataset("hint", tmp_path, subsets=["TEST_synth_img"], augment="none")
     assert len(ds) == len(indices)
     net = handvis.load_model("synth")
     import torch

@@ -1,0 +1,79 @@
+"""Package a trained run as the embedded `synth` model, with its model-card numbers.
+
+    handvis synth --out data/synth --n 5000 --seed 0 --val-frac 0.1 --test-frac 0.15
+    handvis train configs/synth.yaml data.root=data/synth
+    python tools/ship_synth_model.py runs/synth/seed0 --data data/synth
+
+Evaluates the run's best checkpoint on the held-out TEST_synth_img split (never used for
+training or selection), breaks the errors down by the renderer's finer labels, and copies
+model.safetensors + config.json into src/handvis/assets/synth/ with the figures in
+config.json's provenance (tests/test_embedded_model.py checks them against fresh renders).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import handvis
+from handvis.atomic import write_json
+from handvis.data.base import build_dataset
+from handvis.metrics import visibility_metrics
+
+ASSET = Path(handvis.__file__).parent / "assets" / "synth"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run", help="run folder (<out>/seed<k>)")
+    ap.add_argument("--data", required=True, help="the synthetic HInt-layout folder the run was trained on")
+    ap.add_argument("--n", type=int, default=5000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--val-frac", type=float, default=0.1)
+    ap.add_argument("--test-frac", type=float, default=0.15)
+    args = ap.parse_args()
+    best = Path(args.run) / "best"
+    net = handvis.load_model(best)
+    ds = build_dataset("hint", args.data, subsets=["TEST_synth_img"], augment="none")
+    vis, pres = [], []
+    with torch.inference_mode():
+        for i in range(0, len(ds), 64):
+            x = torch.stack([torch.as_tensor(ds[j]["image"]) for j in range(i, min(i + 64, len(ds)))])
+            out = net.forward_outputs(x)
+            vis.append(torch.sigmoid(out["visible"]).numpy())
+            pres.append(torch.sigmoid(out["presence"]).numpy())
+    vis, pres = np.concatenate(vis), np.concatenate(pres)
+    labels = ds.labels()
+    m = visibility_metrics(vis, labels["target"], labels["mask"])
+    pm = visibility_metrics(pres, labels["presence"], labels["mask"])
+    # Finer labels from the renderer: how often each kind of joint is called visible (p >= 0.5).
+    kinds = np.array([json.loads(Path(r.source).read_text())["labels"] for r in ds.records])
+    called_visible = {k: float((vis[kinds == k] >= 0.5).mean()) for k in
+                      ("visible", "self_occluded", "object_occluded", "outside") if (kinds == k).any()}
+    fraction = {k: float((kinds == k).mean()) for k in called_visible}
+    test = {"n_samples": len(ds), **{k: float(m[k]) for k in ("mAP", "f1", "precision", "recall", "accuracy",
+                                                               "roc_auc", "pr_auc")},
+            "per_joint_ap": [float(a) for a in m["per_joint_ap"]], "presence_mAP": float(pm["mAP"]),
+            "presence_f1": float(pm["f1"]), "called_visible_by_label": called_visible,
+            "label_fraction": fraction, "label_prior_visible": float(labels["target"].mean())}
+    ASSET.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(best / "model.safetensors", ASSET / "model.safetensors")
+    config = json.loads((best / "config.json").read_text())
+    prov = config.get("provenance", {})
+    config["provenance"] = {
+        "trained_with": "handvis train configs/synth.yaml (see tools/ship_synth_model.py)",
+        "data": {"generator": "handvis synth", "n": args.n, "seed": args.seed, "val_frac": args.val_frac,
+                 "test_frac": args.test_frac, "size": 256},
+        "epoch": prov.get("epoch"), "best_val_mAP": prov.get("best_mAP"),
+        "test_metrics": test,
+    }
+    write_json(ASSET / "config.json", config)
+    print(json.dumps(test, indent=1))
+
+
+if __name__ == "__main__":
+    main()
