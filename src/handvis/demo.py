@@ -31,7 +31,7 @@ VISIBLE_GROSS, OCCLUDED_GROSS, GROSS_RANGE = 0.02, 0.30, (25.0, 70.0)
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="handvis-demo", help="output folder (default: ./handvis-demo)")
-    p.add_argument("--scenes", type=int, default=12, help="number of rendered multi-view scenes")
+    p.add_argument("--scenes", type=int, default=24, help="number of rendered multi-view scenes")
     p.add_argument("--views", type=int, default=6, help="cameras per scene (2-8)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--model", default="synth", help="model name or folder (default: the embedded 'synth')")
