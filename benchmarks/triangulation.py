@@ -85,7 +85,8 @@ def main() -> None:
                 cams = [ACamera(matrix=c.K, rvec=__import__("cv2").Rodrigues(c.R)[0].ravel(), tvec=c.t,
                                 dist=np.zeros(5)) for c in rig]
                 group = CameraGroup(cams)
-                Xa, t_a = timed(lambda: group.triangulate(pts, undistort=False))
+                # aniposelib triangulates normalised points with [R|t]; undistort=True maps pixels through K^-1.
+                Xa, t_a = timed(lambda: group.triangulate(pts, undistort=True))
                 ref_unw = triangulate(pts, P).points_3d
                 line += f" | {N / t_a:>13.0f} {np.nanmax(np.abs(Xa - ref_unw)) * 1000:>13.2e}"
             print(line, flush=True)
