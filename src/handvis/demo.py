@@ -155,7 +155,8 @@ def _print_summary(comparison, vm, F, V, in_view, out: Path, seconds: float) -> 
     widths = [max(len(row[i]) for row in table) for i in range(len(present))]
     for row in table:
         print("  " + "  ".join(cell.rjust(w) for cell, w in zip(row, widths)))
-    print(f"wrote {out}/overlays/*.png, {out}/results.json, {out}/triangulation.{{md,csv,json,png}}")
+    tables = "md,csv,json,png" if (out / "triangulation.png").exists() else "md,csv,json"
+    print(f"wrote {out}/overlays/*.png, {out}/results.json, {out}/triangulation.{{{tables}}}")
 
 
 def _run_image(args: argparse.Namespace) -> int:
