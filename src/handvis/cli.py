@@ -25,6 +25,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "download": ("handvis.weights_cli", "download"),
     "convert": ("handvis.weights_cli", "convert"),
     "serve": ("handvis.serve_cli", ""),
+    "export": ("handvis.export", ""),
 }
 
 

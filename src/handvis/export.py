@@ -1,0 +1,106 @@
+"""`handvis export`: a model as a self-contained file for deployment without handvis.
+
+Formats:
+- ``torchscript``: ``torch.jit.trace`` of the whole network (crop tensor in, logits out); load it with
+  ``torch.jit.load`` anywhere PyTorch runs (C++ too).
+- ``pt2``: ``torch.export`` program (``torch.export.load``), the format PyTorch's compilers take.
+- ``onnx``: for ONNX Runtime, TensorRT, OpenVINO (needs the ``onnx`` package).
+
+Every format takes the (B, 3, 256, 256) ImageNet-normalised RGB crop of ``handvis.crop``
+(left hands mirrored) and returns visibility logits (B, 21), plus presence logits (B, 21) when the
+model has that output. The export is checked against the eager model before it is written.
+"""
+from __future__ import annotations
+
+import argparse
+import warnings
+from pathlib import Path
+
+import torch
+
+from .atomic import atomic_path
+from .errors import ConfigError, HandvisError
+
+HELP = "export a model to TorchScript, torch.export (.pt2) or ONNX, checked against the eager model"
+FORMATS = ("torchscript", "pt2", "onnx")
+
+
+class _Exportable(torch.nn.Module):
+    """The network as a plain function of the crop tensor: logits (B, 21)[, presence (B, 21)]."""
+
+    def __init__(self, net):
+        super().__init__()
+        self.net = net
+        self.presence = bool(getattr(net.config, "presence", False))
+
+    def forward(self, x: torch.Tensor):
+        out = self.net.forward_outputs(x)
+        return (out["visible"], out["presence"]) if self.presence else out["visible"]
+
+
+def export_model(net, path: str | Path, fmt: str = "pt2", *, batch: int = 2, atol: float = 1e-4) -> Path:
+    """Write ``net`` to ``path`` in ``fmt``; raise if the exported model disagrees with the eager one."""
+    if fmt not in FORMATS:
+        raise ConfigError(f"unknown format {fmt!r}; choose one of {FORMATS}", field="format")
+    module = _Exportable(net.eval()).eval()
+    example = torch.randn(batch, 3, 256, 256, generator=torch.Generator().manual_seed(0))
+    with torch.inference_mode():
+        expected = module(example)
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        if fmt == "torchscript":
+            with torch.no_grad(), warnings.catch_warnings():
+                # Shape checks inside the network become constants: right for fixed 256x256 crops.
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)
+                traced = torch.jit.trace(module, example, check_trace=False)
+            traced.save(str(tmp))
+            got = torch.jit.load(str(tmp))(example)
+        elif fmt == "pt2":
+            batch_dim = torch.export.Dim("batch", min=1, max=4096)
+            program = torch.export.export(module, (example,), dynamic_shapes={"x": {0: batch_dim}})
+            torch.export.save(program, str(tmp))
+            got = torch.export.load(str(tmp)).module()(example)
+        else:
+            try:
+                import onnx  # noqa: F401
+            except ImportError:
+                raise HandvisError("ONNX export needs the onnx package: pip install onnx") from None
+            names = ["visibility_logits"] + (["presence_logits"] if module.presence else [])
+            torch.onnx.export(module, (example,), str(tmp), input_names=["crops"], output_names=names,
+                              dynamic_axes={"crops": {0: "batch"}, **{n: {0: "batch"} for n in names}})
+            got = None  # checked by onnxruntime when installed (below)
+            try:
+                import onnxruntime as ort
+            except ImportError:
+                pass
+            else:
+                sess = ort.InferenceSession(str(tmp), providers=["CPUExecutionProvider"])
+                outs = sess.run(None, {"crops": example.numpy()})
+                got = tuple(torch.from_numpy(o) for o in outs) if module.presence else torch.from_numpy(outs[0])
+        if got is not None:
+            exp = expected if isinstance(expected, tuple) else (expected,)
+            out = got if isinstance(got, tuple) else (got,)
+            err = max(float((a - b).detach().abs().max()) for a, b in zip(exp, out))
+            if err > atol:
+                raise HandvisError(f"the exported model differs from the eager one by {err:.2e} (> {atol})",
+                                   path=path)
+    return path
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("model", help="model name ('synth', 'wilor', ...) or folder")
+    p.add_argument("--format", default="pt2", choices=FORMATS, help="pt2 (torch.export; default), torchscript (deprecated by PyTorch), onnx")
+    p.add_argument("--out", default=None, help="output file (default: <model>.<ext> in the current folder)")
+    p.add_argument("--trust-checkpoint", action="store_true", help="allow full unpickling of .pt checkpoints")
+
+
+def run(args: argparse.Namespace) -> int:
+    from .models.net import load_model
+
+    net = load_model(args.model, trust_checkpoint=args.trust_checkpoint)
+    ext = {"torchscript": ".torchscript.pt", "pt2": ".pt2", "onnx": ".onnx"}[args.format]
+    out = Path(args.out) if args.out else Path(Path(args.model).name + ext)
+    export_model(net, out, args.format)
+    print(f"wrote {out} ({args.format}; input (B, 3, 256, 256) normalised crops -> logits (B, 21)"
+          f"{' and presence logits (B, 21)' if net.config.presence else ''})")
+    return 0
