@@ -38,7 +38,8 @@ def __getattr__(name: str):
         value = getattr(importlib.import_module(_EXPORTS[name]), name)
         globals()[name] = value
         return value
-    if name in ("metrics", "crop", "joints", "triangulation", "pipeline", "models", "weights", "errors"):
+    if name in ("metrics", "crop", "joints", "triangulation", "pipeline", "models", "weights", "errors",
+                "integrations", "data"):
         return importlib.import_module(f"handvis.{name}")
     raise AttributeError(f"module 'handvis' has no attribute {name!r}")
 
