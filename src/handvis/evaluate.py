@@ -131,8 +131,10 @@ def metrics_table(result: dict[str, dict[str, SubsetPredictions]], *, threshold:
             "threshold_sweep": sweeps}
 
 
-def _fmt(mean: float, std: float) -> str:
-    return "nan" if mean != mean else f"{mean:.3f} ± {std:.3f}"
+def _fmt(mean: float, std: float, with_std: bool = True) -> str:
+    if mean != mean:
+        return "nan"
+    return f"{mean:.3f} ± {std:.3f}" if with_std else f"{mean:.3f}"
 
 
 def write_tables(table: dict[str, Any], out: Path, name: str = "metrics") -> list[Path]:
@@ -146,12 +148,14 @@ def write_tables(table: dict[str, Any], out: Path, name: str = "metrics") -> lis
         for subset, row in rows.items():
             w.writerow([model, subset, row["n_samples"], *(f"{row[k]:.6f}" for k in SCALAR_KEYS)])
     write_text(out / f"{name}.csv", buf.getvalue())
-    lines = [f"Models: {', '.join(table['models'])} (mean ± std over {len(table['models'])}); "
+    over = f"mean ± std over {len(table['models'])}" if len(table["models"]) > 1 else "one model"
+    lines = [f"Models: {', '.join(table['models'])} ({over}); "
              f"F1/precision/recall/accuracy at threshold {table['threshold']}.", "",
              "| subset | n | " + " | ".join(SCALAR_KEYS) + " |", "|---" * (len(SCALAR_KEYS) + 2) + "|"]
     for subset, agg in table["aggregate"].items():
         lines.append(f"| {subset} | {agg['n_samples']} | " +
-                     " | ".join(_fmt(agg[k]["mean"], agg[k]["std"]) for k in SCALAR_KEYS) + " |")
+                     " | ".join(_fmt(agg[k]["mean"], agg[k]["std"], len(table["models"]) > 1)
+                                for k in SCALAR_KEYS) + " |")
     write_text(out / f"{name}.md", "\n".join(lines) + "\n")
     return [out / f"{name}.{ext}" for ext in ("json", "csv", "md")]
 
