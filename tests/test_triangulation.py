@@ -319,3 +319,14 @@ def test_cli_simulate_and_predictions(tmp_path, bench):
     from handvis.errors import ConfigError
     with pytest.raises(ConfigError):
         cli.run(parser.parse_args([str(npz), "--simulate", "3", "--out", str(out2)]))
+
+
+def test_aniposelib_camera_order(real_rig):
+    """Views come in aniposelib's order (CameraGroup.load sorts table names as strings), so a
+    (C, N, 2) array made for aniposelib triangulates view by view with the same cameras."""
+    import tomllib
+
+    data = tomllib.loads(CALIB.read_text())
+    names = [c.name for c in real_rig]
+    assert names[:3] == [data["cam_0"]["name"], data["cam_1"]["name"], data["cam_10"]["name"]]
+    assert names[-1] == data["cam_9"]["name"] and len(names) == 12

@@ -272,7 +272,11 @@ class CameraRig:
 
     @classmethod
     def from_aniposelib_toml(cls, path: str | Path) -> "CameraRig":
-        """Rig from an aniposelib/anipose calibration TOML (Rodrigues rotation, translation, matrix, ...)."""
+        """Rig from an aniposelib/anipose calibration TOML (Rodrigues rotation, translation, matrix, ...).
+
+        Cameras come in aniposelib's order (table names sorted as strings); ``[c.name for c in rig]``
+        lists them.
+        """
         import tomllib
 
         path = Path(path)
@@ -283,7 +287,9 @@ class CameraRig:
         except tomllib.TOMLDecodeError as exc:
             raise CalibrationError(f"not valid TOML ({exc})", path=path) from None
         cams = []
-        for key in sorted((k for k in data if k.startswith("cam_")), key=lambda k: int(k[4:]) if k[4:].isdigit() else 0):
+        # Camera order = aniposelib's (CameraGroup.load sorts the table names as strings: cam_0, cam_1,
+        # cam_10, cam_11, cam_2, ...), so 2D arrays made for aniposelib line up view by view.
+        for key in sorted(k for k in data if k.startswith("cam_")):
             entry = data[key]
             name = str(entry.get("name", key))
             for fld in ("matrix", "rotation", "translation"):
