@@ -40,6 +40,7 @@ class DataConfig:
 class ModelSection:
     backbone: str = "wilor"
     backbone_weights: str | None = None   # a file or a registered name; None = the backbone's default
+    pretrained: bool = True             # false: a randomly initialised backbone (stored with the head)
     head: str = "gau"                   # gau | no_gau | kim
     hidden_dim: int = 256
     dropout: float = 0.1

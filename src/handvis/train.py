@@ -112,7 +112,8 @@ class Trainer:
         spec = BACKBONES[canonical_name(self.cfg.model.backbone)]
         # A frozen backbone is stored by reference, unless nothing could resolve it again
         # (e.g. a randomly initialised test backbone): then it is stored with the head.
-        resolvable = spec.bundled or spec.default_weights is not None or self.cfg.model.backbone_weights
+        resolvable = self.cfg.model.pretrained and (
+            spec.bundled or spec.default_weights is not None or self.cfg.model.backbone_weights)
         include_backbone = not self.cfg.model.freeze_backbone or not resolvable
         provenance = {"experiment": to_dict(self.cfg), "epoch": epoch + 1,
                       "best_" + self.cfg.train.select_metric: self.best,
@@ -249,7 +250,11 @@ def build_net(cfg: ExperimentConfig):
     """The network of an experiment: pretrained backbone (from ``model.backbone_weights``) + a fresh head."""
     from .models.net import build_model
 
-    return build_model(_model_config(cfg), backbone_weights=cfg.model.backbone_weights)
+    try:
+        return build_model(_model_config(cfg), pretrained=cfg.model.pretrained,
+                           backbone_weights=cfg.model.backbone_weights)
+    except ValueError as exc:  # e.g. a backbone that cannot be built without its weights
+        raise ConfigError(str(exc), field="model.backbone") from None
 
 
 def init_seed(cfg: ExperimentConfig) -> int:
