@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+import handvis
 from handvis.config import load_config
 from handvis.errors import CacheMismatchError
 from handvis.train import Trainer, lr_factor, run_training
@@ -153,3 +154,22 @@ def test_cached_features_equal_backbone_output(task, tmp_path):
         ref = net.features(x)
     np.testing.assert_allclose(cache.features(np.arange(4)).numpy(), ref.numpy(), rtol=2e-3, atol=2e-3)
     assert list(cache.ids[:4]) == [ds[i]["meta"]["id"] for i in range(4)]
+
+
+def test_on_the_fly_training_updates_and_saves_the_backbone(task, tmp_path):
+    """The fine-tuned-backbone row trains without a cache: backbone weights change and are saved."""
+    from safetensors.torch import load_file
+
+    from handvis.train import build_net, init_seed
+
+    cfg = config(task, tmp_path / "ft", "train.epochs=1", "train.cache=false", "model.freeze_backbone=false",
+                 "model.pretrained=false", "data.augment=hint")
+    torch.manual_seed(init_seed(cfg))
+    before = {k: v.clone() for k, v in build_net(cfg).backbone.state_dict().items()}
+    run = run_training(cfg, seed=0, progress=False)
+    saved = load_file(run / "last" / "model.safetensors")
+    bb = {k[len("backbone."):]: v for k, v in saved.items() if k.startswith("backbone.")}
+    assert bb.keys() == before.keys()
+    assert any(not torch.equal(bb[k], before[k]) for k in bb), "the backbone did not train"
+    assert not (tmp_path / "ft" / "features").exists()
+    assert not handvis.load_model(run / "last").config.freeze_backbone
