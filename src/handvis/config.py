@@ -153,15 +153,34 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
     return data
 
 
+BUNDLED_CONFIGS = Path(__file__).resolve().parent / "configs"
+
+
+def resolve_config_path(path: str | Path) -> Path:
+    """A config file, or a bundled config by name: ``table1/ours`` or ``configs/table1/ours.yaml``.
+
+    The paper's configs ship inside the package, so ``pip install handvis`` users can run
+    ``handvis train table1/ours data.root=...`` without the repository.
+    """
+    p = Path(path)
+    if p.is_file():
+        return p
+    name = p.as_posix()
+    name = name[len("configs/"):] if name.startswith("configs/") else name
+    bundled = BUNDLED_CONFIGS / (name if name.endswith((".yaml", ".yml")) else name + ".yaml")
+    if bundled.is_file():
+        return bundled
+    known = sorted(str(q.relative_to(BUNDLED_CONFIGS).with_suffix("")) for q in BUNDLED_CONFIGS.rglob("*.yaml"))
+    raise ConfigError(f"config file not found (bundled configs: {', '.join(known)})", path=p)
+
+
 def load_config(path: str | Path | None, overrides: list[str] | None = None) -> ExperimentConfig:
     """Read a YAML experiment config (or the defaults when ``path`` is None) and apply overrides."""
     data: dict[str, Any] = {}
     source = "<defaults>"
     if path is not None:
-        path = Path(path)
+        path = resolve_config_path(path)
         source = str(path)
-        if not path.is_file():
-            raise ConfigError("config file not found", path=path)
         data = _read_yaml_with_base(path)
     apply_overrides(data, overrides or [])
     return from_dict(ExperimentConfig, data, source=source)
