@@ -21,36 +21,16 @@ import yaml
 
 sklearn_metrics = pytest.importorskip("sklearn.metrics")
 
-GROUP = np.array([0] + [1 + (j - 1) // 4 for j in range(1, 21)])   # wrist, then 4 joints per finger
-CELLS = [(r, c) for r in range(3) for c in range(2)]
-COLOURS = [(255, 40, 40), (40, 255, 40), (40, 40, 255), (255, 255, 40), (255, 40, 255), (40, 255, 255)]
+from colour_task import write_task  # noqa: E402
+
 SIZES = {"TRAIN_gen_img": 128, "VAL_gen_img": 32, "TEST_gen_img": 32}
 COPIES = 1          # augmented feature copies of each training sample
 EPOCHS = 4
 
 
 def write_subset(root: Path, subset: str, n: int, seed: int) -> None:
-    rng = np.random.default_rng(seed)
+    write_task(root, subset, n, seed, list_every=5)  # the HInt JSON may also be a one-element list
     folder = root / subset
-    folder.mkdir(parents=True)
-    for i in range(n):
-        img = rng.integers(0, 60, (128, 128, 3), dtype=np.uint8)
-        x0, y0, x1, y1 = 34, 14, 94, 114
-        on = rng.random(len(CELLS)) < 0.5
-        for g, (r, c) in enumerate(CELLS):
-            if on[g]:
-                cx, cy = x0 + 15 + 30 * c, y0 + 17 + 33 * r
-                img[cy - 12:cy + 12, cx - 10:cx + 10] = COLOURS[g]
-        side = "r" if i % 2 == 0 else "l"
-        if side == "l":  # the crop mirrors left hands; mirror the picture so labels keep their cells
-            img = np.ascontiguousarray(img[:, ::-1])
-            x0, x1 = 128 - x1, 128 - x0
-        base = f"{i:04d}_{side}"
-        cv2.imwrite(str(folder / f"{base}.jpg"), img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
-        ann = {"keypoints": [[0.0, 0.0]] * 21, "bbox": [x0, y0, x1, y1],
-               "occlusion": [int(not v) for v in on[GROUP]], "existence": [1] * 21}
-        # The HInt JSON may also be a one-element list.
-        (folder / f"{base}.json").write_text(json.dumps([ann] if i % 5 == 0 else ann))
     # Broken entries that every command must skip: no image, unparseable, a box under 20 px.
     good = json.loads((folder / "0000_r.json").read_text())
     good = good[0] if isinstance(good, list) else good
