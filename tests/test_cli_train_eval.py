@@ -4,7 +4,7 @@ Every command runs as a subprocess (``python -m handvis ...``) on a small genera
 task in the real HInt layout, with a few broken entries mixed in. The metrics that
 `evaluate` reports are recomputed here with scikit-learn from its saved predictions.
 
-The task (as in test_train.py): joint j is 'visible' iff a square of its finger's
+The task (tests/colour_task.py): joint j is 'visible' iff a square of its finger's
 colour is inside the hand box. The published head pools over space without position
 terms, so labels are tied to colours, not to where things are in the crop.
 """
