@@ -353,3 +353,25 @@ def test_pipeline_on_rendered_hands_with_keypoints(tmp_path):
         inside = [(int(round(x)), int(round(y))) for x, y in s.keypoints_2d if 0 <= x < 159.5 and 0 <= y < 159.5]
         changed = [not np.array_equal(out[y, x], s.image[y, x]) for x, y in inside]
         assert inside and all(changed)
+
+
+@pytest.mark.parametrize("kind", ["boxes", "mediapipe"])
+def test_embedded_model_with_each_installed_detector(kind, tmp_path):
+    """The shipped offline model behind every detector that is installed here."""
+    if kind == "mediapipe" and not mediapipe_available():
+        pytest.skip("mediapipe (handvis[mediapipe]) is not installed")
+    img = np.full((480, 640, 3), 220, np.uint8)
+    box = draw_hand(img, 320, 300, scale=2.0)
+    if kind == "boxes":
+        path = tmp_path / "boxes.json"
+        path.write_text(json.dumps({"frame.png": [{"box": box.tolist(), "is_right": True}]}))
+        detector = make_detector("boxes", boxes=path)
+    else:
+        detector = make_detector("mediapipe")
+    hands = HandVisibilityPipeline(model="synth", detector=detector)(img, name="frame.png")
+    assert len(hands) == 1
+    hand = hands[0]
+    assert hand.visibility.shape == (21,) and hand.presence.shape == (21,)
+    assert np.all((hand.visibility >= 0) & (hand.visibility <= 1)) and np.all(np.isfinite(hand.presence))
+    d = hand.to_dict(0.5)
+    assert len(d["visibility"]) == 21 and len(d["presence"]) == 21
