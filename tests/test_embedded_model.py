@@ -27,28 +27,53 @@ def test_loads_by_name_and_is_small(card):
     assert card["test_metrics"]["n_samples"] > 500
 
 
-def test_reaches_the_reported_held_out_map(card, tmp_path):
-    """Re-render the first 120 held-out TEST images (each seeded by its index) and score them."""
+@pytest.fixture(scope="module")
+def held_out(card, tmp_path_factory):
+    """The first 120 held-out TEST images, re-rendered (each sample is seeded by its index)."""
     data = card["data"]
+    root = tmp_path_factory.mktemp("synth")
     indices = [i for i in range(data["n"]) if sample_spec(data["seed"], i, data["val_frac"], data["test_frac"])[0]
                == "TEST"][:120]
     for i in indices:
-        write_hint_sample(tmp_path, data["seed"], i, val_frac=data["val_frac"], test_frac=data["test_frac"])
-    ds = build_dataset("hint", tmp_path, subsets=["TEST_synth_img"], augment="none")
+        write_hint_sample(root, data["seed"], i, val_frac=data["val_frac"], test_frac=data["test_frac"])
+    ds = build_dataset("hint", root, subsets=["TEST_synth_img"], augment="none")
     assert len(ds) == len(indices)
-    net = handvis.load_model("synth")
+    return ds
+
+
+def test_reaches_the_reported_held_out_map(card, held_out):
     import torch
+
+    net = handvis.load_model("synth")
     with torch.inference_mode():
-        x = torch.stack([torch.as_tensor(ds[i]["image"]) for i in range(len(ds))])
+        x = torch.stack([torch.as_tensor(held_out[i]["image"]) for i in range(len(held_out))])
         out = net.forward_outputs(x)
     probs = torch.sigmoid(out["visible"]).numpy()
-    labels = ds.labels()
+    labels = held_out.labels()
     m = visibility_metrics(probs, labels["target"], labels["mask"])
     reported = card["test_metrics"]["mAP"]
     # 120 of the held-out images: the sampling noise of mAP is about 0.02.
     assert abs(m["mAP"] - reported) < 0.05, (m["mAP"], reported)
     prior = float(labels["target"].mean())
     assert m["mAP"] > prior + 0.1
+
+
+def test_evaluation_reports_visible_and_presence(held_out):
+    """Both outputs are evaluated; 'visible' keeps the paper's meaning (occluded or outside = 0)."""
+    from sklearn.metrics import average_precision_score
+
+    from handvis.evaluate import metrics_table, predict_subsets
+
+    result = predict_subsets({"synth": handvis.load_model("synth")}, {"TEST": held_out}, progress=False)
+    pred = result["synth"]["TEST"]
+    labels = held_out.labels()
+    assert np.array_equal(pred.target, labels["target"]) and np.array_equal(pred.presence_target, labels["presence"])
+    assert np.all(pred.target <= pred.presence_target)   # a joint outside the image is never visible
+    row = metrics_table(result)["per_model"]["synth"]["TEST"]
+    aps = [average_precision_score(pred.presence_target[:, j], pred.presence[:, j])
+           for j in range(21) if 0 < pred.presence_target[:, j].sum() < len(pred.ids)]
+    assert aps and row["presence_mAP"] == pytest.approx(float(np.mean(aps)), abs=1e-9)
+    assert 0 < row["mAP"] < 1
 
 
 def test_demo_runs_offline_and_writes_its_outputs(tmp_path):

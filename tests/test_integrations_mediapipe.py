@@ -342,3 +342,19 @@ def test_forward_thread_count_is_restored(net, image):
     finally:
         del addon.net.forward_outputs
     assert seen == [1] and torch.get_num_threads() == before
+
+
+def test_hand_partly_outside_and_results_from_another_image_size(net, image):
+    """Landmarks past the border still get a box and values; normalised landmarks from a frame of
+    another size are placed by the size of the image given, and a non-image is a clear error."""
+    pts = hand_points(W - 10, H / 2, 90)                      # about half the hand is off the right edge
+    res = legacy_results([(pts, "Left")])
+    _, hands = mpi.MediaPipeVisibility(net)(image, res, return_hands=True)
+    vis, pres = filled(res.multi_hand_landmarks[0].landmark)
+    assert hands[0].box[2] > W and np.all((vis > 0) & (vis < 1)) and np.all((pres > 0) & (pres < 1))
+    small = np.ascontiguousarray(image[: H // 2, : W // 2])   # the same normalised results on a smaller image
+    _, hands_small = mpi.MediaPipeVisibility(net)(small, legacy_results([(hand_points(150, 120, 90), "Left")]),
+                                                  return_hands=True)
+    np.testing.assert_allclose(hands_small[0].box, landmark_box(hand_points(150, 120, 90)) / 2, atol=1e-3)
+    with pytest.raises((ConfigError, ShapeError)):
+        mpi.MediaPipeVisibility(net)(image[..., 0], res)
