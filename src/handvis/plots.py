@@ -57,14 +57,19 @@ def vis_color(v: float) -> tuple[int, int, int]:
     return int((1 - v) * 255), int(v * 255), 50
 
 
+def _two_class_pairs(curves: Curves):
+    """(name, scores, labels) of the valid pairs of each entry that has both classes (a curve needs both)."""
+    for name, (probs, targets, mask) in curves.items():
+        p, t = M.valid_pairs(probs, targets, mask)
+        if t.any() and not t.all():
+            yield name, p, t
+
+
 def plot_pr_curves(curves: Curves, path: str | Path, title: str = "Precision-recall (micro)") -> Path:
     """Micro precision-recall curve per entry of ``curves``; the legend gives each one's AP."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=FIGSIZE)
-    for name, (probs, targets, mask) in curves.items():
-        p, t = M.valid_pairs(probs, targets, mask)
-        if t.all() or not t.any():
-            continue
+    for name, p, t in _two_class_pairs(curves):
         precision, recall, _ = M.precision_recall_curve(p, t)
         precision, recall = thin(precision, recall)
         ax.step(recall, precision, where="post", label=f"{name} (AP {M.average_precision(p, t):.3f})")
@@ -78,10 +83,7 @@ def plot_roc_curves(curves: Curves, path: str | Path, title: str = "ROC (micro)"
     """Micro ROC curve per entry of ``curves``; the legend gives each one's AUC."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=FIGSIZE)
-    for name, (probs, targets, mask) in curves.items():
-        p, t = M.valid_pairs(probs, targets, mask)
-        if t.all() or not t.any():
-            continue
+    for name, p, t in _two_class_pairs(curves):
         fpr, tpr, _ = M.roc_curve(p, t)
         fpr, tpr = thin(fpr, tpr)
         ax.plot(fpr, tpr, label=f"{name} (AUC {M.roc_auc(p, t):.3f})")
