@@ -27,8 +27,7 @@ from tqdm.auto import tqdm
 from .atomic import atomic_path, write_json, write_text
 from .errors import HandvisError
 from .features import module_fingerprint
-
-SCALAR_KEYS = ("mAP", "f1", "precision", "recall", "accuracy", "roc_auc", "pr_auc")
+from .metrics import METRIC_KEYS as SCALAR_KEYS  # one list of headline metrics
 
 
 @dataclass

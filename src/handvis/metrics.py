@@ -9,7 +9,11 @@ The definitions follow the published Hand Visibility Detector evaluation
 - mAP: per joint, the average precision of its valid entries; a joint with fewer
   than 2 valid entries or a single class is skipped; the mean of the rest, NaN if none;
 - roc_auc / pr_auc: ROC-AUC and average precision of the flattened valid pairs,
-  NaN when only one class is present.
+  NaN when only one class is present;
+- within_hand_auc: the ROC-AUC of each hand's own valid joints, averaged over the
+  hands that have both classes (NaN if none). mAP and the pooled ROC-AUC mostly
+  reward telling hands apart (a hard hand scores lower everywhere); this one asks
+  whether the model knows *which* joints of a hand are hidden.
 
 Average precision and ROC-AUC are computed exactly as scikit-learn's
 ``average_precision_score`` (step-wise sum ``sum_k (R_k - R_{k-1}) P_k`` over
@@ -27,7 +31,7 @@ import numpy as np
 from .errors import ShapeError
 
 DEFAULT_THRESHOLDS = np.arange(0.1, 0.91, 0.05)
-METRIC_KEYS = ("mAP", "f1", "precision", "recall", "accuracy", "roc_auc", "pr_auc")
+METRIC_KEYS = ("mAP", "f1", "precision", "recall", "accuracy", "roc_auc", "pr_auc", "within_hand_auc")
 
 
 # ---------------------------------------------------------------- binary curves
@@ -163,6 +167,20 @@ def per_joint_ap(probs, targets, mask=None) -> np.ndarray:
     return out
 
 
+def within_hand_auc(probs, targets, mask=None) -> tuple[float, int]:
+    """(mean ROC-AUC over hands with both classes among their valid joints, number of such hands).
+
+    probs, targets, mask: (N, J). NaN and 0 when no hand has both classes.
+    """
+    p, t, valid = _prepare(probs, targets, mask)
+    aucs = []
+    for i in range(p.shape[0]):
+        ti = t[i, valid[i]]
+        if ti.any() and not ti.all():
+            aucs.append(roc_auc(p[i, valid[i]], ti))
+    return (float(np.mean(aucs)) if aucs else float("nan")), len(aucs)
+
+
 def visibility_metrics(probs, targets, mask=None, threshold: float = 0.5) -> dict:
     """All headline metrics of the paper for one set of predictions.
 
@@ -172,8 +190,9 @@ def visibility_metrics(probs, targets, mask=None, threshold: float = 0.5) -> dic
         mask: (N, J) 1 = label valid (None: all valid).
         threshold: binarisation threshold for accuracy / precision / recall / f1.
     Returns:
-        dict with floats ``mAP, f1, precision, recall, accuracy, roc_auc, pr_auc``,
-        ``per_joint_ap`` (J,) and ``n`` (the number of samples N).
+        dict with floats ``mAP, f1, precision, recall, accuracy, roc_auc, pr_auc,
+        within_hand_auc``, ``n_within_hand`` (hands with both classes), ``per_joint_ap`` (J,)
+        and ``n`` (the number of samples N).
     """
     p, t, valid = _prepare(probs, targets, mask)
     pv, tv = p[valid], t[valid]
@@ -182,11 +201,14 @@ def visibility_metrics(probs, targets, mask=None, threshold: float = 0.5) -> dic
     ap = per_joint_ap(p, t, valid)
     finite = ap[np.isfinite(ap)]
     two_classes = tv.any() and not tv.all()
+    within, n_within = within_hand_auc(p, t, valid)
     return {
         "mAP": float(finite.mean()) if finite.size else float("nan"),
         **prf,
         "roc_auc": roc_auc(pv, tv) if two_classes else float("nan"),
         "pr_auc": average_precision(pv, tv) if two_classes else float("nan"),
+        "within_hand_auc": within,
+        "n_within_hand": n_within,
         "per_joint_ap": ap,
         "n": int(p.shape[0]),
     }

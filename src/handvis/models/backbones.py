@@ -430,6 +430,12 @@ def build_mediapipe_hand(*, pretrained: bool = True, weights: str | Path | None 
     return MediaPipeHandWrapper(mod.load_mediapipe_hand_backbone(assets=weights))
 
 
+def _build_mediapipe_joints(**kwargs) -> nn.Module:
+    from handvis.models.joint_tokens import build_mediapipe_joints
+
+    return build_mediapipe_joints(**kwargs)
+
+
 class TinyCNN(nn.Module):
     """A small random CNN for tests: (B,3,H,W) -> (B, C, H/32, W/32). Never a real model."""
 
@@ -475,6 +481,8 @@ BACKBONES: dict[str, BackboneSpec] = {
     **{n: BackboneSpec(lambda n=n, pretrained=True, weights=None, **kw: TorchvisionViT(n, pretrained, weights),
                        d, None) for n, (_, d, _) in _TV_VIT.items()},
     "mediapipe_hand": BackboneSpec(build_mediapipe_hand, 1152, None, bundled=True),
+    # per-joint tokens (B, C, 21, 1); C is 378, or 34 with local=False
+    "mediapipe_joints": BackboneSpec(_build_mediapipe_joints, None, None, bundled=True),
     "tiny_cnn": BackboneSpec(build_tiny_cnn, None, None),
 }
 ALIASES = {"cspnext": "cspnext_m", "vit_b": "vit_b_16", "vit_l": "vit_l_16", "vit_h": "vit_h_14"}

@@ -7,6 +7,8 @@
 * ``NoGAUHead`` ("no_gau"): the same without the GAU (ablation, table 3).
 * ``KimHead`` ("kim"): Kim et al.'s two-layer linear head on globally pooled
   features (ablation, table 3).
+* ``JointTokenHead`` ("joint"): one token per joint (B, C, 21, 1), from the
+  ``mediapipe_joints`` backbone; the embedded ``lite`` model's head.
 
 Every head can optionally add a second output, 21 "presence" logits (is the
 joint inside the image?), from its own small layer. It is off by default so
@@ -122,7 +124,40 @@ class KimHead(_Head):
         return out
 
 
-HEADS: dict[str, type[_Head]] = {"gau": VisibilityHead, "no_gau": NoGAUHead, "kim": KimHead}
+class JointTokenHead(_Head):
+    """Per-joint tokens (B, C, 21, 1) -> logits (B, 21): the embedded model's head.
+
+    BatchNorm over the token channels (they mix landmark geometry and CNN activations of very
+    different scales), a two-layer projection to d, the Gated Attention Unit across the 21
+    joint tokens (so a joint can look at its neighbours: a curled finger hides its tip), then
+    one logit per token.  Each joint's token carries its own one-hot identity, so one set of
+    weights serves all joints.
+    """
+
+    def __init__(self, in_channels: int, hidden_dim: int = 128, num_joints: int = NUM_JOINTS,
+                 gau_s: int = 64, presence: bool = False):
+        super().__init__()
+        self.presence = presence
+        self.norm_in = nn.BatchNorm1d(in_channels)
+        self.proj = nn.Sequential(nn.Linear(in_channels, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim))
+        self.gau = GAU(hidden_dim, expansion=2, s=gau_s)
+        self.out = nn.Linear(hidden_dim, 1)
+        if presence:
+            self.out_presence = nn.Linear(hidden_dim, 1)
+
+    def forward_outputs(self, feat: torch.Tensor) -> dict[str, torch.Tensor]:
+        if feat.ndim != 4 or feat.shape[-1] != 1:
+            raise ValueError(f"JointTokenHead needs (B, C, J, 1) joint tokens, got {tuple(feat.shape)}")
+        x = self.norm_in(feat[..., 0]).transpose(1, 2)          # (B, J, C)
+        x = self.gau(self.proj(x))                               # (B, J, d)
+        out = {"visible": self.out(x)[..., 0]}
+        if self.presence:
+            out["presence"] = self.out_presence(x)[..., 0]
+        return out
+
+
+HEADS: dict[str, type[_Head]] = {"gau": VisibilityHead, "no_gau": NoGAUHead, "kim": KimHead,
+                                 "joint": JointTokenHead}
 
 
 def build_head(kind: str, in_channels: int, hidden_dim: int = 256, presence: bool = False) -> _Head:

@@ -119,6 +119,8 @@ class MediaPipeHandBackbone(nn.Module):
         self._outputs = dict(graph["outputs"])
         self._backbone_program = self._compile(graph["layers"], [self._features], stop_at=self._features)
         self._full_program = self._compile(graph["layers"], [self._features, *self._outputs.values()])
+        self._layers = graph["layers"]
+        self._tap_programs: dict[tuple[str, ...], list[tuple]] = {}
 
     @staticmethod
     def _compile(layers: list[dict], keep: list[str], stop_at: str | None = None) -> list[tuple]:
@@ -140,11 +142,42 @@ class MediaPipeHandBackbone(nn.Module):
     def forward(self, x: torch.Tensor, return_landmarks: bool = False):
         if x.ndim != 4 or x.shape[1] != 3:
             raise ShapeError(f"expected (B, 3, H, W) RGB input, got {tuple(x.shape)}")
+        env = self._run(x, self._full_program if return_landmarks else self._backbone_program)
+        features = env[self._features].contiguous()  # (B, 1152, 7, 7), plain NCHW strides for callers
+        if not return_landmarks:
+            return features
+        return features, self._heads(env, x.shape[0])
+
+    def forward_taps(self, x: torch.Tensor, taps: tuple[str, ...]) -> tuple[dict, dict]:
+        """(MediaPipe's heads, {tensor name: (B, C, h, w) intermediate map}) in one pass.
+
+        ``taps`` name tensors of graph.json (e.g. ``t120``, the 28x28x40 block output);
+        the programme keeping them is compiled once per set of names.
+        """
+        if x.ndim != 4 or x.shape[1] != 3:
+            raise ShapeError(f"expected (B, 3, H, W) RGB input, got {tuple(x.shape)}")
+        key = tuple(taps)
+        program = self._tap_programs.get(key)
+        if program is None:
+            program = self._compile(self._layers, [self._features, *self._outputs.values(), *key])
+            self._tap_programs[key] = program
+        env = self._run(x, program)
+        return self._heads(env, x.shape[0]), {t: env[t].contiguous() for t in key}
+
+    def _heads(self, env: dict, b: int) -> dict[str, torch.Tensor]:
+        o = self._outputs
+        return {
+            "landmarks": env[o["landmarks"]].reshape(b, 21, 3),
+            "hand_flag": env[o["hand_flag"]].reshape(b),
+            "handedness": env[o["handedness"]].reshape(b),
+            "world_landmarks": env[o["world_landmarks"]].reshape(b, 21, 3),
+        }
+
+    def _run(self, x: torch.Tensor, program: list[tuple]) -> dict[str, torch.Tensor]:
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         env = {"input": x}
-        for op, name, inputs, output, act, free in (self._full_program if return_landmarks
-                                                    else self._backbone_program):
+        for op, name, inputs, output, act, free in program:
             args = [env[t] for t in inputs]
             for t in free:
                 del env[t]
@@ -161,18 +194,7 @@ class MediaPipeHandBackbone(nn.Module):
             else:  # graph.json is ours; an unknown op means a converter/module mismatch
                 raise CheckpointError(f"unknown op {op!r} in graph.json", path=assets_dir() / "graph.json")
             env[output] = y
-        features = env[self._features].contiguous()  # (B, 1152, 7, 7), plain NCHW strides for callers
-        if not return_landmarks:
-            return features
-        b = x.shape[0]
-        o = self._outputs
-        heads = {
-            "landmarks": env[o["landmarks"]].reshape(b, 21, 3),
-            "hand_flag": env[o["hand_flag"]].reshape(b),
-            "handedness": env[o["handedness"]].reshape(b),
-            "world_landmarks": env[o["world_landmarks"]].reshape(b, 21, 3),
-        }
-        return features, heads
+        return env
 
 
 def load_mediapipe_hand_backbone(device: str | torch.device = "cpu", dtype: torch.dtype | None = None,

@@ -22,7 +22,12 @@ from handvis.models.heads import HEADS, build_head
 
 log = logging.getLogger("handvis.models")
 
-SHIPPED = {"synth": Path(__file__).resolve().parent.parent / "assets" / "synth"}
+_ASSETS = Path(__file__).resolve().parent.parent / "assets"
+# Models that ship inside the package. "lite" is the default: per-joint tokens from MediaPipe's
+# landmark network (local features + self-occlusion geometry); "synth" is the first embedded
+# model (a GAU head on MediaPipe's pooled 7x7 map), kept for comparison and old scripts.
+SHIPPED = {"lite": _ASSETS / "lite", "synth": _ASSETS / "synth"}
+DEFAULT_MODEL = "synth"  # becomes "lite" once its weights ship
 
 
 @dataclass
@@ -187,7 +192,7 @@ def _finish(net: VisibilityNet, device, dtype) -> VisibilityNet:
     return net.eval()
 
 
-def load_model(name_or_path: str | Path, *, head: str | Path | None = None, backbone: str | Path | None = None,
+def load_model(name_or_path: str | Path = DEFAULT_MODEL, *, head: str | Path | None = None, backbone: str | Path | None = None,
                device: str | torch.device = "cpu", dtype: torch.dtype | None = None,
                trust_checkpoint: bool = False, backbone_kwargs: dict | None = None,
                mano_mean: str | Path | None = None) -> VisibilityNet:
@@ -202,7 +207,8 @@ def load_model(name_or_path: str | Path, *, head: str | Path | None = None, back
       its config (its weights from ``backbone=`` or the default file, unless
       the checkpoint is a full one);
     * a folder in our format (``model.safetensors`` + ``config.json``), or
-      ``"synth"``, the model shipped with handvis.
+      one of the models shipped with handvis: ``"lite"`` (the default, used when no
+      name is given) and ``"synth"`` (the first embedded model).
 
     ``backbone`` is a path or hub name of the backbone weights; ``head`` a
     path or hub name of a head checkpoint (best.pt layout or our folder).
@@ -320,4 +326,4 @@ def _from_folder(folder: Path, backbone: str | Path | None, trust_checkpoint: bo
     return net
 
 
-__all__ = ["ModelConfig", "VisibilityNet", "build_model", "load_model"]
+__all__ = ["ModelConfig", "VisibilityNet", "build_model", "load_model", "DEFAULT_MODEL", "SHIPPED"]

@@ -1,12 +1,12 @@
-"""Package a trained run as the embedded `synth` model, with its model-card numbers.
+"""Package a trained run as an embedded model (`lite`, the default, or `synth`), with its model-card numbers.
 
     handvis synth --out data/synth --n 5000 --seed 0 --val-frac 0.1 --test-frac 0.15
-    handvis train configs/synth.yaml data.root=data/synth
-    python tools/ship_synth_model.py runs/synth/seed0 --data data/synth
+    handvis train lite data.root=data/synth          # or: handvis train synth ...
+    python tools/ship_model.py runs/lite/seed0 --data data/synth --name lite
 
 Evaluates the run's best checkpoint on the held-out TEST_synth_img split (never used for
 training or selection), breaks the errors down by the renderer's finer labels, and copies
-model.safetensors + config.json into src/handvis/assets/synth/ with the figures in
+model.safetensors + config.json into src/handvis/assets/<name>/ with the figures in
 config.json's provenance (tests/test_embedded_model.py checks them against fresh renders).
 """
 from __future__ import annotations
@@ -24,7 +24,7 @@ from handvis.atomic import write_json
 from handvis.data.base import build_dataset
 from handvis.metrics import visibility_metrics
 
-ASSET = Path(handvis.__file__).parent / "assets" / "synth"
+ASSETS = Path(handvis.__file__).parent / "assets"
 
 
 def main() -> None:
@@ -35,7 +35,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--val-frac", type=float, default=0.1)
     ap.add_argument("--test-frac", type=float, default=0.15)
+    ap.add_argument("--name", default="lite", choices=["lite", "synth"], help="which embedded model to replace")
     args = ap.parse_args()
+    ASSET = ASSETS / args.name
     best = Path(args.run) / "best"
     net = handvis.load_model(best)
     ds = build_dataset("hint", args.data, subsets=["TEST_synth_img"], augment="none")
@@ -56,7 +58,7 @@ def main() -> None:
                       ("visible", "self_occluded", "object_occluded", "outside") if (kinds == k).any()}
     fraction = {k: float((kinds == k).mean()) for k in called_visible}
     test = {"n_samples": len(ds), **{k: float(m[k]) for k in ("mAP", "f1", "precision", "recall", "accuracy",
-                                                               "roc_auc", "pr_auc")},
+                                                               "roc_auc", "pr_auc", "within_hand_auc")},
             "per_joint_ap": [float(a) for a in m["per_joint_ap"]], "presence_mAP": float(pm["mAP"]),
             "presence_f1": float(pm["f1"]), "called_visible_by_label": called_visible,
             "label_fraction": fraction, "label_prior_visible": float(labels["target"].mean())}
@@ -65,7 +67,7 @@ def main() -> None:
     config = json.loads((best / "config.json").read_text())
     prov = config.get("provenance", {})
     config["provenance"] = {
-        "trained_with": "handvis train configs/synth.yaml (see tools/ship_synth_model.py)",
+        "trained_with": f"handvis train {args.name} (see tools/ship_model.py)",
         "data": {"generator": "handvis synth", "n": args.n, "seed": args.seed, "val_frac": args.val_frac,
                  "test_frac": args.test_frac, "size": 256},
         "epoch": prov.get("epoch"), "best_val_mAP": prov.get("best_mAP"),

@@ -1,0 +1,391 @@
+"""Visibility on real data: labelled real hands and real 4-camera footage, one table per data set.
+
+    python benchmarks/real_hands.py [--models lite,synth] [--shared ../shared/data] [--cache .cache/real_hands]
+                                    [--frames 96] [--threads 1]
+
+Rows: each model given, and two baselines that carry no per-joint information: a constant
+("all visible") and MediaPipe's per-hand score (its hand flag on the crop, the same for
+every joint of a hand).
+
+1. ``real-hands/hands.jsonl`` (labelled COCO-WholeBody hands): mAP, within-hand ROC-AUC
+   (mean over hands whose labelled joints have both classes; their number is printed),
+   F1 at 0.5, and F1 of calling everything visible.  These hands are few and tiny (11-28 px):
+   the figures check a model, they cannot select one.
+
+2. ``pose2sim-demo`` (4 synchronised real cameras, offsets (0, 0, 4, 0), no hand ground
+   truth).  In every view MediaPipe Pose finds the person and MediaPipe Hands the hand in a
+   crop around each wrist (the usual route of multi-view rigs); detections are grouped into hands
+   across views by geometry (a pair of views is triangulated and the others must reproject
+   within a gate; what joins no group, such as the other hand or a swapped label, is dropped);
+   hands seen by at least 3 views are kept.  For each kept (hand, view, joint) the joint is
+   triangulated from the *other* views and reprojected: it "agrees" when that lands within
+   tau = max(8 px, 12 % of the hand box diagonal) of this view's detection.
+   - agreement ROC-AUC: does visibility predict agreement? within hands (per hand view, over
+     its 21 joints) and pooled;
+   - leave-one-view-out error (mean, px): the held-out view's detection against the joint
+     triangulated from the other views, unweighted, weighted by the model's visibility, and
+     weighted by the oracle (1 where a view's joint agrees, else 0.05); "gain" is the share
+     of the oracle's reduction that the visibility weights achieve.
+
+Detections are cached in ``--cache`` (MediaPipe runs once); models run on every call.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+DEFAULT_SHARED = HERE.parent.parent / "shared" / "data"
+OFFSETS = (0, 0, 4, 0)
+
+
+# ----------------------------------------------------------------------------- models
+
+def load_scorers(names: list[str]):
+    """name -> f(image_rgb, boxes (N, 4), is_right (N,)) -> (N, 21) visibility."""
+    import handvis
+    from handvis import crop as C
+    from handvis.models.mediapipe_hand import crop_to_input, load_mediapipe_hand_backbone
+
+    scorers = {}
+    for name in names:
+        net = handvis.load_model(name)
+        scorers[name] = (lambda net: lambda img, boxes, right: net.predict(img, boxes, right))(net)
+    mp = load_mediapipe_hand_backbone()
+
+    def hand_flag(img, boxes, right):
+        crops, _ = C.crop_hands(img, boxes, right)
+        import torch
+
+        with torch.no_grad():
+            flag = mp(crop_to_input(crops), return_landmarks=True)[1]["hand_flag"].numpy()
+        return np.repeat(flag[:, None], 21, axis=1)
+
+    scorers["MediaPipe hand score"] = hand_flag
+    scorers["constant (all visible)"] = lambda img, boxes, right: np.ones((len(boxes), 21))
+    return scorers
+
+
+# ------------------------------------------------------------------------ real hands
+
+def real_hands_table(shared: Path, scorers: dict) -> list[dict]:
+    from handvis import metrics as M
+
+    root = shared / "real-hands"
+    rows = [json.loads(line) for line in (root / "hands.jsonl").read_text().splitlines() if line.strip()]
+    rows = [r for r in rows if r.get("visible") is not None]
+    out = []
+    for name, score in scorers.items():
+        probs, target, mask = [], [], []
+        for r in rows:
+            img = cv2.cvtColor(cv2.imread(str(root / r["image"])), cv2.COLOR_BGR2RGB)
+            right = r.get("side") != "left"
+            probs.append(score(img, np.array([r["box_xyxy"]]), np.array([right]))[0])
+            target.append([0 if v is None else v for v in r["visible"]])
+            mask.append([v is not None for v in r["visible"]])
+        p, t, m = np.array(probs), np.array(target), np.array(mask)
+        res = M.visibility_metrics(p, t, m)
+        tv = t[m > 0]
+        out.append({"model": name, "hands": len(rows), "mAP": res["mAP"], "within_hand_auc": res["within_hand_auc"],
+                    "hands_both_classes": res["n_within_hand"], "f1@0.5": res["f1"],
+                    "f1_all_visible": 2 * tv.sum() / (len(tv) + tv.sum())})
+    return out
+
+
+# ---------------------------------------------------------------------- pose2sim-demo
+
+def read_qca(path: Path):
+    """Qualisys .qca.txt -> handvis CameraRig (OpenCV convention, pixels, mm)."""
+    from handvis.triangulation import CameraRig
+
+    K, R, t, dist, names = [], [], [], [], []
+    for cam in ET.parse(path).getroot().iter("camera"):
+        fov, tr, ins = cam.find("fov_video"), cam.find("transform"), cam.find("intrinsic")
+        f = {k: float(v) for k, v in ins.attrib.items()}
+        left, top = float(fov.get("left")), float(fov.get("top"))
+        K.append([[f["focalLengthU"] / 64, 0, f["centerPointU"] / 64 - left],
+                  [0, f["focalLengthV"] / 64, f["centerPointV"] / 64 - top], [0, 0, 1]])
+        # r_ij is stored by column: the matrix whose columns are the camera axes in the world
+        r_cw = np.array([[float(tr.get(f"r{i}{j}")) for j in (1, 2, 3)] for i in (1, 2, 3)]).T
+        r_cw = r_cw @ np.diag([1.0, -1.0, -1.0])  # Qualisys looks along -z; OpenCV along +z
+        centre = np.array([float(tr.get(a)) for a in "xyz"])
+        R.append(r_cw.T)
+        t.append(-r_cw.T @ centre)
+        dist.append([f["radialDistortion1"], f["radialDistortion2"], f["tangentalDistortion1"],
+                     f["tangentalDistortion2"], f["radialDistortion3"]])
+        names.append(cam.get("serial"))
+    return CameraRig.from_matrices(np.array(K), np.array(R), np.array(t), np.array(dist), names=names)
+
+
+def read_frames(video: Path, start: int, count: int) -> list[np.ndarray]:
+    cap = cv2.VideoCapture(str(video))
+    frames, k = [], 0
+    while len(frames) < count:
+        ok, bgr = cap.read()
+        if not ok:
+            break
+        if k >= start:
+            frames.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+        k += 1
+    cap.release()
+    return frames
+
+
+def _hand_window(pose_xy: np.ndarray, side: str) -> tuple[np.ndarray, float]:
+    """Centre (2,) and side (px) of a square around one hand from MediaPipe Pose's arm landmarks."""
+    e, w, p, i = (pose_xy[k] for k in ((13, 15, 17, 19) if side == "left" else (14, 16, 18, 20)))
+    knuckles = (p + i) / 2
+    centre = w + 0.7 * (knuckles - w)
+    size = max(3.2 * np.linalg.norm(knuckles - w), 0.9 * np.linalg.norm(w - e), 48.0)
+    return centre, float(size)
+
+
+def detect_all(shared: Path, n_frames: int, cache: Path) -> dict:
+    """Hands in every view and frame, found as users of multi-view rigs do: MediaPipe Pose finds
+    the person, each wrist gives a crop, MediaPipe Hands finds the hand's 21 landmarks in it.
+
+    Returns keypoints (V, F, 2, 21, 2) NaN where not found, boxes (V, F, 2, 4), is_right
+    (V, F, 2) (slot 0 = the body's left wrist, 1 = right; the association does not trust it).
+    """
+    f = cache / f"pose2sim_detections_{n_frames}.npz"
+    if f.is_file():
+        d = np.load(f)
+        return {k: d[k] for k in d.files}
+    import mediapipe as mp
+
+    from handvis.detectors.mediapipe_hands import detection_from_landmarks
+
+    V, D = 4, 2
+    kp = np.full((V, n_frames, D, 21, 2), np.nan)
+    box = np.full((V, n_frames, D, 4), np.nan)
+    right = np.zeros((V, n_frames, D), bool)
+    for v in range(V):
+        pose = mp.solutions.pose.Pose(static_image_mode=False, model_complexity=1)
+        hands = mp.solutions.hands.Hands(static_image_mode=True, max_num_hands=1, model_complexity=1,
+                                         min_detection_confidence=0.3)
+        frames = read_frames(shared / "pose2sim-demo" / f"cam0{v + 1}.mp4", OFFSETS[v], n_frames)
+        for i, img in enumerate(frames):
+            h, w = img.shape[:2]
+            res = pose.process(img)
+            if not res.pose_landmarks:
+                continue
+            body = np.array([[lm.x * w, lm.y * h] for lm in res.pose_landmarks.landmark])
+            for k, side in enumerate(("left", "right")):
+                centre, size = _hand_window(body, side)
+                x0, y0 = (centre - size / 2).astype(int)
+                s = int(size)
+                M = np.array([[256 / s, 0, -x0 * 256 / s], [0, 256 / s, -y0 * 256 / s]])
+                patch = cv2.warpAffine(img, M, (256, 256), flags=cv2.INTER_LINEAR)
+                out = hands.process(patch)
+                if not out.multi_hand_landmarks:
+                    continue
+                lms = out.multi_hand_landmarks[0].landmark
+                xy = np.array([[lm.x * 256, lm.y * 256] for lm in lms]) * s / 256 + [x0, y0]
+                label = out.multi_handedness[0].classification[0].label
+                d = detection_from_landmarks(xy, label, 1.0)
+                kp[v, i, k], box[v, i, k], right[v, i, k] = xy, d.box, d.is_right
+        pose.close()
+        hands.close()
+        print(f"  detected cam0{v + 1}: {np.isfinite(box[v, :, :, 0]).sum()} hands in {len(frames)} frames",
+              file=sys.stderr)
+    cache.mkdir(parents=True, exist_ok=True)
+    np.savez(f, kp=kp, box=box, right=right)
+    return {"kp": kp, "box": box, "right": right}
+
+
+def _reproject(rig, X: np.ndarray) -> np.ndarray:
+    """X (..., 3) -> (V, ..., 2) pixels in every camera (with distortion)."""
+    return np.stack([cam.project(X) for cam in rig])
+
+
+def associate(rig, kp: np.ndarray, gate: float = 0.35) -> list[np.ndarray]:
+    """Group one frame's detections into hands across views by geometry.
+
+    kp (V, D, 21, 2) NaN where absent.  For every pair of detections in two views, triangulate
+    and count the other views that have a detection reprojecting within ``gate`` x its box
+    diagonal (median over joints); take the best-supported group, remove its detections,
+    repeat.  Returns a list of index arrays (V,) with -1 where a view has no member.
+    """
+    from handvis.triangulation import triangulate
+
+    V, D = kp.shape[:2]
+    present = np.isfinite(kp[..., 0, 0])
+    diag = np.linalg.norm(np.nanmax(kp, 2) - np.nanmin(kp, 2), axis=-1)  # (V, D)
+    used = ~present.copy()
+    groups = []
+    while True:
+        best = None
+        for a in range(V):
+            for b in range(a + 1, V):
+                for i in np.flatnonzero(~used[a]):
+                    for j in np.flatnonzero(~used[b]):
+                        pts = np.full((V, 21, 2), np.nan)
+                        pts[a], pts[b] = kp[a, i], kp[b, j]
+                        w = np.zeros((V, 21))
+                        w[a] = w[b] = 1
+                        X = triangulate(pts, rig, w).points_3d              # (21, 3)
+                        proj = _reproject(rig, X)                          # (V, 21, 2)
+                        member = np.full(V, -1)
+                        member[a], member[b] = i, j
+                        err2 = np.nanmedian(np.linalg.norm(proj[[a, b]] - pts[[a, b]], axis=-1), axis=-1)
+                        if np.any(err2 > gate * diag[[a, b], [i, j]]):
+                            continue
+                        cost = float(err2.sum())
+                        for v in range(V):
+                            if v in (a, b):
+                                continue
+                            cand = [(np.nanmedian(np.linalg.norm(proj[v] - kp[v, k], axis=-1)), k)
+                                    for k in np.flatnonzero(~used[v])]
+                            if cand:
+                                e, k = min(cand)
+                                if e < gate * diag[v, k]:
+                                    member[v] = k
+                                    cost += e
+                        score = ((member >= 0).sum(), -cost)
+                        if best is None or score > best[0]:
+                            best = (score, member)
+        if best is None or best[0][0] < 2:
+            return groups
+        member = best[1]
+        groups.append(member)
+        for v in range(V):
+            if member[v] >= 0:
+                used[v, member[v]] = True
+
+
+def pose2sim_instances(shared: Path, n_frames: int, cache: Path):
+    """Hands seen by >= 3 views: list of (frame, member (V,)) plus the detections and the rig."""
+    rig = read_qca(shared / "pose2sim-demo" / "Calib.qca.txt")
+    det = detect_all(shared, n_frames, cache)
+    f = cache / f"pose2sim_groups_{n_frames}.json"
+    if f.is_file():
+        groups = [(g["frame"], np.array(g["member"])) for g in json.loads(f.read_text())]
+    else:
+        groups = []
+        for i in range(n_frames):
+            for m in associate(rig, det["kp"][:, i]):
+                groups.append((i, m))
+        f.write_text(json.dumps([{"frame": int(i), "member": m.tolist()} for i, m in groups]))
+    kept = [(i, m) for i, m in groups if (m >= 0).sum() >= 3]
+    return rig, det, kept
+
+
+def lovo(rig, pts: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """pts (V, 21, 2) NaN-missing, w (V, 21) -> (V, 21) leave-one-view-out error in px (NaN if < 2 others)."""
+    from handvis.triangulation import triangulate
+
+    V = pts.shape[0]
+    err = np.full((V, 21), np.nan)
+    have = np.isfinite(pts[..., 0])
+    for v in range(V):
+        ww = np.where(have, w, 0.0).copy()
+        ww[v] = 0
+        ok = (ww > 0).sum(0) >= 2
+        if not ok.any():
+            continue
+        X = triangulate(np.nan_to_num(pts), rig, ww).points_3d         # (21, 3)
+        e = np.linalg.norm(rig[v].project(X) - pts[v], axis=-1)
+        err[v] = np.where(ok & have[v], e, np.nan)
+    return err
+
+
+def pose2sim_table(shared: Path, scorers: dict, n_frames: int, cache: Path) -> tuple[list[dict], dict]:
+    from handvis import metrics as M
+
+    rig, det, kept = pose2sim_instances(shared, n_frames, cache)
+    V = len(rig)
+    frames = {v: read_frames(shared / "pose2sim-demo" / f"cam0{v + 1}.mp4", OFFSETS[v], n_frames) for v in range(V)}
+    # Geometry first: which (hand, view, joint) agree with the other views (unweighted).
+    inst = []
+    for i, member in kept:
+        pts = np.full((V, 21, 2), np.nan)
+        for v in range(V):
+            if member[v] >= 0:
+                pts[v] = det["kp"][v, i, member[v]]
+        err = lovo(rig, pts, np.ones((V, 21)))
+        diag = np.linalg.norm(np.nanmax(pts, 1) - np.nanmin(pts, 1), axis=-1)   # (V,)
+        tau = np.maximum(8.0, 0.12 * diag)[:, None]
+        inst.append({"frame": i, "member": member, "pts": pts, "err": err, "agree": err < tau})
+    info = {"hands": len(inst), "hand_views": int(sum((x["member"] >= 0).sum() for x in inst)),
+            "agree_rate": float(np.nanmean(np.concatenate([x["agree"][np.isfinite(x["err"])] for x in inst])))}
+    oracle_mean = _lovo_mean(rig, inst, [np.where(x["agree"], 1.0, 0.05) for x in inst])
+    plain_mean = _lovo_mean(rig, inst, [np.ones((V, 21)) for _ in inst])
+    out = []
+    for name, score in scorers.items():
+        vis = []
+        for x in inst:
+            w = np.zeros((V, 21))
+            for v in range(V):
+                k = x["member"][v]
+                if k >= 0:
+                    w[v] = score(frames[v][x["frame"]], det["box"][v, x["frame"], k][None],
+                                 det["right"][v, x["frame"], k][None])[0]
+            vis.append(w)
+        p = np.concatenate([w[np.isfinite(x["err"][:, 0]) | np.isfinite(x["err"]).any(1)] for w, x in zip(vis, inst)])
+        t = np.concatenate([x["agree"][np.isfinite(x["err"][:, 0]) | np.isfinite(x["err"]).any(1)] for x in inst])
+        mask = np.concatenate([np.isfinite(x["err"])[np.isfinite(x["err"][:, 0]) | np.isfinite(x["err"]).any(1)]
+                               for x in inst])
+        within, n_within = M.within_hand_auc(p, t, mask)
+        pv, tv = p[mask], t[mask]
+        pooled = M.roc_auc(pv, tv) if 0 < tv.sum() < tv.size else float("nan")
+        weighted = _lovo_mean(rig, inst, [np.clip(w, 0.05, 1.0) for w in vis])
+        gain = (plain_mean - weighted) / (plain_mean - oracle_mean) if plain_mean > oracle_mean else float("nan")
+        out.append({"model": name, "within_hand_auc": within, "hand_views_both": n_within, "pooled_auc": pooled,
+                    "lovo_unweighted": plain_mean, "lovo_visibility": weighted, "lovo_oracle": oracle_mean,
+                    "gain_of_oracle": gain})
+    return out, info
+
+
+def _lovo_mean(rig, inst, weights) -> float:
+    errs = [lovo(rig, x["pts"], w) for x, w in zip(inst, weights)]
+    return float(np.nanmean(np.concatenate([e.ravel() for e in errs])))
+
+
+# ------------------------------------------------------------------------------ main
+
+def _print(rows: list[dict], title: str) -> None:
+    print(f"\n{title}")
+    keys = list(rows[0])
+    width = max(len(r["model"]) for r in rows)
+    print(f"{'model':>{width}}  " + "  ".join(f"{k:>14}" for k in keys[1:]))
+    for r in rows:
+        cells = [f"{v:14.3f}" if isinstance(v, float) else f"{v:>14}" for v in list(r.values())[1:]]
+        print(f"{r['model']:>{width}}  " + "  ".join(cells))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--models", default="lite,synth", help="comma-separated model names or folders")
+    ap.add_argument("--shared", type=Path, default=DEFAULT_SHARED, help="folder holding real-hands/ and pose2sim-demo/")
+    ap.add_argument("--cache", type=Path, default=HERE.parent / ".cache" / "real_hands")
+    ap.add_argument("--frames", type=int, default=96, help="frames of pose2sim-demo (96 = all, after the offsets)")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--skip-footage", action="store_true")
+    args = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(args.threads)
+    if not (args.shared / "real-hands").is_dir():
+        print(f"real data not found under {args.shared} (pass --shared)", file=sys.stderr)
+        return 2
+    t0 = time.time()
+    scorers = load_scorers([m for m in args.models.split(",") if m])
+    _print(real_hands_table(args.shared, scorers), "real labelled hands (real-hands/hands.jsonl, COCO-WholeBody)")
+    if not args.skip_footage:
+        rows, info = pose2sim_table(args.shared, scorers, args.frames, args.cache)
+        _print(rows, f"real 4-camera footage (pose2sim-demo, {args.frames} frames): {info['hands']} hands seen by >= 3 "
+                     f"views, {info['hand_views']} hand views, {100 * info['agree_rate']:.1f} % of joints agree")
+    print(f"\n{time.time() - t0:.0f} s, torch threads {args.threads}, load {os.getloadavg()[0]:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

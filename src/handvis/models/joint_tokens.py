@@ -1,0 +1,122 @@
+"""The embedded model's backbone: one token per joint from MediaPipe's hand-landmark network.
+
+A globally pooled feature says *what* is in a crop, not *where*, so it cannot tell which of
+the 21 joints is hidden.  This backbone runs MediaPipe's landmark network (pretrained by
+Google on real hands; ported in :mod:`handvis.models.mediapipe_hand`) once and builds, for
+each joint, a token from
+
+* local evidence: the network's 28x28, 14x14 and 7x7 block outputs sampled at the joint's
+  predicted position (an object over a joint changes what is seen there);
+* geometry: self-occlusion margins ray cast through a hand volume placed on the predicted
+  3D landmarks (:mod:`handvis.models.occlusion_geometry`), the palm's facing and the joint's
+  relative depth;
+* where the joint is: its position in the crop, whether it lies outside the crop or over the
+  black padding of an image border (what the presence output needs), the hand's size;
+* how much to trust the landmarks: MediaPipe's own hand flag and handedness score;
+* which joint it is (one-hot), so that one shared head serves all 21.
+
+Input: (B, 3, 256, 256) ImageNet-normalised RGB crops (handvis's crop); output (B, C, 21, 1),
+a "feature map" whose height runs over the joints, so the feature cache, training and
+evaluation treat it like any other backbone.  The network is frozen: there is nothing here
+to train.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from handvis.crop import IMAGENET_MEAN, IMAGENET_STD
+from handvis.models import occlusion_geometry as geo
+
+# Block outputs of graph.json: 28x28x40, 14x14x112, 7x7x192 (linear bottlenecks, before expansion).
+TAPS: tuple[str, ...] = ("t120", "t142", "t157")
+TAP_CHANNELS = 40 + 112 + 192
+INPUT = 224
+# MediaPipe's z is relative depth "at roughly the scale of x"; 1.5 x its value matches the
+# renderer's true depth in crop units best (fitted on renders, where the truth is known).
+Z_SCALE = 1.5
+# geometry (5) + palm facing, x, y, outside, padding, hand flag, handedness, hand size (8)
+CONTEXT_CHANNELS = geo.NUM_FEATURES + 8
+NUM_JOINTS = 21
+
+
+def token_channels(local: bool = True) -> int:
+    """C of the (B, C, 21, 1) output."""
+    return (TAP_CHANNELS if local else 0) + CONTEXT_CHANNELS + NUM_JOINTS
+
+
+class MediaPipeJointTokens(nn.Module):
+    """(B, 3, 256, 256) normalised crop -> (B, C, 21, 1) per-joint tokens (see module doc)."""
+
+    def __init__(self, model: nn.Module, local: bool = True):
+        super().__init__()
+        self.model = model
+        self.local = bool(local)
+        self.feat_dim = token_channels(self.local)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def network_input(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalised (B, 3, S, S) crop -> MediaPipe's (B, 3, 224, 224) RGB in [0, 1]."""
+        x = (x * self.std.to(x.dtype) + self.mean.to(x.dtype)).clamp(0, 1)
+        return F.interpolate(x, size=(INPUT, INPUT), mode="bilinear", align_corners=False)
+
+    def landmarks(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        """MediaPipe's heads for a normalised crop batch; landmarks (B, 21, 3) in 224-px units."""
+        return self.model(self.network_input(x), return_landmarks=True)[1]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        img = self.network_input(x)
+        heads, maps = self.model.forward_taps(img, TAPS if self.local else ())
+        lm = heads["landmarks"].float()                                   # (B, 21, 3), 224-px units
+        b = lm.shape[0]
+        uv = lm[..., :2] / INPUT * 2 - 1                                  # [-1, 1] over the crop
+        grid = uv[:, :, None, :].to(img.dtype)                            # (B, 21, 1, 2)
+        parts = []
+        if self.local:
+            for t in TAPS:
+                parts.append(F.grid_sample(maps[t], grid.to(maps[t].dtype), mode="bilinear",
+                                           padding_mode="border", align_corners=False).float())
+        points = torch.cat([lm[..., :2], lm[..., 2:] * Z_SCALE], -1)
+        g = geo.occlusion_features(points)                                # (B, 21, 5)
+        facing = geo.palm_facing(points)[:, None].expand(b, NUM_JOINTS)
+        outside = (uv.abs() > 1).any(-1).float()
+        pad = border_padding(img, uv)
+        size = (geo.hand_scale(lm) / INPUT)[:, None].expand(b, NUM_JOINTS)
+        flag = heads["hand_flag"].float()[:, None].expand(b, NUM_JOINTS)
+        hand = heads["handedness"].float()[:, None].expand(b, NUM_JOINTS)
+        context = torch.cat([g, torch.stack([facing, uv[..., 0].clamp(-2, 2), uv[..., 1].clamp(-2, 2), outside,
+                                             pad, flag, hand, size], -1)], -1)       # (B, 21, 13)
+        parts.append(context.transpose(1, 2)[..., None])
+        onehot = torch.eye(NUM_JOINTS, device=lm.device, dtype=torch.float32)
+        parts.append(onehot[None, :, :, None].expand(b, NUM_JOINTS, NUM_JOINTS, 1))
+        return torch.cat(parts, 1)                                         # (B, C, 21, 1)
+
+
+def border_padding(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """How much black padding surrounds each joint: img (B, 3, H, W) in [0, 1], uv (B, J, 2) in [-1, 1].
+
+    crop.py pastes zeros where a crop runs over the image border; a joint there is outside the
+    image (what the presence output predicts).  The mask is blurred over 15 px so that a joint
+    predicted near the border counts; a joint outside the crop counts as padding.  -> (B, J).
+    """
+    b, j = uv.shape[:2]
+    pad = (img.amax(1, keepdim=True) <= 1e-3).to(img.dtype)
+    pad = F.avg_pool2d(pad, 15, stride=1, padding=7, count_include_pad=False)
+    out = F.grid_sample(pad, uv[:, :, None, :].to(pad.dtype), mode="bilinear", padding_mode="zeros",
+                        align_corners=False).reshape(b, j).float()
+    return torch.where((uv.abs() > 1).any(-1), torch.ones_like(out), out)
+
+
+def build_mediapipe_joints(*, pretrained: bool = True, weights=None, local: bool = True,
+                           **_) -> MediaPipeJointTokens:
+    """The joint-token backbone on the shipped MediaPipe network (``weights`` = another assets folder)."""
+    from handvis.models.mediapipe_hand import load_mediapipe_hand_backbone
+
+    if not pretrained:
+        raise ValueError("mediapipe_joints is built from the shipped MediaPipe network; pretrained=False is not offered")
+    return MediaPipeJointTokens(load_mediapipe_hand_backbone(assets=weights), local=local)
+
+
+__all__ = ["MediaPipeJointTokens", "build_mediapipe_joints", "border_padding", "token_channels", "TAPS"]

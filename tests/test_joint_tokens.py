@@ -1,0 +1,91 @@
+"""The joint-token backbone of the embedded default model, and the head that reads it."""
+import numpy as np
+import pytest
+import torch
+
+from handvis import crop as C
+from handvis.models import joint_tokens as JT
+from handvis.models.heads import JointTokenHead
+from handvis.models.net import build_model
+
+# Column of each context feature inside a token (after the local features).
+CTX = JT.TAP_CHANNELS
+X_COL, OUTSIDE_COL, PAD_COL = CTX + 6, CTX + 8, CTX + 9
+
+
+@pytest.fixture(scope="module")
+def backbone():
+    return JT.build_mediapipe_joints().eval()
+
+
+def test_tokens_have_one_column_per_joint(backbone):
+    x = C.to_tensor(np.random.default_rng(0).integers(0, 255, (3, 256, 256, 3), dtype=np.uint8))
+    with torch.no_grad():
+        t = backbone(x)
+    assert t.shape == (3, JT.token_channels(), 21, 1)
+    onehot = t[:, -21:, :, 0]
+    assert torch.equal(onehot, torch.eye(21).expand(3, 21, 21))
+    assert torch.isfinite(t).all()
+
+
+def test_padding_feature_marks_joints_over_the_image_border():
+    """A hand crop cut at the image's left edge: joints over the black part are marked, others not."""
+    img = torch.full((1, 3, 224, 224), 0.6)
+    img[..., :100] = 0                                  # what crop.py pastes outside the image
+    u = torch.linspace(-0.95, 0.95, 21)
+    uv = torch.stack([u, torch.zeros(21)], -1)[None]
+    pad = JT.border_padding(img, uv)[0]
+    x_px = (u + 1) / 2 * 224
+    assert pad[x_px < 85].min() > 0.99                  # well inside the black part
+    assert pad[x_px > 115].max() < 0.01                 # well inside the picture
+    outside = JT.border_padding(img, torch.tensor([[[1.5, 0.0], [0.5, -1.2]]]))
+    assert torch.equal(outside, torch.ones(1, 2))
+
+
+def test_tokens_carry_the_padding_of_their_joint(backbone):
+    img = np.full((1, 256, 256, 3), 150, np.uint8)
+    img[:, :, :128] = 0
+    with torch.no_grad():
+        t = backbone(C.to_tensor(img))[0, :, :, 0]
+    x = t[X_COL]
+    expected = JT.border_padding(backbone.network_input(C.to_tensor(img)), torch.stack([x, t[X_COL + 1]], -1)[None])
+    assert torch.allclose(t[PAD_COL], expected[0], atol=1e-5)
+
+
+def test_without_local_features_only_the_context_is_left():
+    bb = JT.build_mediapipe_joints(local=False).eval()
+    with torch.no_grad():
+        t = bb(C.to_tensor(np.zeros((1, 256, 256, 3), np.uint8)))
+    assert t.shape == (1, JT.token_channels(local=False), 21, 1)
+
+
+def test_head_mixes_joints_and_gives_21_logits():
+    torch.manual_seed(0)
+    head = JointTokenHead(40, hidden_dim=32, presence=True).eval()
+    head.gau.gamma.data.normal_(0, 1.0)      # an initialised GAU barely mixes (gamma ~ 0.02); trained ones do
+    feat = torch.randn(5, 40, 21, 1)
+    out = head.forward_outputs(feat)
+    assert out["visible"].shape == (5, 21) and out["presence"].shape == (5, 21)
+    # The GAU lets a joint see the others: changing joint 3's token changes joint 4's logit.
+    feat2 = feat.clone()
+    feat2[:, :, 3] += 5.0
+    assert (head(feat2)[:, 4] - head(feat)[:, 4]).abs().max() > 1e-5   # exactly 0 if joints were independent
+    with pytest.raises(ValueError, match="joint tokens"):
+        head(torch.randn(2, 40, 7, 7))
+
+
+def test_built_model_trains_on_tokens():
+    net = build_model({"backbone": "mediapipe_joints", "head": "joint", "hidden_dim": 32, "presence": True})
+    assert net.feat_dim == JT.token_channels()
+    feat = torch.randn(8, net.feat_dim, 21, 1)
+    target = (torch.arange(21) % 2).float().expand(8, 21)
+    opt = torch.optim.AdamW(net.head.parameters(), 1e-2)
+    net.train()
+    first = None
+    for _ in range(30):
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(net.head_logits(feat), target)
+        first = first if first is not None else float(loss)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(loss) < 0.5 * first
