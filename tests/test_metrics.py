@@ -41,7 +41,10 @@ def _sk_reference(probs, targets, mask, threshold=0.5):
     fn = int(((pred == 0) & (tv == 1)).sum())
     P = tp / max(tp + fp, 1)
     R = tp / max(tp + fn, 1)
+    within = [sk.roc_auc_score(targets[i, valid[i]], probs[i, valid[i]]) for i in range(len(probs))
+              if len(np.unique(targets[i, valid[i]])) == 2]
     return {
+        "within_hand_auc": float(np.mean(within)) if within else math.nan,
         "mAP": float(np.mean(aps)) if aps else math.nan,
         "precision": P, "recall": R, "f1": 2 * P * R / max(P + R, 1e-9),
         "accuracy": float((pred == tv).mean()),
@@ -82,6 +85,7 @@ def test_visibility_metrics_match_sklearn(seed, levels, threshold):
         assert abs(got[key] - ref[key]) < 1e-12, key
     assert abs(got["f1"] - ref["sk_f1"]) < 1e-9
     assert got["n"] == probs.shape[0]
+    assert 0 < got["n_within_hand"] <= probs.shape[0]
     ap = got["per_joint_ap"]
     assert ap.shape == (21,)
     assert np.isnan(ap[[3, 7, 9]]).all()          # one class, one entry, no entry
@@ -99,6 +103,20 @@ def test_mask_excludes_entries():
         assert a[key] == b[key] or (math.isnan(a[key]) and math.isnan(b[key]))
     c = M.visibility_metrics(probs, flipped)  # unmasked: differs
     assert c["accuracy"] != a["accuracy"]
+
+
+def test_within_hand_auc_ignores_which_hand_scores_lower():
+    """Two hands, each ranked perfectly inside itself but hand 1 scores lower everywhere:
+    pooled ROC-AUC is poor, the within-hand one is 1; a hand with one class does not count."""
+    probs = np.array([[0.9, 0.8, 0.7, 0.6], [0.4, 0.3, 0.2, 0.1], [0.5, 0.5, 0.5, 0.5]])
+    targets = np.array([[1, 1, 0, 0], [1, 1, 0, 0], [1, 1, 1, 1]])
+    assert M.within_hand_auc(probs, targets) == (1.0, 2)
+    assert M.roc_auc(probs[:2].ravel(), targets[:2].ravel()) < 0.8
+    mask = np.ones_like(probs)
+    mask[0, 2:] = 0                               # hand 0 now has one class among its valid joints
+    assert M.within_hand_auc(probs, targets, mask) == (1.0, 1)
+    auc, n = M.within_hand_auc(probs[2:], targets[2:])
+    assert math.isnan(auc) and n == 0
 
 
 def test_undefined_cases_are_nan():
