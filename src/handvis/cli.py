@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from . import __version__
@@ -27,6 +28,55 @@ VERBS: dict[str, tuple[str, str]] = {
     "serve": ("handvis.serve_cli", ""),
     "export": ("handvis.export", ""),
 }
+
+
+# Verbs whose work is many small forward passes (one hand crop at a time, or a few): on a small or
+# busy machine torch's default of one intra-op thread per core makes them 15-50x slower (threads
+# wait for each other and for the CPU), so they start with a small thread count instead.
+THREADED_VERBS = ("demo", "predict", "serve")
+THREADS_ENV = "HANDVIS_THREADS"
+
+
+def default_threads(cpus: int | None = None, load: float | None = None) -> int:
+    """Intra-op threads for small forwards: 1 on 1-3 free cores, then one per 2 free cores, at most 4.
+
+    ``cpus`` defaults to the cores this process may use, ``load`` to the 1-minute load average
+    (the cores other processes keep busy).
+    """
+    if cpus is None:
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if load is None:
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    free = max(cpus - load, 1.0)
+    return int(min(max(free // 2, 1), 4))
+
+
+def configure_threads(explicit: int | None = None) -> int | None:
+    """Set torch's intra-op threads; return the count set, or None where torch keeps its own.
+
+    Order: ``explicit`` (``--threads``), then ``$HANDVIS_THREADS``, then an explicit
+    ``$OMP_NUM_THREADS`` (torch already honours it; never overridden), then default_threads().
+    """
+    if explicit is None and os.environ.get(THREADS_ENV, "").strip():
+        try:
+            explicit = int(os.environ[THREADS_ENV])
+        except ValueError:
+            raise HandvisError(f"${THREADS_ENV} must be a whole number, got {os.environ[THREADS_ENV]!r}") from None
+    if explicit is not None and explicit < 1:
+        raise HandvisError(f"--threads / ${THREADS_ENV} must be at least 1, got {explicit}")
+    if explicit is None and os.environ.get("OMP_NUM_THREADS", "").strip():
+        return None
+    n = explicit if explicit is not None else default_threads()
+    import torch  # noqa: PLC0415 (the threaded verbs import it anyway)
+
+    torch.set_num_threads(n)
+    return n
+
+
+def _add_threads_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--threads", type=int, default=None,
+                   help=f"torch CPU threads (default: ${THREADS_ENV}, else $OMP_NUM_THREADS, else 1-4 "
+                        "from the free cores; small forwards are fastest on few threads)")
 
 
 def _load(verb: str):
@@ -50,6 +100,8 @@ def build_parser(verbs: list[str] | None = None) -> argparse.ArgumentParser:
             continue
         p = sub.add_parser(verb, help=help_text, description=help_text)
         add_arguments(p)
+        if verb in THREADED_VERBS:
+            _add_threads_option(p)
         p.set_defaults(_run=run)
     return parser
 
@@ -70,6 +122,8 @@ def _verb_parser(verb: str) -> argparse.ArgumentParser:
         return p
     p = argparse.ArgumentParser(prog=f"handvis {verb}", description=help_text)
     add_arguments(p)
+    if verb in THREADED_VERBS:
+        _add_threads_option(p)
     p.set_defaults(_run=run, verb=verb)
     return p
 
@@ -90,6 +144,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     try:
+        if args.verb in THREADED_VERBS:
+            configure_threads(getattr(args, "threads", None))
         return int(args._run(args) or 0)
     except HandvisError as exc:
         print(f"handvis {args.verb}: error: {exc}", file=sys.stderr)
