@@ -274,7 +274,9 @@ def default_detector(kind: str = "auto"):
     if kind == "mediapipe":
         from .errors import ConfigError  # noqa: PLC0415
 
-        raise ConfigError("MediaPipe is not installed: `pip install handvis[mediapipe]`", field="--detector")
+        from .detectors.mediapipe_hands import INSTALL_HINT  # noqa: PLC0415
+
+        raise ConfigError(INSTALL_HINT, field="--detector")
     label = "the whole image as one right hand (no hand detector installed; enter a box to choose one)"
     if kind == "whole":
         label = "the whole image as one right hand (enter a box to choose one)"

@@ -4,7 +4,8 @@ Formats:
 - ``torchscript``: ``torch.jit.trace`` of the whole network (crop tensor in, logits out); load it with
   ``torch.jit.load`` anywhere PyTorch runs (C++ too).
 - ``pt2``: ``torch.export`` program (``torch.export.load``), the format PyTorch's compilers take.
-- ``onnx``: for ONNX Runtime, TensorRT, OpenVINO (needs the ``onnx`` package).
+- ``onnx``: for ONNX Runtime, TensorRT, OpenVINO (needs ``onnx``, ``onnxscript``; ``onnxruntime``
+  checks the file when installed: the ``onnx`` extra, see ONNX_INSTALL).
 
 Every format takes the (B, 3, 256, 256) ImageNet-normalised RGB crop of ``handvis.crop``
 (left hands mirrored) and returns visibility logits (B, 21), plus presence logits (B, 21) when the
@@ -23,6 +24,9 @@ from .errors import ConfigError, HandvisError
 
 HELP = "export a model to TorchScript, torch.export (.pt2) or ONNX, checked against the eager model"
 FORMATS = ("torchscript", "pt2", "onnx")
+# onnx 1.23+ needs protobuf>=6, which breaks MediaPipe 0.10.14 (protobuf<5); 1.22 works with protobuf 4.25.
+ONNX_INSTALL = ('pip install "onnx>=1.17,<1.23" onnxscript onnxruntime '
+                '(in a handvis checkout: pip install -e ".[onnx]")')
 
 
 class _Exportable(torch.nn.Module):
@@ -63,8 +67,9 @@ def export_model(net, path: str | Path, fmt: str = "pt2", *, batch: int = 2, ato
         else:
             try:
                 import onnx  # noqa: F401
-            except ImportError:
-                raise HandvisError("ONNX export needs the onnx package: pip install onnx") from None
+                import onnxscript  # noqa: F401 (torch's ONNX exporter is built on it)
+            except ImportError as exc:
+                raise HandvisError(f"ONNX export needs {exc.name}: {ONNX_INSTALL}") from None
             names = ["visibility_logits"] + (["presence_logits"] if module.presence else [])
             torch.onnx.export(module, (example,), str(tmp), input_names=["crops"], output_names=names,
                               dynamic_axes={"crops": {0: "batch"}, **{n: {0: "batch"} for n in names}})
@@ -74,7 +79,13 @@ def export_model(net, path: str | Path, fmt: str = "pt2", *, batch: int = 2, ato
             except ImportError:
                 pass
             else:
-                sess = ort.InferenceSession(str(tmp), providers=["CPUExecutionProvider"])
+                try:
+                    sess = ort.InferenceSession(str(tmp), providers=["CPUExecutionProvider"])
+                except Exception as exc:  # noqa: BLE001 (ORT raises its own untyped errors)
+                    # Seen with torch 2.13 + onnxscript 0.7 + onnxruntime 1.32 on the 'synth' model: the
+                    # graph of its padded TFLite-style convolutions is refused. Nothing is written.
+                    raise HandvisError(f"ONNX Runtime cannot load the exported graph ({str(exc).splitlines()[0][:200]}); "
+                                       "use --format pt2 or torchscript", path=path) from None
                 outs = sess.run(None, {"crops": example.numpy()})
                 got = tuple(torch.from_numpy(o) for o in outs) if module.presence else torch.from_numpy(outs[0])
         if got is not None:

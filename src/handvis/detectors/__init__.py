@@ -27,9 +27,10 @@ def default_detector_kind(boxes: str | Path | None = None) -> str:
         return "boxes"
     if mediapipe_available():
         return "mediapipe"
+    from .mediapipe_hands import INSTALL_COMMAND  # noqa: PLC0415
+
     raise ConfigError("no hand detector available: pass --boxes boxes.json (see docs/json_schema.md), "
-                      "or install one with `pip install handvis[mediapipe]` (or handvis[detect] for YOLO)",
-                      field="detector")
+                      f"or install MediaPipe: {INSTALL_COMMAND}", field="detector")
 
 
 def make_detector(kind: str | None = None, *, boxes: str | Path | None = None, weights: str | Path | None = None,

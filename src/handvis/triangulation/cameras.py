@@ -277,7 +277,7 @@ class CameraRig:
         Cameras come in aniposelib's order (table names sorted as strings); ``[c.name for c in rig]``
         lists them.
         """
-        import tomllib
+        from handvis._compat import tomllib
 
         path = Path(path)
         try:
