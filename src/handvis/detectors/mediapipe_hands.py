@@ -1,7 +1,17 @@
-"""Hand boxes, sides and 21 keypoints from MediaPipe Hands (``pip install handvis[mediapipe]``).
+"""Hand boxes, sides and 21 keypoints from MediaPipe Hands (install: ``INSTALL_COMMAND`` below).
 
 Needs mediapipe 0.10.14..0.10.21 (the last versions with ``mp.solutions`` and the
 bundled hand models; 0.10.14 is the one that accepts numpy 2). Runs offline.
+Its package metadata pulls jax, jaxlib and opencv-contrib-python, which the hand tracker
+never uses (and opencv-contrib clashes with opencv-python-headless), so it is installed
+with ``--no-deps`` after the few packages it does need.
+
+Log noise: MediaPipe's native code prints TFLite/absl lines ("Created TensorFlow Lite
+XNNPACK delegate", "All log messages before absl::InitializeLog()", "Feedback manager
+requires a model with a single signature") when a graph starts, and its protobuf code
+warns "SymbolDatabase.GetPrototype() is deprecated" on each image. None of them is a
+problem; they read like errors, so they are dropped. Only those exact lines: anything
+else the native code prints while a graph starts is passed on to stderr.
 
 Handedness: MediaPipe labels hands as if the image were a mirrored selfie, so its "Left"
 always looks like a right hand in the image. ``Detection.is_right`` is how the hand looks
@@ -11,11 +21,66 @@ MediaPipe's 21 landmarks are already in handvis joint order (wrist, thumb..pinky
 """
 from __future__ import annotations
 
+import os
+import re
+import sys
+import tempfile
+import warnings
+from contextlib import contextmanager
+
 import numpy as np
 
 from .base import Detection
 
-INSTALL_HINT = "MediaPipe is not installed; install it with `pip install handvis[mediapipe]` (mediapipe==0.10.14)"
+INSTALL_COMMAND = 'pip install "protobuf>=4.25.3,<5" attrs flatbuffers matplotlib && pip install --no-deps mediapipe==0.10.14'
+INSTALL_HINT = (f"MediaPipe is not installed; install it with `{INSTALL_COMMAND}` (in a handvis checkout: "
+                '`pip install -e ".[mediapipe]" && pip install --no-deps mediapipe==0.10.14`; docs/mediapipe.md)')
+
+# Native log lines that are not problems (see the module doc); matched against each stderr line.
+_NOISE = re.compile(r"(INFO: Created TensorFlow Lite XNNPACK delegate for CPU"
+                    r"|WARNING: All log messages before absl::InitializeLog\(\) is called are written to STDERR"
+                    r"|^[IW]\d{4} [\d:.]+\s+\d+ \S+\.cc:\d+\] (Feedback manager requires a model with a single "
+                    r"signature|Created TensorFlow Lite|Initialized TensorFlow Lite))")
+
+
+def _ignore_protobuf_deprecation() -> None:
+    """Drop protobuf's GetPrototype() deprecation warning (MediaPipe's call, once per image)."""
+    warnings.filterwarnings("ignore", message=r"SymbolDatabase\.GetPrototype\(\) is deprecated",
+                            category=UserWarning)
+
+
+@contextmanager
+def quiet_native_logs():
+    """Capture what native code writes to file descriptor 2; pass on all but the known noise.
+
+    Python's ``sys.stderr`` is flushed first, so real messages keep their order.
+    """
+    _flush_stderr()
+    try:
+        saved = os.dup(2)
+    except OSError:  # no file descriptor 2 (e.g. a detached service): nothing to filter
+        yield
+        return
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield
+        finally:
+            _flush_stderr()
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            kept = [ln for ln in tmp.read().splitlines(keepends=True)
+                    if ln.strip() and not _NOISE.search(ln.decode("utf-8", "replace"))]
+            if kept:
+                os.write(2, b"".join(kept))
+
+
+def _flush_stderr() -> None:
+    try:
+        sys.stderr.flush()
+    except (AttributeError, OSError, ValueError):
+        pass
 
 
 def mediapipe_available() -> bool:
@@ -57,14 +122,22 @@ class MediaPipeHandsDetector:
             hands = _import_hands()
         except ImportError as exc:
             raise ImportError(f"{INSTALL_HINT} ({exc})") from None
-        self._hands = hands.Hands(static_image_mode=static_image_mode, max_num_hands=max_num_hands,
-                                  model_complexity=model_complexity, min_detection_confidence=min_confidence)
+        _ignore_protobuf_deprecation()
+        with quiet_native_logs():
+            self._hands = hands.Hands(static_image_mode=static_image_mode, max_num_hands=max_num_hands,
+                                      model_complexity=model_complexity, min_detection_confidence=min_confidence)
         self.mirrored = bool(mirrored)
         self.box_margin = float(box_margin)
+        self._started = False  # the graph prints its log lines on the first image
 
     def __call__(self, image_rgb: np.ndarray, name: str | None = None) -> list[Detection]:
         h, w = image_rgb.shape[:2]
-        res = self._hands.process(np.ascontiguousarray(image_rgb))
+        if self._started:
+            res = self._hands.process(np.ascontiguousarray(image_rgb))
+        else:
+            with quiet_native_logs():
+                res = self._hands.process(np.ascontiguousarray(image_rgb))
+            self._started = True
         if not res.multi_hand_landmarks:
             return []
         out = []
