@@ -208,16 +208,86 @@ def _hr(box, right=True, v=0.5):
     return HandResult(box=np.array(box, float), is_right=right, score=1.0, visibility=np.full(21, v))
 
 
-def test_tracker_respects_sides_and_max_age():
+def test_tracker_max_age_and_ids_never_reused():
     t = HandTracker(max_age=2)
     a = t.update([_hr([0, 0, 10, 10], True)])[0].track_id
-    # same place, other side: a new track, not a match
-    b = t.update([_hr([0, 0, 10, 10], False), _hr([1, 0, 11, 10], True)])
-    assert b[1].track_id == a and b[0].track_id != a
+    b = t.update([_hr([1, 0, 11, 10], True), _hr([100, 0, 110, 10], False)])
+    assert b[0].track_id == a and b[1].track_id != a
     for _ in range(3):  # the right hand disappears for longer than max_age
-        t.update([_hr([0, 0, 10, 10], False)])
+        t.update([_hr([100, 0, 110, 10], False)])
     c = t.update([_hr([1, 0, 11, 10], True)])[0].track_id
-    assert c not in (a, b[0].track_id)  # ids are never reused
+    assert c not in (a, b[1].track_id)  # ids are never reused
+
+
+def _two_hands_sequence(n=100, seed=0):
+    """Detections of two hands crossing the frame, with what real detectors do wrong:
+    a 12-frame stretch where neither is found, the left/right label flipped in 20 % of
+    detections, one hand reported twice in some frames, and box jitter."""
+    rng = np.random.default_rng(seed)
+    frames = []
+    for i in range(n):
+        hands = []
+        if 40 <= i < 52:  # both hands lost (fast motion, blur)
+            frames.append(hands)
+            continue
+        for k, right in ((0, True), (1, False)):
+            cx = 100 + 6 * i if right else 700 - 5 * i
+            cy = 300 + 40 * np.sin(i / 8 + k)
+            if right and 20 <= i < 30:
+                cy += 6 * (i - 20)  # a quick move
+            box = np.array([cx - 40, cy - 50, cx + 40, cy + 50]) + rng.normal(0, 3, 4)
+            side = right if rng.random() > 0.2 else not right
+            hands.append(_hr(box, side))
+            if rng.random() < 0.15:  # the same hand twice
+                hands.append(_hr(box + rng.normal(0, 4, 4), right))
+        frames.append(hands)
+    return frames
+
+
+def test_tracks_do_not_fragment_and_a_frame_never_has_two_hands_of_one_side():
+    t = HandTracker()
+    seen = {}
+    for hands in _two_hands_sequence():
+        t.update(hands)
+        sides = [h.is_right for h in hands]
+        assert len(sides) == len(set(sides)), sides
+        for h in hands:
+            seen.setdefault(h.track_id, []).append(h.is_right)
+    assert len(seen) == 2, {k: len(v) for k, v in seen.items()}
+    # each track keeps one side although the detector flipped the label in a fifth of the frames
+    for sides in seen.values():
+        assert np.mean(sides) in (0.0, 1.0) or min(np.mean(sides), 1 - np.mean(sides)) < 0.05
+
+
+def test_several_people_may_show_two_right_hands():
+    t = HandTracker(hands_per_side=None)
+    for i in range(5):
+        hands = t.update([_hr([10 + i, 0, 60 + i, 50], True), _hr([300 - i, 0, 350 - i, 50], True)])
+        assert [h.is_right for h in hands] == [True, True] and len({h.track_id for h in hands}) == 2
+    t = HandTracker()  # one person: the second "right" hand becomes the left one
+    for i in range(5):
+        hands = t.update([_hr([10 + i, 0, 60 + i, 50], True), _hr([300 - i, 0, 350 - i, 50], True)])
+        assert sorted(h.is_right for h in hands) == [False, True]
+
+
+def test_overlay_video_is_h264_with_pyav_and_mp4v_with_a_warning_without(clip, tmp_path, monkeypatch):
+    av = pytest.importorskip("av", reason="PyAV is not installed (pip install av)")
+    path, boxes = clip
+    pipe = HandVisibilityPipeline(tiny_net(), BoxesFileDetector(boxes))
+    summary = process_video(pipe, path, tmp_path / "h264", max_frames=4, progress=False)
+    assert summary.codec == "h264"
+    with av.open(str(summary.video)) as c:
+        stream = c.streams.video[0]
+        assert stream.codec_context.name == "h264" and stream.codec_context.pix_fmt == "yuv420p"
+        assert sum(1 for _ in c.decode(stream)) == 4
+    from handvis import video
+
+    monkeypatch.setattr(video, "pyav_available", lambda: False)
+    with pytest.warns(UserWarning, match="pip install av"):
+        summary = process_video(pipe, path, tmp_path / "mp4v", max_frames=4, progress=False)
+    assert summary.codec == "mp4v"
+    with av.open(str(summary.video)) as c:
+        assert c.streams.video[0].codec_context.name == "mpeg4"  # MPEG-4 Part 2
 
 
 def test_box_iou():

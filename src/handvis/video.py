@@ -1,7 +1,14 @@
 """Videos: frames in (RGB), hands tracked and smoothed, overlay video and JSON-lines out, resumable.
 
 Outputs for ``clip.mp4``: ``<out>/clip.jsonl`` (one JSON object per processed frame,
-appended and flushed as it goes) and ``<out>/clip.mp4`` (mp4v, the overlays).
+appended and flushed as it goes) and ``<out>/clip.mp4`` (the overlays). The video is H.264
+(yuv420p, +faststart: browsers and the web demo play it) when PyAV is installed
+(``pip install av``; its wheels bundle FFmpeg with libx264), else OpenCV's MPEG-4 Part 2
+(mp4v), which desktop players open but browsers do not; a warning says so.
+
+Per batch of frames: detect, then track (ids, duplicates dropped, sides made consistent;
+see tracking.py), then run the network on the tracked hands (so each crop is mirrored by its
+track's side), then smooth.
 
 Resuming (``resume=True``): frames already in the JSON-lines file are not predicted
 again; their stored hands re-seed the tracker (ids and smoothed visibility) and
@@ -13,7 +20,9 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 from typing import Iterator
 
@@ -52,6 +61,69 @@ class VideoSummary:
     processed: int  # frames predicted in this run
     reused: int  # frames taken from an earlier run's JSON lines
     complete: bool
+    codec: str | None = None  # of the overlay video: "h264" or "mp4v"
+
+
+def pyav_available() -> bool:
+    try:
+        import av  # noqa: F401, PLC0415 (optional dependency)
+    except ImportError:
+        return False
+    return True
+
+
+NO_PYAV = ("PyAV is not installed, so {path} is MPEG-4 Part 2 (mp4v), which browsers do not play; "
+           "for H.264 install it: pip install av (in a handvis checkout: pip install -e \".[video]\")")
+
+
+class VideoWriter:
+    """Writes RGB frames (H, W, 3) uint8 to an mp4: H.264 through PyAV, else mp4v through OpenCV.
+
+    ``codec`` says which ("h264" / "mp4v"). H.264 in yuv420p needs even sizes: an odd last
+    row or column is repeated.
+    """
+
+    def __init__(self, path: str | Path, fps: float, size: tuple[int, int], *, prefer_h264: bool = True,
+                 crf: int = 23):
+        self.path = Path(path)
+        self.width, self.height = int(size[0]), int(size[1])
+        self._container = self._stream = self._cv = None
+        if prefer_h264 and pyav_available():
+            import av  # noqa: PLC0415
+
+            self._container = av.open(str(self.path), mode="w", format="mp4", options={"movflags": "+faststart"})
+            self._stream = self._container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
+            self._stream.width, self._stream.height = self.width + self.width % 2, self.height + self.height % 2
+            self._stream.pix_fmt = "yuv420p"
+            self._stream.options = {"crf": str(crf), "preset": "veryfast"}
+            self.codec = "h264"
+        else:
+            self._cv = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (self.width, self.height))
+            if not self._cv.isOpened():
+                raise ImageReadError("cannot create the output video (mp4v)", path=self.path)
+            self.codec = "mp4v"
+
+    def write(self, rgb: np.ndarray) -> None:
+        if self._cv is not None:
+            self._cv.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            return
+        import av  # noqa: PLC0415
+
+        if rgb.shape[0] % 2 or rgb.shape[1] % 2:
+            rgb = np.pad(rgb, ((0, rgb.shape[0] % 2), (0, rgb.shape[1] % 2), (0, 0)), mode="edge")
+        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24")
+        for packet in self._stream.encode(frame):
+            self._container.mux(packet)
+
+    def close(self) -> None:
+        if self._cv is not None:
+            self._cv.release()
+            self._cv = None
+        elif self._container is not None:
+            for packet in self._stream.encode():  # flush the encoder
+                self._container.mux(packet)
+            self._container.close()
+            self._container = None
 
 
 def _open(path: Path) -> cv2.VideoCapture:
@@ -154,10 +226,9 @@ def process_video(pipeline: HandVisibilityPipeline, path: str | Path, out_dir: s
     writer, tmp_video = None, None
     if write_video:
         tmp_video = out_dir / f".{path.stem}.partial.mp4"
-        fps = info.fps / frame_skip
-        writer = cv2.VideoWriter(str(tmp_video), cv2.VideoWriter_fourcc(*"mp4v"), fps, (info.width, info.height))
-        if not writer.isOpened():
-            raise ImageReadError("cannot create the output video (mp4v)", path=video_path)
+        writer = VideoWriter(tmp_video, info.fps / frame_skip, (info.width, info.height))
+        if writer.codec != "h264":
+            warnings.warn(NO_PYAV.format(path=video_path), stacklevel=2)
     expected = info.frame_count // frame_skip if info.frame_count else None
     if max_frames is not None:
         expected = min(expected, max_frames) if expected is not None else max_frames
@@ -168,17 +239,18 @@ def process_video(pipeline: HandVisibilityPipeline, path: str | Path, out_dir: s
 
     def emit(index: int, frame: np.ndarray, hands: list[HandResult]) -> None:
         if writer is not None:
-            overlay = draw_hands(frame, hands, threshold=threshold)
-            writer.write(cv2.cvtColor(overlay, cv2.COLOR_RGB2BGR))
+            writer.write(draw_hands(frame, hands, threshold=threshold))
         bar.update(1)
 
     def flush(sink) -> None:
         if not pending:
             return
-        names = [f"{path.name}#{i}" for i, _ in pending]
-        results = pipeline.predict_batch([f for _, f in pending], names=names)
-        for (index, frame), hands in zip(pending, results):
-            tracker.update(hands)
+        frames = [f for _, f in pending]
+        dets = [pipeline.detect(f, f"{path.name}#{i}") for i, f in pending]
+        ids = [tracker.assign(d) for d in dets]  # in frame order, before the crops are mirrored by side
+        results = pipeline.predict_detections(frames, dets)
+        for (index, frame), hands, tids in zip(pending, results, ids):
+            tracker.smooth(hands, tids)
             rec = {"frame": index, "time": round(index / info.fps, 4), "width": frame.shape[1],
                    "height": frame.shape[0], "hands": [h.to_dict(threshold) for h in hands]}
             sink.write(json.dumps(rec) + "\n")
@@ -211,7 +283,7 @@ def process_video(pipeline: HandVisibilityPipeline, path: str | Path, out_dir: s
     finally:
         bar.close()
         if writer is not None:
-            writer.release()
+            writer.close()
             os.replace(tmp_video, video_path)  # partial or whole, it is what was processed
     return VideoSummary(jsonl_path, video_path if write_video else None, counts["processed"], counts["reused"],
-                        complete)
+                        complete, writer.codec if writer is not None else None)
