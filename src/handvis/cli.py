@@ -30,6 +30,67 @@ VERBS: dict[str, tuple[str, str]] = {
 }
 
 
+# verb -> examples shown at the end of `handvis VERB --help` (every verb has at least one).
+EXAMPLES: dict[str, str] = {
+    "demo": """  handvis demo                                  # 24 rendered scenes, overlays + triangulation in ./handvis-demo
+  handvis demo --scenes 4 --out /tmp/demo       # a quick look
+  handvis demo --image hand.jpg --boxes boxes.json""",
+    "predict": """  handvis predict photos/ --out results          # boxes from MediaPipe when installed
+  handvis predict hand.jpg --detector whole      # the image is one hand crop
+  handvis predict clip.mp4 --smoothing 0.5 --resume
+  handvis predict imgs/ --boxes boxes.json --model wilor --device cuda --dtype bf16""",
+    "train": """  handvis train configs/synth.yaml
+  handvis train table1/ours data.root=/data/HInt
+  handvis train defaults data.root=/data/HInt train.epochs=10 --seeds 0""",
+    "evaluate": """  handvis evaluate runs/ours/seed0 runs/ours/seed1 --root /data/HInt --out runs/ours/eval
+  handvis evaluate synth --root synth_data --data hint""",
+    "extract": """  handvis extract configs/table1/ours.yaml data.root=/data/HInt --splits train,val""",
+    "synth": """  handvis synth --out synth_data --n 200
+  handvis synth --out synth_mv --n 0 --multiview-scenes 10 --views 6""",
+    "triangulate": """  handvis triangulate --simulate 50 --out tri_sim
+  handvis triangulate handvis-demo/detections.npz --out tri_demo
+  handvis triangulate --dataset dexycb --root /data/DexYCB --predictions preds.npz --out tri_dexycb""",
+    "download": """  handvis download --list
+  handvis download wilor""",
+    "convert": """  handvis convert best.pt --out models/hvd-wilor
+  handvis convert best.pt --out models/hvd-wilor-full --include-backbone""",
+    "serve": """  handvis serve                                 # then open http://127.0.0.1:7860/
+  handvis serve --port 8000 --max-frames 300""",
+    "export": """  handvis export synth --format pt2 --out synth.pt2
+  handvis export synth --format torchscript
+  handvis export synth --format onnx            # needs the onnx extra (README)""",
+}
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the examples' layout and shows each option's default where its help does not."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (action.option_strings and _has_default(default) and "default" not in text.lower()
+                and not isinstance(action, argparse._HelpAction)):
+            text = f"{text} (default: %(default)s)".strip()
+        return text
+
+
+def _has_default(value) -> bool:
+    """A default worth printing (0 is one; None, False and SUPPRESS are not)."""
+    return not (value is None or value is False or value is argparse.SUPPRESS)
+
+
+def _show_defaults(p: argparse.ArgumentParser) -> None:
+    """Options that came without help still show their default (HelpFormatter skips empty help)."""
+    for action in p._actions:
+        if action.help is None and action.option_strings and _has_default(action.default):
+            action.help = "(default: %(default)s)"
+
+
+def _epilog(verb: str) -> str | None:
+    ex = EXAMPLES.get(verb)
+    return f"examples:\n{ex}" if ex else None
+
+
 # Verbs whose work is many small forward passes (one hand crop at a time, or a few): on a small or
 # busy machine torch's default of one intra-op thread per core makes them 15-50x slower (threads
 # wait for each other and for the CPU), so they start with a small thread count instead.
@@ -88,7 +149,9 @@ def _load(verb: str):
 
 
 def build_parser(verbs: list[str] | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="handvis", description="Per-joint hand visibility.")
+    parser = argparse.ArgumentParser(prog="handvis", description="Per-joint hand visibility.",
+                                     epilog="`handvis VERB --help` shows each verb's options and examples; "
+                                            "start with `handvis demo`.")
     parser.add_argument("--version", action="version", version=f"handvis {__version__}")
     sub = parser.add_subparsers(dest="verb", metavar="VERB")
     for verb in verbs if verbs is not None else VERBS:
@@ -98,10 +161,12 @@ def build_parser(verbs: list[str] | None = None) -> argparse.ArgumentParser:
             p = sub.add_parser(verb, help=f"(unavailable: {exc})")
             p.set_defaults(_run=_unavailable(verb, exc))
             continue
-        p = sub.add_parser(verb, help=help_text, description=help_text)
+        p = sub.add_parser(verb, help=help_text, description=help_text, epilog=_epilog(verb),
+                           formatter_class=HelpFormatter)
         add_arguments(p)
         if verb in THREADED_VERBS:
             _add_threads_option(p)
+        _show_defaults(p)
         p.set_defaults(_run=run)
     return parser
 
@@ -120,10 +185,12 @@ def _verb_parser(verb: str) -> argparse.ArgumentParser:
         p = argparse.ArgumentParser(prog=f"handvis {verb}")
         p.set_defaults(_run=_unavailable(verb, exc), verb=verb)
         return p
-    p = argparse.ArgumentParser(prog=f"handvis {verb}", description=help_text)
+    p = argparse.ArgumentParser(prog=f"handvis {verb}", description=help_text, epilog=_epilog(verb),
+                                formatter_class=HelpFormatter)
     add_arguments(p)
     if verb in THREADED_VERBS:
         _add_threads_option(p)
+    _show_defaults(p)
     p.set_defaults(_run=run, verb=verb)
     return p
 

@@ -31,11 +31,11 @@ VISIBLE_GROSS, OCCLUDED_GROSS, GROSS_RANGE = 0.02, 0.30, (25.0, 70.0)
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="handvis-demo", help="output folder (default: ./handvis-demo)")
-    p.add_argument("--scenes", type=int, default=24, help="number of rendered multi-view scenes")
-    p.add_argument("--views", type=int, default=6, help="cameras per scene (2-8)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--scenes", type=int, default=24, help="number of rendered multi-view scenes (default 24)")
+    p.add_argument("--views", type=int, default=6, help="cameras per scene, 2-8 (default 6)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the rendered scenes and the simulated detector")
     p.add_argument("--model", default="synth", help="model name or folder (default: the embedded 'synth')")
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
     p.add_argument("--threshold", type=float, default=0.5, help="probability above which a joint is 'visible'")
     p.add_argument("--image", default=None, help="run on this image instead of rendered scenes")
     p.add_argument("--boxes", default=None, help="with --image: a boxes JSON (see docs/json_schema.md)")
@@ -156,7 +156,8 @@ def _print_summary(comparison, vm, F, V, in_view, out: Path, seconds: float) -> 
     for row in table:
         print("  " + "  ".join(cell.rjust(w) for cell, w in zip(row, widths)))
     tables = "md,csv,json,png" if (out / "triangulation.png").exists() else "md,csv,json"
-    print(f"wrote {out}/overlays/*.png, {out}/results.json, {out}/triangulation.{{{tables}}}")
+    print(f"wrote {out}/overlays/*.png, {out}/results.json, {out}/detections.npz (2D detections, weights, "
+          f"cameras: `handvis triangulate {out}/detections.npz --out ...`), {out}/triangulation.{{{tables}}}")
 
 
 def _run_image(args: argparse.Namespace) -> int:
