@@ -11,7 +11,7 @@ XNNPACK delegate", "All log messages before absl::InitializeLog()", "Feedback ma
 requires a model with a single signature") when a graph starts, and its protobuf code
 warns "SymbolDatabase.GetPrototype() is deprecated" on each image. None of them is a
 problem; they read like errors, so they are dropped. Only those exact lines: anything
-else the native code prints while a graph starts is passed on to stderr.
+else the native code prints while MediaPipe runs is passed on to stderr.
 
 Handedness: MediaPipe labels hands as if the image were a mirrored selfie, so its "Left"
 always looks like a right hand in the image. ``Detection.is_right`` is how the hand looks
@@ -126,18 +126,19 @@ class MediaPipeHandsDetector:
         with quiet_native_logs():
             self._hands = hands.Hands(static_image_mode=static_image_mode, max_num_hands=max_num_hands,
                                       model_complexity=model_complexity, min_detection_confidence=min_confidence)
+            # The graph starts its TFLite models in background threads, which log shortly after;
+            # one blank image waits for that inside the capture (and finds no hand, so a video
+            # tracker starts empty).
+            self._hands.process(np.zeros((64, 64, 3), np.uint8))
         self.mirrored = bool(mirrored)
         self.box_margin = float(box_margin)
-        self._started = False  # the graph prints its log lines on the first image
 
     def __call__(self, image_rgb: np.ndarray, name: str | None = None) -> list[Detection]:
         h, w = image_rgb.shape[:2]
-        if self._started:
+        # Every call: the landmark model starts (and logs) on the first image with a hand, which
+        # may be many frames in; the redirect costs microseconds against MediaPipe's milliseconds.
+        with quiet_native_logs():
             res = self._hands.process(np.ascontiguousarray(image_rgb))
-        else:
-            with quiet_native_logs():
-                res = self._hands.process(np.ascontiguousarray(image_rgb))
-            self._started = True
         if not res.multi_hand_landmarks:
             return []
         out = []
