@@ -58,7 +58,7 @@ def test_visible_joints_are_discs_and_occluded_joints_rings_with_dark_outlines()
         if vis[j] == 1:
             assert tuple(out[y, x]) == VISIBLE_COLOR, j  # filled
         else:
-            assert tuple(out[y, x]) == (255, 255, 255), j  # hollow: the background shows
+            assert tuple(out[y, x]) == (127, 127, 127), j  # hollow: the background shows, dimmed
             ring = out[y, x + size.radius - 1]
             assert ring[0] > 150 and ring[2] < 80, (j, ring)  # vermillion band
         # a dark outline just outside the marker
@@ -96,6 +96,13 @@ def test_outside_joints_get_a_hollow_grey_marker():
     assert tuple(out[y, x + 2]) == (0, 0, 0)  # hollow between dot and ring
     x4, y4 = kp[4].astype(int)
     assert tuple(out[y4, x4]) == VISIBLE_COLOR
+
+
+def test_joints_off_the_image_are_drawn_without_error():
+    kp = _spread_keypoints()
+    kp[:5] = [[-30, 50], [300, 50], [50, -40], [50, 400], [-1e4, 1e4]]
+    out = draw_hands(np.zeros((260, 260, 3), np.uint8), [_hand(np.zeros(21), kp)], legend=False)
+    assert out.any()
 
 
 def test_sizes_scale_with_the_image_and_the_hand():

@@ -151,7 +151,7 @@ def draw_marker(img: np.ndarray, centre: tuple[int, int], v: float | None, radiu
     """One joint marker in place: a filled disc (visible), a ring (occluded), or grey (v None: outside).
 
     Disc: colour inside ``radius`` with a dark outline around it. Ring: the same, with its
-    centre (inside radius/2) given back to the image, so the hollow reads as "not seen".
+    centre (inside radius/2) given back to the image at half brightness, so it reads as hollow.
     Outside: a thin grey ring with a grey dot.
     """
     if v is None:
@@ -162,14 +162,15 @@ def draw_marker(img: np.ndarray, centre: tuple[int, int], v: float | None, radiu
     cx, cy = centre
     y0, y1 = max(cy - hole, 0), min(cy + hole + 1, img.shape[0])
     x0, x1 = max(cx - hole, 0), min(cx + hole + 1, img.shape[1])
-    before = img[y0:y1, x0:x1].copy() if hole else None
+    before = img[y0:y1, x0:x1].copy() if hole else None  # (empty when the joint is off the image)
     cv2.circle(img, centre, radius + outline, OUTLINE_COLOR, -1, _AA)
     cv2.circle(img, centre, radius, vis_color(v), -1, _AA)
     if hole:
         cv2.circle(img, centre, hole, OUTLINE_COLOR, max(1, outline), _AA)  # inner outline
-        yy, xx = np.mgrid[y0:y1, x0:x1]
-        inside = (yy - cy) ** 2 + (xx - cx) ** 2 < (hole - max(1, outline)) ** 2
-        img[y0:y1, x0:x1][inside] = before[inside]
+        if y1 > y0 and x1 > x0:  # (a joint off the image has no hole to give back)
+            yy, xx = np.mgrid[y0:y1, x0:x1]
+            inside = (yy - cy) ** 2 + (xx - cx) ** 2 < (hole - max(1, outline)) ** 2
+            img[y0:y1, x0:x1][inside] = before[inside] // 2  # the image shows through, dimmed
 
 
 def _overlaps(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> bool:
