@@ -75,6 +75,7 @@ def test_api_predicts_an_image(server):
     status, body = post(server, png_bytes(), "hand.png")
     assert status == 200 and body["kind"] == "image" and (body["width"], body["height"]) == (160, 120)
     assert body["overlay"].startswith("data:image/png;base64,")
+    assert body["image"].startswith("data:image/jpeg;base64,")  # the page draws its own overlay on it
     (hand,) = body["hands"]
     np.testing.assert_allclose(hand["visibility"], torch.sigmoid(LOGITS).numpy(), atol=1e-4)
     status, body = post(server, png_bytes(), "hand.png", box="10,10,90,100", side="L")
@@ -109,6 +110,8 @@ def test_api_video_is_capped_and_tracked(server, tmp_path):
     assert status == 200 and body["kind"] == "video" and len(body["frames"]) == 5  # max_video_frames
     assert {h["track_id"] for f in body["frames"] for h in f["hands"]} == {0}
     assert body["frames"][0]["overlay"].startswith("data:image/jpeg;base64,")
+    assert body["frames"][0]["image"].startswith("data:image/jpeg;base64,")
+    assert body["frame_count"] == 8 and body["max_frames"] == 5  # so the page can say "first 5 of 8"
 
 
 def test_sniff():
@@ -143,8 +146,12 @@ def test_page_in_headless_chromium(server, tmp_path):
             page = browser.new_page()
             page.goto(server + "/")
             page.wait_for_function("document.getElementById('detector').textContent.includes('whole image')")
+            assert page.is_visible("#hint") and "choose a photo or a short video" in page.inner_text("#hint")
+            assert not page.is_visible("#canvas")
             page.set_input_files("#file", str(img))
             page.wait_for_selector("#joints tbody tr", timeout=15000)
+            assert not page.is_visible("#hint") and page.is_visible("#canvas") and page.is_visible("#legend")
+            assert "R/L = right/left hand" in " ".join(page.inner_text("#legend").split())
             assert page.locator("#joints tbody tr").count() == 21
             assert page.evaluate("document.getElementById('overlay').naturalWidth") == 160
             assert page.locator("#joints tbody tr").nth(0).inner_text().split("\t")[1].strip() == "wrist"
@@ -172,5 +179,91 @@ def test_page_in_headless_chromium(server, tmp_path):
             page.set_input_files("#file", str(fake))
             page.wait_for_function("document.getElementById('error').textContent.length > 0")
             assert "not a valid png" in page.inner_text("#error")
+        finally:
+            browser.close()
+
+
+# ------------------------------------------------------------------------- overlay drawn by the page
+
+def _grid_keypoints():
+    """21 joints on a 7x3 grid, 14 px apart, inside the box (20, 10, 140, 110)."""
+    return np.array([[30 + 14 * (j % 7), 30 + 25 * (j // 7)] for j in range(21)], float)
+
+
+class BrightFrameDetector:
+    """One hand with keypoints in frames brighter than 40 on average; none in dark frames."""
+
+    def __call__(self, image_rgb, name=None):
+        from handvis.detectors import Detection
+
+        if image_rgb.mean() < 40:
+            return []
+        return [Detection(np.array([20, 10, 140, 110.0]), True, 0.9, keypoints=_grid_keypoints())]
+
+
+@pytest.fixture(scope="module")
+def keypoint_server():
+    pipe = HandVisibilityPipeline(fixed_net(), BrightFrameDetector())
+    app = DemoApp(pipe, detector_label="a test detector", model_label="test net", max_video_frames=4)
+    srv = make_server(app, "127.0.0.1", 0)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    yield f"http://127.0.0.1:{srv.server_address[1]}"
+    srv.shutdown()
+    srv.server_close()
+
+
+def _pixel(page, x, y):
+    return page.evaluate(f"Array.from(document.getElementById('canvas').getContext('2d')"
+                         f".getImageData({x}, {y}, 1, 1).data.slice(0, 3))")
+
+
+def test_threshold_slider_redraws_the_overlay(keypoint_server, tmp_path):
+    """Joint 20 (p = 0.95) is a filled blue disc at threshold 0.5 and a hollow ring at 0.99."""
+    sync_playwright = _playwright()
+    img = tmp_path / "hand.png"
+    img.write_bytes(png_bytes())
+    x, y = _grid_keypoints()[20].astype(int)
+    p20 = float(torch.sigmoid(LOGITS[20]))
+    from handvis.viz import vis_color
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=LAUNCH_ARGS)
+        try:
+            page = browser.new_page()
+            page.goto(keypoint_server + "/")
+            page.set_input_files("#file", str(img))
+            page.wait_for_function("document.getElementById('canvas').dataset.threshold === '0.50'", timeout=15000)
+            assert page.evaluate("document.getElementById('canvas').width") == 160
+            disc = np.array(_pixel(page, x, y))
+            assert np.abs(disc - vis_color(p20)).max() <= 3, disc  # filled in the colour of p = 0.95
+            before = page.evaluate("document.getElementById('canvas').toDataURL()")
+            page.evaluate("""() => { const s = document.getElementById('threshold');
+                s.value = 0.99; s.dispatchEvent(new Event('input')); }""")
+            page.wait_for_function("document.getElementById('canvas').dataset.threshold === '0.99'")
+            ring = np.array(_pixel(page, x, y))
+            assert ring.max() < 45, ring  # the centre now shows the (dimmed) grey image: a ring
+            assert page.evaluate("document.getElementById('canvas').toDataURL()") != before
+            assert int(page.get_attribute("#visible-count", "data-count")) == 0
+        finally:
+            browser.close()
+
+
+def test_video_opens_on_a_frame_with_hands_and_says_how_many_frames(keypoint_server, tmp_path):
+    sync_playwright = _playwright()
+    path = tmp_path / "v.avi"
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (160, 120))
+    for i in range(6):  # frames 0 and 1 dark (no hand), then bright
+        w.write(np.full((120, 160, 3), 10 if i < 2 else 120, np.uint8))
+    w.release()
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=LAUNCH_ARGS)
+        try:
+            page = browser.new_page()
+            page.goto(keypoint_server + "/")
+            page.set_input_files("#file", str(path))
+            page.wait_for_selector("#joints tbody tr", timeout=30000)
+            assert page.evaluate("document.getElementById('frame').value") == "2"  # the first frame with a hand
+            status = page.inner_text("#status")
+            assert "first 4 of 6 frames" in status and "--max-frames" in status and "hands in 2 of them" in status
         finally:
             browser.close()

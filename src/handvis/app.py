@@ -145,6 +145,7 @@ class DemoApp:
         hands, source = self._hands(image, name, box, is_right)
         return {"kind": "image", "file": name, "width": image.shape[1], "height": image.shape[0],
                 "boxes_from": source, "overlay": _data_url(draw_hands(image, hands, threshold=self.threshold)),
+                "image": _data_url(image, ".jpg", 92),  # the page draws the overlay itself (threshold slider)
                 "hands": [h.to_dict(self.threshold) for h in hands]}
 
     def _video(self, data: bytes, name: str, ext: str, box, is_right: bool) -> dict[str, Any]:
@@ -158,19 +159,21 @@ class DemoApp:
             path.write_bytes(data)
             frames, tracker, source, error = [], HandTracker(smoothing=0.5), self.detector_label, None
             try:
-                fps = video_info(path).fps
+                meta = video_info(path)
+                fps, frame_count = meta.fps, meta.frame_count
                 for index, frame in read_frames(path, max_frames=self.max_video_frames):
                     hands, source = self._hands(frame, f"{name}#{index}", box, is_right)
                     tracker.update(hands)
                     frames.append({"frame": index, "time": round(index / fps, 3),
                                    "overlay": _data_url(draw_hands(frame, hands, threshold=self.threshold), ".jpg"),
+                                   "image": _data_url(frame, ".jpg"),
                                    "hands": [h.to_dict(self.threshold) for h in hands]})
             except ImageReadError as exc:
                 if not frames:
                     raise UploadError(HTTPStatus.BAD_REQUEST, f"'{name}': {exc}") from None
                 error = f"decoding stopped early; showing the first {len(frames)} frames"
             return {"kind": "video", "file": name, "fps": fps, "boxes_from": source, "frames": frames,
-                    "max_frames": self.max_video_frames, "warning": error}
+                    "frame_count": frame_count, "max_frames": self.max_video_frames, "warning": error}
 
 
 def _parse_box(text: str | None):

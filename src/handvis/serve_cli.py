@@ -14,7 +14,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--detector", choices=("auto", "mediapipe", "whole"), default="auto",
                    help="auto: MediaPipe when installed, else the whole image as one hand")
     p.add_argument("--max-upload-mb", type=float, default=20.0, help="largest upload in MB (default 20)")
-    p.add_argument("--max-frames", type=int, default=60, help="videos: most frames processed (default 60)")
+    p.add_argument("--max-frames", type=int, default=300,
+                   help="videos: most frames processed; the page says when a video has more (default 300)")
     p.add_argument("--conf", type=float, default=0.5, help="minimum detector score (default 0.5)")
     p.add_argument("--device", default="cpu", help="torch device")
     p.add_argument("--dtype", choices=("fp32", "bf16", "fp16"), default=None, help="backbone precision")
