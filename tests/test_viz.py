@@ -122,8 +122,8 @@ def test_legend_scales_explains_the_label_and_stays_out_of_small_images():
     big = draw_legend(np.zeros((1920, 1080, 3), np.uint8))
     assert small is not None and big is not None
     assert (big[3] - big[1]) > 1.5 * (small[3] - small[1])  # larger on the big frame (width-bound)
-    assert (small[2] - small[0]) <= 0.46 * 640 and (big[2] - big[0]) <= 0.46 * 1080
-    assert draw_legend(np.zeros((120, 160, 3), np.uint8)) is None  # would cover the picture
+    assert (small[2] - small[0]) <= 0.39 * 640 and (big[2] - big[0]) <= 0.39 * 1080
+    assert draw_legend(np.zeros((200, 240, 3), np.uint8)) is None  # would cover the picture
     img = np.zeros((480, 640, 3), np.uint8)
     draw_legend(img)
     corner = img[small[1]:small[3], small[0]:small[2]].reshape(-1, 3)

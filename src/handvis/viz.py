@@ -73,8 +73,9 @@ class _Sizes:
         hand = max(float(box[2] - box[0]), float(box[3] - box[1]), 1.0)
         radius = int(round(np.clip(min(5.0 * s, hand / 14.0), 3, 5.0 * s)))
         bone = int(round(np.clip(min(2.0 * s, hand / 40.0), 1, 2.0 * s)))
+        font = float(np.clip(min(0.5 * s, hand / 110.0), 0.35, 0.5 * s))  # a small hand gets a small tag
         return cls(radius=radius, bone=bone, outline=max(1, int(round(radius / 4))), box=max(2, int(round(1.5 * s))),
-                   font=0.5 * s, text=max(1, int(round(s))))
+                   font=font, text=max(1, int(round(font * 2))))
 
 
 def draw_hands(image_rgb: np.ndarray, hands: Sequence, *, threshold: float = 0.5, bones: bool = True,
@@ -258,7 +259,7 @@ def draw_legend(img: np.ndarray, *, threshold: float = 0.5, keypoints: bool = Tr
                 presence: bool = False, track: bool = False) -> tuple[int, int, int, int] | None:
     """The legend (colour bar, marker shapes, box label) bottom-left, in place; returns its rectangle.
 
-    It scales with the image, takes at most 45 % of its width and 30 % of its height, and is left out on images
+    It scales with the image, takes at most 38 % of its width and 25 % of its height, and is left out on images
     too small to hold it readably (None).
     """
     h, w = img.shape[:2]
@@ -268,7 +269,7 @@ def draw_legend(img: np.ndarray, *, threshold: float = 0.5, keypoints: bool = Tr
     pad, line = 6, th + 10
     unit_w = 2 * pad + max(tw, 240)
     unit_h = 2 * pad + line * len(rows)
-    s = min(scale_for(img) * 0.9, 0.45 * w / unit_w, 0.3 * h / unit_h)
+    s = min(scale_for(img) * 0.7, 0.38 * w / unit_w, 0.25 * h / unit_h)
     if s < 0.55:
         return None
     font, thick = base * s, max(1, int(round(s)))
