@@ -133,54 +133,63 @@ def _playwright():
     return sync_playwright
 
 
-def test_page_in_headless_chromium(server, tmp_path):
+@pytest.fixture(scope="module")
+def browser():
+    """One headless Chromium for all page tests (launching it is the slow part)."""
     sync_playwright = _playwright()
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=LAUNCH_ARGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def test_page_in_headless_chromium(server, browser, tmp_path):
     img = tmp_path / "hand.png"
     img.write_bytes(png_bytes())
     big = tmp_path / "big.png"
     big.write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * 300_000)
     probs = torch.sigmoid(LOGITS).numpy()
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=LAUNCH_ARGS)
-        try:
-            page = browser.new_page()
-            page.goto(server + "/")
-            page.wait_for_function("document.getElementById('detector').textContent.includes('whole image')")
-            assert page.is_visible("#hint") and "choose a photo or a short video" in page.inner_text("#hint")
-            assert not page.is_visible("#canvas")
-            page.set_input_files("#file", str(img))
-            page.wait_for_selector("#joints tbody tr", timeout=15000)
-            assert not page.is_visible("#hint") and page.is_visible("#canvas") and page.is_visible("#legend")
-            assert "R/L = right/left hand" in " ".join(page.inner_text("#legend").split())
-            assert page.locator("#joints tbody tr").count() == 21
-            assert page.evaluate("document.getElementById('overlay').naturalWidth") == 160
-            assert page.locator("#joints tbody tr").nth(0).inner_text().split("\t")[1].strip() == "wrist"
+    page = browser.new_page()
+    try:
+        page.goto(server + "/")
+        page.wait_for_function("document.getElementById('detector').textContent.includes('whole image')")
+        assert page.is_visible("#hint") and "choose a photo or a short video" in page.inner_text("#hint")
+        assert not page.is_visible("#canvas")
+        page.set_input_files("#file", str(img))
+        page.wait_for_selector("#joints tbody tr", timeout=15000)
+        assert not page.is_visible("#hint") and page.is_visible("#canvas") and page.is_visible("#legend")
+        assert "R/L = right/left hand" in " ".join(page.inner_text("#legend").split())
+        assert page.locator("#joints tbody tr").count() == 21
+        assert page.evaluate("document.getElementById('overlay').naturalWidth") == 160
+        assert page.locator("#joints tbody tr").nth(0).inner_text().split("\t")[1].strip() == "wrist"
 
-            def count_at(thr: float) -> int:
-                page.evaluate(f"""() => {{ const s = document.getElementById('threshold');
-                    s.value = {thr}; s.dispatchEvent(new Event('input')); }}""")
-                return int(page.get_attribute("#visible-count", "data-count"))
+        def count_at(thr: float) -> int:
+            page.evaluate(f"""() => {{ const s = document.getElementById('threshold');
+                s.value = {thr}; s.dispatchEvent(new Event('input')); }}""")
+            return int(page.get_attribute("#visible-count", "data-count"))
 
-            assert count_at(0.5) == int((probs >= 0.5).sum())
-            assert count_at(0.9) == int((probs >= 0.9).sum())
-            assert count_at(0.0) == 21
-            assert page.locator("#joints td.no").count() == 0
-            assert count_at(0.99) == 0
+        assert count_at(0.5) == int((probs >= 0.5).sum())
+        assert count_at(0.9) == int((probs >= 0.9).sum())
+        assert count_at(0.0) == 21
+        assert page.locator("#joints td.no").count() == 0
+        assert count_at(0.99) == 0
 
-            # an upload over the limit: the page shows the error, the server lives on
-            page.set_input_files("#file", str(big))
-            page.wait_for_function("document.getElementById('error').textContent.length > 0")
-            assert "limit" in page.inner_text("#error")
-            page.set_input_files("#file", str(img))
-            page.wait_for_function("document.getElementById('error').textContent === ''")
-            # a file the server refuses: its JSON error appears on the page
-            fake = tmp_path / "fake.png"
-            fake.write_bytes(b"hello, not an image")
-            page.set_input_files("#file", str(fake))
-            page.wait_for_function("document.getElementById('error').textContent.length > 0")
-            assert "not a valid png" in page.inner_text("#error")
-        finally:
-            browser.close()
+        # an upload over the limit: the page shows the error, the server lives on
+        page.set_input_files("#file", str(big))
+        page.wait_for_function("document.getElementById('error').textContent.length > 0")
+        assert "limit" in page.inner_text("#error")
+        page.set_input_files("#file", str(img))
+        page.wait_for_function("document.getElementById('error').textContent === ''")
+        # a file the server refuses: its JSON error appears on the page
+        fake = tmp_path / "fake.png"
+        fake.write_bytes(b"hello, not an image")
+        page.set_input_files("#file", str(fake))
+        page.wait_for_function("document.getElementById('error').textContent.length > 0")
+        assert "not a valid png" in page.inner_text("#error")
+    finally:
+        page.close()
 
 
 # ------------------------------------------------------------------------- overlay drawn by the page
@@ -217,53 +226,47 @@ def _pixel(page, x, y):
                          f".getImageData({x}, {y}, 1, 1).data.slice(0, 3))")
 
 
-def test_threshold_slider_redraws_the_overlay(keypoint_server, tmp_path):
+def test_threshold_slider_redraws_the_overlay(keypoint_server, browser, tmp_path):
     """Joint 20 (p = 0.95) is a filled blue disc at threshold 0.5 and a hollow ring at 0.99."""
-    sync_playwright = _playwright()
     img = tmp_path / "hand.png"
     img.write_bytes(png_bytes())
     x, y = _grid_keypoints()[20].astype(int)
     p20 = float(torch.sigmoid(LOGITS[20]))
     from handvis.viz import vis_color
 
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=LAUNCH_ARGS)
-        try:
-            page = browser.new_page()
-            page.goto(keypoint_server + "/")
-            page.set_input_files("#file", str(img))
-            page.wait_for_function("document.getElementById('canvas').dataset.threshold === '0.50'", timeout=15000)
-            assert page.evaluate("document.getElementById('canvas').width") == 160
-            disc = np.array(_pixel(page, x, y))
-            assert np.abs(disc - vis_color(p20)).max() <= 3, disc  # filled in the colour of p = 0.95
-            before = page.evaluate("document.getElementById('canvas').toDataURL()")
-            page.evaluate("""() => { const s = document.getElementById('threshold');
-                s.value = 0.99; s.dispatchEvent(new Event('input')); }""")
-            page.wait_for_function("document.getElementById('canvas').dataset.threshold === '0.99'")
-            ring = np.array(_pixel(page, x, y))
-            assert ring.max() < 45, ring  # the centre now shows the (dimmed) grey image: a ring
-            assert page.evaluate("document.getElementById('canvas').toDataURL()") != before
-            assert int(page.get_attribute("#visible-count", "data-count")) == 0
-        finally:
-            browser.close()
+    page = browser.new_page()
+    try:
+        page.goto(keypoint_server + "/")
+        page.set_input_files("#file", str(img))
+        page.wait_for_function("document.getElementById('canvas').dataset.threshold === '0.50'", timeout=15000)
+        assert page.evaluate("document.getElementById('canvas').width") == 160
+        disc = np.array(_pixel(page, x, y))
+        assert np.abs(disc - vis_color(p20)).max() <= 3, disc  # filled in the colour of p = 0.95
+        before = page.evaluate("document.getElementById('canvas').toDataURL()")
+        page.evaluate("""() => { const s = document.getElementById('threshold');
+            s.value = 0.99; s.dispatchEvent(new Event('input')); }""")
+        page.wait_for_function("document.getElementById('canvas').dataset.threshold === '0.99'")
+        ring = np.array(_pixel(page, x, y))
+        assert ring.max() < 45, ring  # the centre now shows the (dimmed) grey image: a ring
+        assert page.evaluate("document.getElementById('canvas').toDataURL()") != before
+        assert int(page.get_attribute("#visible-count", "data-count")) == 0
+    finally:
+        page.close()
 
 
-def test_video_opens_on_a_frame_with_hands_and_says_how_many_frames(keypoint_server, tmp_path):
-    sync_playwright = _playwright()
+def test_video_opens_on_a_frame_with_hands_and_says_how_many_frames(keypoint_server, browser, tmp_path):
     path = tmp_path / "v.avi"
     w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (160, 120))
     for i in range(6):  # frames 0 and 1 dark (no hand), then bright
         w.write(np.full((120, 160, 3), 10 if i < 2 else 120, np.uint8))
     w.release()
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=LAUNCH_ARGS)
-        try:
-            page = browser.new_page()
-            page.goto(keypoint_server + "/")
-            page.set_input_files("#file", str(path))
-            page.wait_for_selector("#joints tbody tr", timeout=30000)
-            assert page.evaluate("document.getElementById('frame').value") == "2"  # the first frame with a hand
-            status = page.inner_text("#status")
-            assert "first 4 of 6 frames" in status and "--max-frames" in status and "hands in 2 of them" in status
-        finally:
-            browser.close()
+    page = browser.new_page()
+    try:
+        page.goto(keypoint_server + "/")
+        page.set_input_files("#file", str(path))
+        page.wait_for_selector("#joints tbody tr", timeout=30000)
+        assert page.evaluate("document.getElementById('frame').value") == "2"  # the first frame with a hand
+        status = page.inner_text("#status")
+        assert "first 4 of 6 frames" in status and "--max-frames" in status and "hands in 2 of them" in status
+    finally:
+        page.close()
