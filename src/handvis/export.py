@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import warnings
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -40,6 +41,52 @@ class _Exportable(torch.nn.Module):
     def forward(self, x: torch.Tensor):
         out = self.net.forward_outputs(x)
         return (out["visible"], out["presence"]) if self.presence else out["visible"]
+
+
+@contextmanager
+def prepadded_convs(module: torch.nn.Module, example: torch.Tensor):
+    """While active, TFLite-style SAME convolutions use a pre-padded weight instead of padding it per call.
+
+    ``SameConv2d`` (the MediaPipe backbone) pads its *weight* inside ``forward`` for stride-2
+    layers; torch's ONNX exporter turns that into Pad nodes on initializers, which ONNX
+    Runtime 1.32 refuses ("not a graph input" / "RemoveEdge"). With the crop size fixed
+    (256x256), the padded weight is a constant: computed once here from a run on ``example``,
+    used by the same convolution. Outputs are unchanged; the modules are restored on exit.
+    """
+    import torch.nn.functional as F  # noqa: PLC0415
+
+    from .models.mediapipe_hand import SameConv2d, _same_pad  # noqa: PLC0415
+
+    shapes: dict[torch.nn.Module, tuple[int, int]] = {}
+    convs = [m for m in module.modules() if isinstance(m, SameConv2d) and m._explicit_pad]
+    hooks = [m.register_forward_pre_hook(lambda m, inp: shapes.__setitem__(m, tuple(inp[0].shape[-2:])))
+             for m in convs]
+    try:
+        with torch.inference_mode():
+            module(example)
+    finally:
+        for h in hooks:
+            h.remove()
+    patched = []
+    for m, (h, w) in shapes.items():
+        left, right = _same_pad(w, m.kernel_size[1], m.stride[1])
+        top, bottom = _same_pad(h, m.kernel_size[0], m.stride[0])
+        if right != left + 1 or bottom != top + 1:
+            continue  # this layer pads its input, which exports fine
+        m.register_buffer("_weight_padded", F.pad(m.weight.detach(), (1, 0, 1, 0)).clone(), persistent=False)
+
+        def forward(x, m=m, pad=(top + 1, left + 1)):
+            y = F.conv2d(x, m._weight_padded, m.bias, m.stride, pad, 1, m.groups)
+            return y if m._act is None else m._act(y)
+
+        m.forward = forward
+        patched.append(m)
+    try:
+        yield
+    finally:
+        for m in patched:
+            del m.forward  # back to the class's forward
+            del m._buffers["_weight_padded"]
 
 
 def export_model(net, path: str | Path, fmt: str = "pt2", *, batch: int = 2, atol: float = 1e-4) -> Path:
@@ -71,8 +118,11 @@ def export_model(net, path: str | Path, fmt: str = "pt2", *, batch: int = 2, ato
             except ImportError as exc:
                 raise HandvisError(f"ONNX export needs {exc.name}: {ONNX_INSTALL}") from None
             names = ["visibility_logits"] + (["presence_logits"] if module.presence else [])
-            torch.onnx.export(module, (example,), str(tmp), input_names=["crops"], output_names=names,
-                              dynamic_axes={"crops": {0: "batch"}, **{n: {0: "batch"} for n in names}})
+            batch_dim = torch.export.Dim("batch", min=1, max=4096)
+            with prepadded_convs(module, example), warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)
+                torch.onnx.export(module, (example,), str(tmp), input_names=["crops"], output_names=names,
+                                  dynamo=True, dynamic_shapes={"x": {0: batch_dim}}, verbose=False)
             got = None  # checked by onnxruntime when installed (below)
             try:
                 import onnxruntime as ort
@@ -82,8 +132,7 @@ def export_model(net, path: str | Path, fmt: str = "pt2", *, batch: int = 2, ato
                 try:
                     sess = ort.InferenceSession(str(tmp), providers=["CPUExecutionProvider"])
                 except Exception as exc:  # noqa: BLE001 (ORT raises its own untyped errors)
-                    # Seen with torch 2.13 + onnxscript 0.7 + onnxruntime 1.32 on the 'synth' model: the
-                    # graph of its padded TFLite-style convolutions is refused. Nothing is written.
+                    # A graph ONNX Runtime refuses (seen before prepadded_convs). Nothing is written.
                     raise HandvisError(f"ONNX Runtime cannot load the exported graph ({str(exc).splitlines()[0][:200]}); "
                                        "use --format pt2 or torchscript", path=path) from None
                 outs = sess.run(None, {"crops": example.numpy()})
