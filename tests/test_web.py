@@ -109,8 +109,7 @@ def test_api_video_is_capped_and_tracked(server, tmp_path):
     status, body = post(server, path.read_bytes(), "v.avi")
     assert status == 200 and body["kind"] == "video" and len(body["frames"]) == 5  # max_video_frames
     assert {h["track_id"] for f in body["frames"] for h in f["hands"]} == {0}
-    assert body["frames"][0]["overlay"].startswith("data:image/jpeg;base64,")
-    assert body["frames"][0]["image"].startswith("data:image/jpeg;base64,")
+    assert body["frames"][0]["image"].startswith("data:image/jpeg;base64,")  # the page draws the overlay
     assert body["frame_count"] == 8 and body["max_frames"] == 5  # so the page can say "first 5 of 8"
 
 

@@ -152,7 +152,6 @@ class DemoApp:
         from .errors import ImageReadError  # noqa: PLC0415
         from .tracking import HandTracker  # noqa: PLC0415
         from .video import read_frames, video_info  # noqa: PLC0415
-        from .viz import draw_hands  # noqa: PLC0415
 
         with tempfile.TemporaryDirectory(prefix="handvis_upload_") as tmp:
             path = Path(tmp) / f"upload{ext}"
@@ -165,8 +164,7 @@ class DemoApp:
                     hands, source = self._hands(frame, f"{name}#{index}", box, is_right)
                     tracker.update(hands)
                     frames.append({"frame": index, "time": round(index / fps, 3),
-                                   "overlay": _data_url(draw_hands(frame, hands, threshold=self.threshold), ".jpg"),
-                                   "image": _data_url(frame, ".jpg"),
+                                   "image": _data_url(frame, ".jpg"),  # the page draws the overlay (half the bytes)
                                    "hands": [h.to_dict(self.threshold) for h in hands]})
             except ImageReadError as exc:
                 if not frames:
