@@ -4,7 +4,7 @@ from __future__ import annotations
 import os
 import warnings
 
-from handvis.detectors.mediapipe_hands import INSTALL_COMMAND, _ignore_protobuf_deprecation, quiet_native_logs
+from handvis.detectors.mediapipe_hands import INSTALL_COMMAND, quiet_native_logs, quiet_protobuf_deprecation
 
 NOISE = [
     b"INFO: Created TensorFlow Lite XNNPACK delegate for CPU.\n",
@@ -27,13 +27,15 @@ def test_native_noise_is_dropped_and_real_errors_pass(capfd):
 
 
 def test_only_the_protobuf_deprecation_warning_is_silenced():
+    """Also inside a caller that records every warning (as `handvis predict` does)."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        _ignore_protobuf_deprecation()
-        warnings.warn("SymbolDatabase.GetPrototype() is deprecated. Please use message_factory.GetMessageClass()",
-                      UserWarning)
-        warnings.warn("something else is wrong", UserWarning)
-    assert [str(w.message) for w in caught] == ["something else is wrong"]
+        with quiet_protobuf_deprecation():
+            warnings.warn("SymbolDatabase.GetPrototype() is deprecated. Please use message_factory.GetMessageClass()",
+                          UserWarning)
+            warnings.warn("something else is wrong", UserWarning)
+        warnings.warn("SymbolDatabase.GetPrototype() is deprecated.", UserWarning)  # outside: not ours to hide
+    assert [str(w.message) for w in caught] == ["something else is wrong", "SymbolDatabase.GetPrototype() is deprecated."]
 
 
 def test_install_command_avoids_jax_and_opencv_contrib():

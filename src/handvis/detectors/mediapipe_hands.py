@@ -43,10 +43,17 @@ _NOISE = re.compile(r"(INFO: Created TensorFlow Lite XNNPACK delegate for CPU"
                     r"signature|Created TensorFlow Lite|Initialized TensorFlow Lite))")
 
 
-def _ignore_protobuf_deprecation() -> None:
-    """Drop protobuf's GetPrototype() deprecation warning (MediaPipe's call, once per image)."""
-    warnings.filterwarnings("ignore", message=r"SymbolDatabase\.GetPrototype\(\) is deprecated",
-                            category=UserWarning)
+@contextmanager
+def quiet_protobuf_deprecation():
+    """Drop protobuf's GetPrototype() deprecation warning (MediaPipe's call, once per image) here only.
+
+    A local filter, put in front of the caller's (so it holds inside a caller's
+    ``catch_warnings(record=True)`` + ``simplefilter("always")`` too); every other warning passes.
+    """
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"SymbolDatabase\.GetPrototype\(\) is deprecated",
+                                category=UserWarning)
+        yield
 
 
 @contextmanager
@@ -122,8 +129,7 @@ class MediaPipeHandsDetector:
             hands = _import_hands()
         except ImportError as exc:
             raise ImportError(f"{INSTALL_HINT} ({exc})") from None
-        _ignore_protobuf_deprecation()
-        with quiet_native_logs():
+        with quiet_native_logs(), quiet_protobuf_deprecation():
             self._hands = hands.Hands(static_image_mode=static_image_mode, max_num_hands=max_num_hands,
                                       model_complexity=model_complexity, min_detection_confidence=min_confidence)
             # The graph starts its TFLite models in background threads, which log shortly after;
@@ -137,7 +143,7 @@ class MediaPipeHandsDetector:
         h, w = image_rgb.shape[:2]
         # Every call: the landmark model starts (and logs) on the first image with a hand, which
         # may be many frames in; the redirect costs microseconds against MediaPipe's milliseconds.
-        with quiet_native_logs():
+        with quiet_native_logs(), quiet_protobuf_deprecation():
             res = self._hands.process(np.ascontiguousarray(image_rgb))
         if not res.multi_hand_landmarks:
             return []
