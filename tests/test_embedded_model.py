@@ -1,4 +1,4 @@
-"""The shipped offline model: it loads by name and scores what its model card says on held-out data."""
+"""The shipped offline models: they load by name and score what their model cards say on held-out data."""
 import json
 import subprocess
 import sys
@@ -12,24 +12,35 @@ from handvis.data.base import build_dataset
 from handvis.data.synth_writer import sample_spec, write_hint_sample
 from handvis.metrics import visibility_metrics
 
-ASSET = Path(handvis.__file__).parent / "assets" / "synth"
+ASSETS = Path(handvis.__file__).parent / "assets"
+BACKBONE = {"lite": "mediapipe_joints", "synth": "mediapipe_hand"}
+
+
+@pytest.fixture(scope="module", params=["lite", "synth"])
+def name(request):
+    return request.param
 
 
 @pytest.fixture(scope="module")
-def card():
-    return json.loads((ASSET / "config.json").read_text())["provenance"]
+def card(name):
+    return json.loads((ASSETS / name / "config.json").read_text())["provenance"]
 
 
-def test_loads_by_name_and_is_small(card):
-    net = handvis.load_model("synth")
-    assert net.config.backbone == "mediapipe_hand" and net.config.presence
-    assert sum(p.stat().st_size for p in ASSET.iterdir()) < 10e6
+def test_loads_by_name_and_is_small(name, card):
+    net = handvis.load_model(name)
+    assert net.config.backbone == BACKBONE[name] and net.config.presence
+    assert sum(p.stat().st_size for p in (ASSETS / name).iterdir()) < 30e6
     assert card["test_metrics"]["n_samples"] > 500
 
 
+def test_the_default_model_is_lite():
+    assert handvis.load_model().config.backbone == "mediapipe_joints"
+
+
 @pytest.fixture(scope="module")
-def held_out(card, tmp_path_factory):
+def held_out(tmp_path_factory):
     """The first 120 held-out TEST images, re-rendered (each sample is seeded by its index)."""
+    card = json.loads((ASSETS / "synth" / "config.json").read_text())["provenance"]
     data = card["data"]
     root = tmp_path_factory.mktemp("synth")
     indices = [i for i in range(data["n"]) if sample_spec(data["seed"], i, data["val_frac"], data["test_frac"])[0]
@@ -41,10 +52,11 @@ def held_out(card, tmp_path_factory):
     return ds
 
 
-def test_reaches_the_reported_held_out_map(card, held_out):
+def test_reaches_the_reported_held_out_map(name, card, held_out):
     import torch
 
-    net = handvis.load_model("synth")
+    assert card["data"] == json.loads((ASSETS / "synth" / "config.json").read_text())["provenance"]["data"]
+    net = handvis.load_model(name)
     with torch.inference_mode():
         x = torch.stack([torch.as_tensor(held_out[i]["image"]) for i in range(len(held_out))])
         out = net.forward_outputs(x)

@@ -17,6 +17,7 @@ from .crop import crop_hands, to_tensor, validate_box
 from .detectors.base import Detection
 from .errors import BoxError, ConfigError
 from .joints import JOINT_NAMES, NUM_JOINTS
+from .models.net import DEFAULT_MODEL
 
 DTYPES = {"fp32": torch.float32, "float32": torch.float32, "bf16": torch.bfloat16, "bfloat16": torch.bfloat16,
           "fp16": torch.float16, "float16": torch.float16}
@@ -92,7 +93,7 @@ class HandVisibilityPipeline:
     """Detect hands, crop them and predict per-joint visibility.
 
     Args:
-        model: "synth" (the embedded offline model), a model name or folder for
+        model: "lite" (the embedded offline default), a model name or folder for
             ``handvis.models.net.load_model``, or a ready ``nn.Module`` whose
             ``forward_outputs(x)`` (or ``forward``) maps (B, 3, 256, 256) normalised crops to
             {"visible": (B, 21) logits, "presence": (B, 21) logits (optional)}.
@@ -104,7 +105,7 @@ class HandVisibilityPipeline:
         batch_size: most crops per forward pass.
     """
 
-    def __init__(self, model: Any = "synth", detector=None, *, keypoints: Any = "detector", device: str = "cpu",
+    def __init__(self, model: Any = DEFAULT_MODEL, detector=None, *, keypoints: Any = "detector", device: str = "cpu",
                  dtype: str | torch.dtype | None = None, conf: float = 0.5, batch_size: int = 32):
         self.device = torch.device(device)
         self.dtype = resolve_dtype(dtype)

@@ -15,7 +15,7 @@ Both result forms are accepted: the legacy ``mp.solutions.hands.Hands().process`
 (``hand_landmarks`` / ``handedness``), or any object with the same attributes.
 
 ``visibility`` gets P(joint visible), ``presence`` P(joint inside the frame) when the model
-has a presence head (the embedded ``"synth"`` model has one); with a model that has none,
+has a presence head (both embedded models, ``"lite"`` and ``"synth"``, have one); with a model that has none,
 ``presence`` is left as MediaPipe set it and ``MediaPipeVisibility.has_presence`` is False.
 
 Handedness.  handvis crops mirror left hands so that the model always sees a right hand,
@@ -58,6 +58,7 @@ from ..detectors.base import Detection
 from ..detectors.mediapipe_hands import detection_from_landmarks
 from ..errors import BoxError, ConfigError, ShapeError
 from ..joints import NUM_JOINTS
+from ..models.net import DEFAULT_MODEL
 from ..pipeline import HandResult, HandVisibilityPipeline, _check_image
 
 __all__ = ["MediaPipeVisibility", "OnePassTracker", "add_visibility", "parse_results", "MediaPipeHand",
@@ -144,7 +145,7 @@ class MediaPipeVisibility:
     """``MediaPipeVisibility(model)(image_rgb, results)``: fill MediaPipe results' visibility/presence.
 
     Args:
-        model: "synth" (embedded, offline), any name or folder ``handvis.load_model`` accepts,
+        model: "lite" (the embedded default, offline), any name or folder ``handvis.load_model`` accepts,
             or a ready VisibilityNet / nn.Module.
         threshold: the cut for ``HandResult.visible()`` and ``extra["visible"]`` (the
             MediaPipe fields get the probabilities, not the cut).
@@ -161,7 +162,7 @@ class MediaPipeVisibility:
             multi-threaded kernels were measured 30-70x slower (benchmarks/mediapipe_addon.py).
     """
 
-    def __init__(self, model: Any = "synth", *, threshold: float = 0.5, device: str = "cpu",
+    def __init__(self, model: Any = DEFAULT_MODEL, *, threshold: float = 0.5, device: str = "cpu",
                  dtype: str | torch.dtype | None = None, labels: str | None = None, mirrored: bool = False,
                  box_margin: float = 0.12, batch_size: int = 32, num_threads: int | None = 1):
         if labels is not None and labels not in LABEL_CONVENTIONS:
@@ -266,7 +267,7 @@ def _default_instance(model: str, device: str) -> MediaPipeVisibility:
     return MediaPipeVisibility(model, device=device)
 
 
-def add_visibility(image_rgb: np.ndarray, results: Any, *, model: Any = "synth", threshold: float = 0.5,
+def add_visibility(image_rgb: np.ndarray, results: Any, *, model: Any = DEFAULT_MODEL, threshold: float = 0.5,
                    device: str = "cpu", return_hands: bool = False):
     """Fill MediaPipe results' landmark visibility/presence in place; returns ``results``.
 
@@ -295,7 +296,7 @@ class OnePassTracker:
     landmarks are a little less precise on strongly rotated hands.
 
     Args:
-        model: a VisibilityNet with the ``mediapipe_hand`` backbone ("synth" is one).
+        model: a VisibilityNet on MediaPipe's landmark network (the default "lite", or "synth").
         detect: ``detect(image_rgb) -> MediaPipe results`` (e.g. ``Hands().process``), used to
             find hands; its handedness sets each track's side.
         min_hand_flag: a track ends when MediaPipe's hand-flag head falls below this.
@@ -303,7 +304,7 @@ class OnePassTracker:
         num_threads: torch CPU threads for the forward (see MediaPipeVisibility).
     """
 
-    def __init__(self, model: Any = "synth", detect: Callable[[np.ndarray], Any] | None = None, *,
+    def __init__(self, model: Any = DEFAULT_MODEL, detect: Callable[[np.ndarray], Any] | None = None, *,
                  device: str = "cpu", threshold: float = 0.5, min_hand_flag: float = 0.5, redetect_every: int = 0,
                  labels: str | None = None, mirrored: bool = False, box_margin: float = 0.12,
                  num_threads: int | None = 1):
@@ -311,9 +312,9 @@ class OnePassTracker:
                                          mirrored=mirrored, box_margin=box_margin, num_threads=num_threads)
         self.net = self.addon.net
         backbone = getattr(self.net, "backbone", None)
-        if getattr(getattr(self.net, "config", None), "backbone", None) != "mediapipe_hand" \
-                or not hasattr(backbone, "model"):
-            raise ConfigError("OnePassTracker needs a model with the mediapipe_hand backbone (e.g. 'synth'), got "
+        if not hasattr(backbone, "features_and_landmarks"):
+            raise ConfigError("OnePassTracker needs a model on MediaPipe's landmark network (backbone mediapipe_joints "
+                              "or mediapipe_hand, e.g. the default 'lite' or 'synth'), got "
                               f"{getattr(getattr(self.net, 'config', None), 'backbone', type(self.net).__name__)}",
                               field="model")
         self.detect = detect
@@ -356,14 +357,10 @@ class OnePassTracker:
         if len(boxes) == 0:
             return []
         crops, windows = crop_hands(image_rgb, boxes, sides)
-        net, wrapper = self.net, self.net.backbone
+        net = self.net
         with torch_threads(self.addon.num_threads):
             x = to_tensor(crops).to(net.device, net.backbone_dtype)
-            # the same input transform as MediaPipeHandWrapper.forward (ImageNet crop -> [0, 1] 224x224)
-            x = (x * wrapper.std.to(x.dtype) + wrapper.mean.to(x.dtype)).clamp(0, 1)
-            x = torch.nn.functional.interpolate(x, size=(224, 224), mode="bilinear", align_corners=False)
-        with torch_threads(self.addon.num_threads):
-            feats, heads = wrapper.model(x, return_landmarks=True)
+            feats, heads = net.backbone.features_and_landmarks(x)
             outs = net.head_outputs(feats)
         vis = torch.sigmoid(outs["visible"].float()).cpu().numpy().astype(np.float64)
         pres = outs.get("presence")

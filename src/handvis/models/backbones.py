@@ -413,9 +413,17 @@ class MediaPipeHandWrapper(nn.Module):
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def network_input(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalised (B, 3, S, S) crop -> MediaPipe's (B, 3, 224, 224) RGB in [0, 1]."""
         x = (x * self.std.to(x.dtype) + self.mean.to(x.dtype)).clamp(0, 1)
-        return self.model(F.interpolate(x, size=(224, 224), mode="bilinear", align_corners=False))
+        return F.interpolate(x, size=(224, 224), mode="bilinear", align_corners=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.model(self.network_input(x))
+
+    def features_and_landmarks(self, x: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Normalised crops -> (features (B, 1152, 7, 7), MediaPipe's heads) from one network pass."""
+        return self.model(self.network_input(x), return_landmarks=True)
 
 
 def build_mediapipe_hand(*, pretrained: bool = True, weights: str | Path | None = None,

@@ -67,6 +67,10 @@ class MediaPipeJointTokens(nn.Module):
         return self.model(self.network_input(x), return_landmarks=True)[1]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.features_and_landmarks(x)[0]
+
+    def features_and_landmarks(self, x: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Normalised crops -> (tokens (B, C, 21, 1), MediaPipe's heads) from one network pass."""
         img = self.network_input(x)
         heads, maps = self.model.forward_taps(img, TAPS if self.local else ())
         lm = heads["landmarks"].float()                                   # (B, 21, 3), 224-px units
@@ -91,7 +95,7 @@ class MediaPipeJointTokens(nn.Module):
         parts.append(context.transpose(1, 2)[..., None])
         onehot = torch.eye(NUM_JOINTS, device=lm.device, dtype=torch.float32)
         parts.append(onehot[None, :, :, None].expand(b, NUM_JOINTS, NUM_JOINTS, 1))
-        return torch.cat(parts, 1)                                         # (B, C, 21, 1)
+        return torch.cat(parts, 1), heads                                  # (B, C, 21, 1)
 
 
 def border_padding(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:

@@ -27,7 +27,7 @@ _ASSETS = Path(__file__).resolve().parent.parent / "assets"
 # landmark network (local features + self-occlusion geometry); "synth" is the first embedded
 # model (a GAU head on MediaPipe's pooled 7x7 map), kept for comparison and old scripts.
 SHIPPED = {"lite": _ASSETS / "lite", "synth": _ASSETS / "synth"}
-DEFAULT_MODEL = "synth"  # becomes "lite" once its weights ship
+DEFAULT_MODEL = "lite"
 
 
 @dataclass
