@@ -15,6 +15,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="auto: MediaPipe when installed, else the whole image as one hand")
     p.add_argument("--max-upload-mb", type=float, default=20.0, help="largest upload in MB (default 20)")
     p.add_argument("--max-frames", type=int, default=60, help="videos: most frames processed (default 60)")
+    p.add_argument("--max-pixels", type=float, default=None,
+                   help="largest image (or video frame) in pixels, checked from the header before decoding "
+                        "(default: $HANDVIS_MAX_PIXELS or 64e6)")
+    p.add_argument("--max-connections", type=int, default=32,
+                   help="most connections open at once; more are answered 503 (default 32)")
+    p.add_argument("--max-queue", type=int, default=16,
+                   help="most uploads waiting for the one prediction slot; more are answered 503 (default 16)")
+    p.add_argument("--timeout", type=float, default=30.0,
+                   help="seconds a connection may stay silent before it is closed (default 30)")
     p.add_argument("--conf", type=float, default=0.5, help="minimum detector score (default 0.5)")
     p.add_argument("--device", default="cpu", help="torch device")
     p.add_argument("--dtype", choices=("fp32", "bf16", "fp16"), default=None, help="backbone precision")
@@ -22,13 +31,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from .app import DemoApp, default_detector, make_server  # noqa: PLC0415
+    from .errors import ConfigError  # noqa: PLC0415
+    from .imagesize import max_pixels_from  # noqa: PLC0415
     from .pipeline import HandVisibilityPipeline  # noqa: PLC0415
 
+    max_pixels = max_pixels_from(args.max_pixels)
+    for flag, value, low in (("--max-upload-mb", args.max_upload_mb, 1e-6), ("--max-frames", args.max_frames, 1),
+                             ("--max-connections", args.max_connections, 1), ("--max-queue", args.max_queue, 0),
+                             ("--timeout", args.timeout, 1e-3)):
+        if not value >= low:  # also refuses NaN
+            raise ConfigError(f"must be at least {low:g}, got {value}", field=flag)
     detector, label = default_detector(args.detector)
     pipe = HandVisibilityPipeline(args.model, detector, device=args.device, dtype=args.dtype, conf=args.conf)
     app = DemoApp(pipe, detector_label=label, model_label=str(args.model),
-                  max_upload_bytes=int(args.max_upload_mb * (1 << 20)), max_video_frames=args.max_frames)
-    server = make_server(app, args.host, args.port)
+                  max_upload_bytes=int(args.max_upload_mb * (1 << 20)), max_video_frames=args.max_frames,
+                  max_pixels=max_pixels, max_queue=args.max_queue, timeout=args.timeout)
+    server = make_server(app, args.host, args.port, max_connections=args.max_connections)
     host, port = server.server_address[:2]
     print(f"handvis serve: http://{host}:{port}/  (model {args.model}; boxes from {label}; Ctrl+C stops)",
           file=sys.stderr)
