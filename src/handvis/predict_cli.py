@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import warnings
 from pathlib import Path
@@ -45,6 +46,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true",
                    help="videos: keep frames already in <name>.jsonl and continue after them")
     p.add_argument("--no-video", action="store_true", help="videos: write only the JSON lines, no overlay video")
+    p.add_argument("--max-pixels", type=float, default=None,
+                   help="refuse images with more pixels, read from the header before decoding "
+                        "(default: $HANDVIS_MAX_PIXELS or 64e6)")
 
 
 def collect_inputs(paths: list[str]) -> tuple[list[Path], list[Path], list[str]]:
@@ -68,13 +72,22 @@ def collect_inputs(paths: list[str]) -> tuple[list[Path], list[Path], list[str]]
     return images, videos, problems
 
 
-def read_image(path: str | Path) -> np.ndarray:
-    """(H, W, 3) uint8 RGB from an image file; ImageReadError when it cannot be decoded."""
+def read_image(path: str | Path, max_pixels: int | None = None) -> np.ndarray:
+    """(H, W, 3) uint8 RGB from an image file; ImageReadError when it cannot be decoded.
+
+    The pixel count is read from the header first and refused above ``max_pixels``
+    (default: $HANDVIS_MAX_PIXELS or 64e6), so a small file cannot decode to gigabytes.
+    """
+    from .imagesize import check_pixels, max_pixels_from  # noqa: PLC0415
+
     path = Path(path)
     try:
         data = np.fromfile(str(path), dtype=np.uint8)
     except OSError as exc:
         raise ImageReadError(f"cannot read the file ({exc.strerror})", path=path) from None
+    if data.size:
+        check_pixels(data.tobytes(), max_pixels_from(max_pixels) if max_pixels is None else int(max_pixels),
+                     name=path)
     img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
     if img is None:
         raise ImageReadError("not a readable image (empty, truncated or unknown format)", path=path)
@@ -97,6 +110,88 @@ def image_record(name: str, image_rgb: np.ndarray, hands, *, model: str, thresho
             "model": model, "threshold": threshold, "hands": [h.to_dict(threshold) for h in hands]}
 
 
+def output_names(paths: list[Path]) -> dict[Path, Path]:
+    """Input path -> output base name (relative to --out, no suffix); every input gets its own.
+
+    The stem by default (``photo.jpg`` -> ``photo``). Inputs whose stems collide
+    (case-insensitively, as on macOS and Windows) keep their folders relative to
+    their common parent (``a/x``, ``b/x``), and the extension where they share a
+    folder too (``a/x_jpg``, ``a/x_png``). A collision that remains is a ConfigError.
+    """
+    groups: dict[str, list[Path]] = {}
+    for p in paths:
+        groups.setdefault(p.stem.lower(), []).append(p)
+    names: dict[Path, Path] = {}
+    for members in groups.values():
+        if len(members) == 1:
+            names[members[0]] = Path(members[0].stem)
+            continue
+        resolved = [m.resolve() for m in members]
+        root = Path(os.path.commonpath([r.parent for r in resolved]))
+        folders = [r.parent.relative_to(root) for r in resolved]
+        for m, folder in zip(members, folders):
+            same_folder = sum(1 for f in folders if str(f).lower() == str(folder).lower()) > 1
+            stem = f"{m.stem}_{m.suffix.lstrip('.').lower()}" if same_folder else m.stem
+            names[m] = folder / stem
+    seen: dict[str, Path] = {}
+    for p, name in names.items():
+        key = name.as_posix().lower()
+        if key in seen:
+            raise ConfigError(f"{seen[key]} and {p} would write the same output {name}; rename one of them",
+                              field="PATH")
+        seen[key] = p
+    return names
+
+
+def check_no_input_overwritten(inputs: list[Path], outputs: list[Path]) -> None:
+    """ConfigError when a planned output is one of the inputs (e.g. --out is the input folder)."""
+    given = {p.resolve(): p for p in inputs}
+    for out in outputs:
+        if out.resolve() in given:
+            raise ConfigError(f"the output {out} would overwrite the input {given[out.resolve()]}; "
+                              "choose another --out folder", field="--out")
+
+
+def prepare_out(out: Path) -> None:
+    """Create --out and check that it is writable (a ConfigError instead of a traceback later)."""
+    import tempfile  # noqa: PLC0415
+
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".handvis_write_test.", dir=out)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ConfigError(f"cannot write there ({exc.strerror or exc})", path=out, field="--out") from None
+
+
+class SizeGuard:
+    """Wraps a detector and drops boxes more than twice the image's larger side (with a warning).
+
+    Such a box is a mistake (e.g. 1e12 in a boxes file), and its crop canvas would not fit in memory.
+    """
+
+    def __init__(self, detector, factor: float = 2.0):
+        self.detector = detector
+        self.factor = float(factor)
+
+    def __call__(self, image_rgb: np.ndarray, name: str | None = None):
+        limit = self.factor * max(image_rgb.shape[:2])
+        keep = []
+        for d in self.detector(image_rgb, name=name):
+            w, h = d.box[2] - d.box[0], d.box[3] - d.box[1]
+            if np.isfinite(d.box).all() and w <= limit and h <= limit:
+                keep.append(d)
+            else:
+                warnings.warn(f"{name or 'image'}: dropped a hand box: {np.round(d.box, 1).tolist()} is more than "
+                              f"{self.factor:g} times the {image_rgb.shape[1]}x{image_rgb.shape[0]} image",
+                              stacklevel=2)
+        return keep
+
+    def __getattr__(self, item):  # lookup(), entries, ... of the wrapped detector
+        return getattr(self.detector, item)
+
+
 def build_pipeline(args: argparse.Namespace, *, video: bool = False):
     """The pipeline for these arguments (detector, keypoint source, model)."""
     from .detectors import make_detector  # noqa: PLC0415
@@ -112,14 +207,33 @@ def build_pipeline(args: argparse.Namespace, *, video: bool = False):
             keypoints = WiLoRKeypoints(args.mano, device=args.device)
         except ImportError as exc:
             raise ConfigError(str(exc), field="keypoints") from None
-    return HandVisibilityPipeline(args.model, detector, keypoints=keypoints, device=args.device, dtype=args.dtype,
-                                  conf=args.conf, batch_size=args.batch_size)
+    return HandVisibilityPipeline(args.model, SizeGuard(detector), keypoints=keypoints, device=args.device,
+                                  dtype=args.dtype, conf=args.conf, batch_size=args.batch_size)
+
+
+def _unlisted(detector, name: str, video: bool = False) -> bool:
+    """True when ``detector`` reads a boxes file that has no entry for ``name``."""
+    lookup = getattr(detector, "lookup", None)
+    if lookup is None:
+        return False
+    if not video:
+        return lookup(name) is None
+    stems = {name, Path(name).stem}
+    return not any(k.split("#", 1)[0] in stems or Path(k.split("#", 1)[0]).stem in stems
+                   for k in getattr(detector, "entries", {}))
+
+
+def _say(line: str) -> None:
+    from tqdm import tqdm  # noqa: PLC0415
+
+    tqdm.write(line, file=sys.stdout)
 
 
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm  # noqa: PLC0415
 
     from .crop import crop_hands  # noqa: PLC0415
+    from .imagesize import max_pixels_from  # noqa: PLC0415
     from .video import process_video  # noqa: PLC0415
     from .viz import draw_hands  # noqa: PLC0415
 
@@ -127,51 +241,98 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"must be in [0, 1), got {args.smoothing}", field="--smoothing")
     if args.frame_skip < 1:
         raise ConfigError(f"must be at least 1, got {args.frame_skip}", field="--frame-skip")
+    max_pixels = max_pixels_from(getattr(args, "max_pixels", None))
     images, videos, problems = collect_inputs(args.paths)
     for msg in problems:
         print(f"handvis predict: {msg}", file=sys.stderr)
     if not images and not videos:
         return 1
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    image_names = output_names(images)
+    video_names = output_names(videos)
+    for v, name in video_names.items():
+        if name.name != v.stem:
+            raise ConfigError(f"videos {v} and another with the stem '{v.stem}' in the same folder would write "
+                              "the same outputs; rename one of them", field="PATH")
+    planned = [out / name.with_suffix(ext) for name in image_names.values() for ext in (".png", ".json")]
+    planned += [out / name.parent / f"{name.name}{ext}" for name in video_names.values()
+                for ext in (".jsonl", ".mp4")]
+    planned += [out / name.parent / f".{name.name}.partial.mp4" for name in video_names.values()]
+    check_no_input_overwritten(images + videos, planned)
+    crop_dirs = {(out / f"{n.as_posix()}_crops").resolve() for n in image_names.values()}
+    if args.save_crops and any(p.resolve().parent in crop_dirs for p in images + videos):
+        raise ConfigError("--save-crops would overwrite an input in a *_crops folder; choose another --out",
+                          field="--out")
+    prepare_out(out)
     failed = len(problems)
+    totals = {"images": 0, "hands": 0, "empty": 0, "videos": 0}
     pipe = build_pipeline(args) if images else None
     chunk = 8  # images per predict_batch: one forward pass for all their hands, bounded memory
     for start in tqdm(range(0, len(images), chunk), desc="images", unit="batch", disable=None):
         batch, names = [], []
         for path in images[start:start + chunk]:
             try:
-                batch.append(read_image(path))
+                batch.append(read_image(path, max_pixels))
                 names.append(path)
             except ImageReadError as exc:
                 print(f"handvis predict: {exc}", file=sys.stderr)
                 failed += 1
         if not batch:
             continue
+        for path in names:
+            if _unlisted(pipe.detector, path.name):
+                print(f"handvis predict: warning: {path}: the boxes file {args.boxes} has no entry for "
+                      f"'{path.name}' (nor '{path.stem}'): no hands", file=sys.stderr)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             results = pipe.predict_batch(batch, names=[p.name for p in names])
         for w in caught:
             print(f"handvis predict: warning: {w.message}", file=sys.stderr)
         for path, img, hands in zip(names, batch, results):
-            write_image(out / f"{path.stem}.png", draw_hands(img, hands, threshold=args.threshold))
-            write_json(out / f"{path.stem}.json",
-                       image_record(path.name, img, hands, model=str(args.model), threshold=args.threshold))
-            if args.save_crops and hands:
-                crops, _ = crop_hands(img, np.stack([h.box for h in hands]), np.array([h.is_right for h in hands]))
-                for i, (c, h) in enumerate(zip(crops, hands)):
-                    write_image(out / f"{path.stem}_crops" / f"hand{i}_{'R' if h.is_right else 'L'}.png", c)
+            base = out / image_names[path]
+            try:
+                write_image(base.with_suffix(".png"), draw_hands(img, hands, threshold=args.threshold))
+                write_json(base.with_suffix(".json"),
+                           image_record(path.name, img, hands, model=str(args.model), threshold=args.threshold))
+                if args.save_crops and hands:
+                    crops, _ = crop_hands(img, np.stack([h.box for h in hands]),
+                                          np.array([h.is_right for h in hands]))
+                    for i, (c, h) in enumerate(zip(crops, hands)):
+                        write_image(base.parent / f"{base.name}_crops" / f"hand{i}_{'R' if h.is_right else 'L'}.png",
+                                    c)
+            except OSError as exc:
+                print(f"handvis predict: {path}: cannot write the results to {base.parent} "
+                      f"({exc.strerror or exc})", file=sys.stderr)
+                failed += 1
+                continue
+            totals["images"] += 1
+            totals["hands"] += len(hands)
+            totals["empty"] += not hands
+            found = f"{len(hands)} hand{'s' if len(hands) != 1 else ''}" if hands else "no hands found"
+            _say(f"{path}: {found} -> {base.with_suffix('.png')}, {base.with_suffix('.json')}")
     for path in videos:
         try:
             vpipe = build_pipeline(args, video=True)  # a fresh detector: MediaPipe tracks within one video
-            summary = process_video(vpipe, path, out, frame_skip=args.frame_skip, max_frames=args.max_frames,
-                                    smoothing=args.smoothing, resume=args.resume, threshold=args.threshold,
-                                    write_video=not args.no_video)
-            print(f"{path.name}: {summary.processed} frames predicted, {summary.reused} reused -> {summary.jsonl}",
-                  file=sys.stderr)
+            if _unlisted(vpipe.detector, path.name, video=True):
+                print(f"handvis predict: warning: {path}: the boxes file {args.boxes} has no entry for any frame "
+                      f"of '{path.name}': no hands", file=sys.stderr)
+            summary = process_video(vpipe, path, out / video_names[path].parent, frame_skip=args.frame_skip,
+                                    max_frames=args.max_frames, smoothing=args.smoothing, resume=args.resume,
+                                    threshold=args.threshold, write_video=not args.no_video)
+            totals["videos"] += 1
+            wrote = f"{summary.jsonl}" + (f", {summary.video}" if summary.video else "")
+            _say(f"{path}: {summary.processed} frames predicted, {summary.reused} reused -> {wrote}")
         except ImageReadError as exc:
             print(f"handvis predict: {exc}", file=sys.stderr)
             failed += 1
+    parts = []
+    if images:
+        parts.append(f"{totals['images']} image{'s' if totals['images'] != 1 else ''}, {totals['hands']} "
+                     f"hand{'s' if totals['hands'] != 1 else ''}"
+                     + (f" ({totals['empty']} with no hands found)" if totals["empty"] else ""))
+    if videos:
+        parts.append(f"{totals['videos']} video{'s' if totals['videos'] != 1 else ''}")
+    _say(f"handvis predict: {'; '.join(parts)}; results in {out}" + (f"; {failed} input(s) failed" if failed else ""))
     if failed:
         print(f"handvis predict: {failed} input(s) failed", file=sys.stderr)
     return 1 if failed else 0

@@ -1,0 +1,155 @@
+"""`handvis predict` never loses or overwrites a file, and says what it did (issue 13 points 2, 6-8;
+issue 14 point 4). Runs the verb's run() in-process on small drawn images with the tiny test net."""
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from handvis.errors import ConfigError
+from test_pipeline import _predict_args, boxes_json, scene, tiny_net
+from test_reliability_server import bomb_png
+
+
+@pytest.fixture
+def model_dir(tmp_path):
+    folder = tmp_path / "model"
+    tiny_net().save_pretrained(folder, include_backbone=True)
+    return folder
+
+
+def write(path, img):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    return path
+
+
+def entry(boxes, sides):
+    return [{"box": [float(v) for v in b], "is_right": bool(s)} for b, s in zip(boxes, sides)]
+
+
+def test_out_equal_to_the_input_folder_never_overwrites_an_input(tmp_path, model_dir):
+    src = tmp_path / "photos"
+    img, boxes, sides = scene(0)
+    photo = write(src / "x.png", img)
+    before = photo.read_bytes()
+    cli, args = _predict_args([src], src, model=model_dir, boxes=boxes_json(tmp_path, {"x.png": entry(boxes, sides)}))
+    with pytest.raises(ConfigError, match="would overwrite the input") as exc:
+        cli.run(args)
+    assert str(photo) in str(exc.value) and "--out" in str(exc.value)
+    assert photo.read_bytes() == before and sorted(p.name for p in src.iterdir()) == ["x.png"]
+    # A jpg in the same folder has other output names: allowed, and the input stays as it was.
+    jpg = write(src / "y.jpg", img)
+    jpg_before = jpg.read_bytes()
+    cli, args = _predict_args([jpg], src, model=model_dir, boxes=boxes_json(tmp_path, {"y.jpg": entry(boxes, sides)}))
+    assert cli.run(args) == 0
+    assert jpg.read_bytes() == jpg_before and (src / "y.png").is_file() and (src / "y.json").is_file()
+
+
+def test_inputs_with_the_same_stem_each_keep_their_result(tmp_path, model_dir, capsys):
+    a, b = tmp_path / "a", tmp_path / "b"
+    entries = {}
+    for i, path in enumerate([a / "x.jpg", a / "x.png", b / "x.jpg"]):
+        img, boxes, sides = scene(i, n_hands=1 + i % 2)
+        write(path, img)
+        entries[path.name] = entry(boxes, sides)  # keyed by file name: a/x.jpg and b/x.jpg share one entry
+    boxes_file = boxes_json(tmp_path, entries)
+    out = tmp_path / "out"
+    cli, args = _predict_args([a / "x.jpg", a / "x.png", b / "x.jpg"], out, model=model_dir, boxes=boxes_file)
+    assert cli.run(args) == 0
+    records = {p.relative_to(out).as_posix(): json.loads(p.read_text()) for p in out.rglob("*.json")}
+    assert sorted(records) == ["a/x_jpg.json", "a/x_png.json", "b/x.json"]
+    assert len(records["a/x_jpg.json"]["hands"]) == 1 and len(records["a/x_png.json"]["hands"]) == 2
+    assert records["a/x_png.json"]["file"] == "x.png"
+    for name in records:
+        assert (out / name).with_suffix(".png").is_file()
+    # Unique stems keep the short flat names.
+    out2 = tmp_path / "out2"
+    cli, args = _predict_args([a / "x.png"], out2, model=model_dir, boxes=boxes_file)
+    assert cli.run(args) == 0 and (out2 / "x.json").is_file()
+
+
+def test_predict_prints_a_line_per_input_and_a_total(tmp_path, model_dir, capsys):
+    src = tmp_path / "in"
+    img, boxes, sides = scene(0)
+    write(src / "two.png", img)
+    write(src / "none.png", img)
+    cli, args = _predict_args([src], tmp_path / "out", model=model_dir,
+                              boxes=boxes_json(tmp_path, {"two.png": entry(boxes, sides), "none.png": []}))
+    assert cli.run(args) == 0
+    out = capsys.readouterr().out.splitlines()
+    two = next(line for line in out if "two.png:" in line)
+    none = next(line for line in out if "none.png:" in line)
+    assert "2 hands" in two and str(tmp_path / "out" / "two.png") in two and "two.json" in two
+    assert "no hands found" in none
+    assert "2 images, 2 hands (1 with no hands found)" in out[-1] and str(tmp_path / "out") in out[-1]
+
+
+def test_a_boxes_file_without_an_entry_for_an_image_is_a_warning(tmp_path, model_dir, capsys):
+    img, boxes, sides = scene(0)
+    write(tmp_path / "listed.png", img)
+    write(tmp_path / "forgotten.png", img)
+    cli, args = _predict_args([tmp_path / "listed.png", tmp_path / "forgotten.png"], tmp_path / "out",
+                              model=model_dir, boxes=boxes_json(tmp_path, {"listed.png": entry(boxes, sides)}))
+    assert cli.run(args) == 0
+    err = capsys.readouterr().err
+    assert "forgotten.png" in err and "no entry" in err and "listed.png" not in err
+
+
+def test_a_huge_box_is_dropped_with_a_warning(tmp_path, model_dir, capsys):
+    img, boxes, sides = scene(0, n_hands=1)
+    write(tmp_path / "a.png", img)
+    huge = {"box": [0, 0, 1e12, 1e12], "is_right": True}
+    cli, args = _predict_args([tmp_path / "a.png"], tmp_path / "out", model=model_dir,
+                              boxes=boxes_json(tmp_path, {"a.png": [huge] + entry(boxes, sides)}))
+    assert cli.run(args) == 0  # the old code died with "ValueError: array is too big"
+    assert "dropped a hand box" in capsys.readouterr().err
+    assert len(json.loads((tmp_path / "out" / "a.json").read_text())["hands"]) == 1
+
+
+@pytest.mark.skipif(sys.platform == "win32" or os.geteuid() == 0, reason="root can write to read-only folders")
+def test_an_unwritable_out_is_a_clear_error(tmp_path, model_dir):
+    img, boxes, sides = scene(0, n_hands=1)
+    write(tmp_path / "a.png", img)
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        cli, args = _predict_args([tmp_path / "a.png"], locked / "out", model=model_dir,
+                                  boxes=boxes_json(tmp_path, {"a.png": entry(boxes, sides)}))
+        with pytest.raises(ConfigError, match="cannot write"):
+            cli.run(args)
+    finally:
+        locked.chmod(0o700)
+
+
+def test_an_out_that_is_a_file_is_a_clear_error(tmp_path, model_dir):
+    # Works as root too: a regular file cannot hold the outputs.
+    img, boxes, sides = scene(0, n_hands=1)
+    write(tmp_path / "a.png", img)
+    (tmp_path / "taken").write_text("a file")
+    cli, args = _predict_args([tmp_path / "a.png"], tmp_path / "taken", model=model_dir,
+                              boxes=boxes_json(tmp_path, {"a.png": entry(boxes, sides)}))
+    with pytest.raises(ConfigError, match="--out") as exc:
+        cli.run(args)
+    assert "cannot write" in str(exc.value) and str(tmp_path / "taken") in str(exc.value)
+
+
+def test_a_decompression_bomb_is_refused_from_its_header(tmp_path, model_dir, capsys, monkeypatch):
+    (tmp_path / "bomb.png").write_bytes(bomb_png(3000, 3000))
+    img, boxes, sides = scene(0, n_hands=1)
+    write(tmp_path / "ok.png", img)
+    cli, args = _predict_args([tmp_path / "bomb.png", tmp_path / "ok.png"], tmp_path / "out", model=model_dir,
+                              boxes=boxes_json(tmp_path, {"ok.png": entry(boxes, sides)}), max_pixels=1e6)
+    assert cli.run(args) == 1
+    err = capsys.readouterr().err
+    assert "bomb.png" in err and "3000x3000" in err and "--max-pixels" in err
+    assert (tmp_path / "out" / "ok.json").is_file() and not (tmp_path / "out" / "bomb.json").exists()
+    monkeypatch.setenv("HANDVIS_MAX_PIXELS", "100")  # the environment sets it when the flag is absent
+    cli, args = _predict_args([tmp_path / "ok.png"], tmp_path / "out3", model=model_dir,
+                              boxes=boxes_json(tmp_path, {"ok.png": entry(boxes, sides)}))
+    assert cli.run(args) == 1 and "HANDVIS_MAX_PIXELS" in capsys.readouterr().err
