@@ -2,12 +2,17 @@
 
 Everything is written to a temporary name in the same folder, flushed, fsynced
 and then renamed over the target (rename is atomic on POSIX filesystems).
+Folders that must change as one unit (a training checkpoint: weights, config
+and optimizer state) are written whole under a temporary name and swapped in
+with :func:`replace_dir`; :func:`recover_dir` and :func:`remove_stale_temps`
+clean up after a killed run.
 """
 from __future__ import annotations
 
 import contextlib
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any, Iterator
@@ -68,3 +73,84 @@ def _nan_to_none(obj: Any) -> Any:
     if isinstance(obj, (list, tuple)):
         return [_nan_to_none(v) for v in obj]
     return obj
+
+
+# --------------------------------------------------------------------------- folders as one unit
+
+def _fsync_dir(folder: Path) -> None:
+    """Make a rename inside ``folder`` durable (a no-op where directories cannot be opened)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def staging_dir(folder: str | Path) -> Path:
+    """An empty ``.<name>.tmp`` folder next to ``folder``: write a whole new version there, then
+    :func:`replace_dir` it over ``folder``."""
+    folder = Path(folder)
+    tmp = folder.with_name(f".{folder.name}.tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    return tmp
+
+
+def replace_dir(new: str | Path, folder: str | Path) -> None:
+    """Put the complete folder ``new`` in place of ``folder`` (two renames; see :func:`recover_dir`).
+
+    The old version is first renamed to ``.<name>.old``: a kill between the two
+    renames leaves no ``folder`` but a complete ``.<name>.old``, which
+    :func:`recover_dir` puts back. So a reader only ever sees a whole old or a
+    whole new version, never a mix of the two.
+    """
+    new, folder = Path(new), Path(folder)
+    old = folder.with_name(f".{folder.name}.old")
+    if old.exists():
+        shutil.rmtree(old)
+    if folder.exists():
+        os.rename(folder, old)
+    os.rename(new, folder)
+    _fsync_dir(folder.parent)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def recover_dir(folder: str | Path) -> None:
+    """Undo what a kill inside :func:`replace_dir` left: the last whole version back at ``folder``."""
+    folder = Path(folder)
+    old = folder.with_name(f".{folder.name}.old")
+    if old.exists() and not folder.exists():
+        os.rename(old, folder)
+    for leftover in (old, folder.with_name(f".{folder.name}.tmp")):
+        if leftover.exists():
+            shutil.rmtree(leftover, ignore_errors=True)
+
+
+def remove_stale_temps(folder: str | Path) -> list[Path]:
+    """Delete what killed writers left in ``folder``: ``.*.tmp*`` files and ``.*.tmp`` / ``.*.old`` folders.
+
+    Only for folders handvis owns (run folders, feature caches): these are the
+    names :func:`atomic_path`, :func:`staging_dir` and ``save_pretrained`` use.
+    Returns what was removed.
+    """
+    folder = Path(folder)
+    removed = []
+    if not folder.is_dir():
+        return removed
+    for entry in folder.iterdir():
+        name = entry.name
+        if not name.startswith("."):
+            continue
+        if entry.is_dir() and (name.endswith(".tmp") or name.endswith(".old")):
+            shutil.rmtree(entry, ignore_errors=True)
+            removed.append(entry)
+        elif entry.is_file() and ".tmp" in name:
+            entry.unlink(missing_ok=True)
+            removed.append(entry)
+    return removed

@@ -183,7 +183,63 @@ def load_config(path: str | Path | None, overrides: list[str] | None = None) -> 
         source = str(path)
         data = _read_yaml_with_base(path)
     apply_overrides(data, overrides or [])
-    return from_dict(ExperimentConfig, data, source=source)
+    cfg = from_dict(ExperimentConfig, data, source=source)
+    validate(cfg, source=source)
+    return cfg
+
+
+CACHE_DTYPES = ("float16", "bfloat16", "float32")
+SELECT_METRICS = ("mAP", "f1", "precision", "recall", "accuracy", "roc_auc", "pr_auc")
+DATA_KINDS = ("hint", "coco", "jsonl")
+AUGMENT_PRESETS = ("hint", "coco", "none")
+HEAD_KINDS = ("gau", "no_gau", "kim")
+
+
+def validate(cfg: ExperimentConfig, *, source: str = "<config>") -> None:
+    """Refuse values that would crash later or train nothing, one field per message (ConfigError)."""
+    import math
+    import re
+
+    def need(ok: bool, name: str, what: str, value: Any) -> None:
+        if not ok:
+            raise ConfigError(f"must be {what}, got {value!r}", path=source, field=name)
+
+    def number(name: str, value: Any, low: float, *, strict: bool = False, high: float | None = None) -> None:
+        finite = isinstance(value, (int, float)) and math.isfinite(value)
+        ok = finite and (value > low if strict else value >= low) and (high is None or value <= high)
+        rng = f"{'>' if strict else '>='} {low:g}" + (f" and <= {high:g}" if high is not None else "")
+        need(ok, name, f"a finite number {rng}", value)
+
+    t, d, m = cfg.train, cfg.data, cfg.model
+    number("train.epochs", t.epochs, 1)
+    number("train.batch_size", t.batch_size, 1)
+    number("train.lr", t.lr, 0, strict=True)
+    number("train.weight_decay", t.weight_decay, 0)
+    number("train.warmup_epochs", t.warmup_epochs, 0)
+    number("train.grad_clip", t.grad_clip, 0)
+    number("train.presence_weight", t.presence_weight, 0)
+    number("train.log_every", t.log_every, 1)
+    number("train.seed", t.seed, 0)
+    need(t.cache_dtype in CACHE_DTYPES, "train.cache_dtype", f"one of {', '.join(CACHE_DTYPES)}", t.cache_dtype)
+    need(t.select_metric in SELECT_METRICS, "train.select_metric", f"one of {', '.join(SELECT_METRICS)}",
+         t.select_metric)
+    need(bool(re.fullmatch(r"auto|cpu|mps|cuda(:\d+)?", t.device)), "train.device", "auto, cpu, cuda or cuda:N",
+         t.device)
+    need(d.kind in DATA_KINDS, "data.kind", f"one of {', '.join(DATA_KINDS)}", d.kind)
+    need(d.augment in AUGMENT_PRESETS, "data.augment", f"one of {', '.join(AUGMENT_PRESETS)}", d.augment)
+    number("data.augment_copies", d.augment_copies, 0)
+    number("data.num_workers", d.num_workers, 0)
+    number("data.min_bbox_side", d.min_bbox_side, 0)
+    need(m.head in HEAD_KINDS, "model.head", f"one of {', '.join(HEAD_KINDS)}", m.head)
+    number("model.hidden_dim", m.hidden_dim, 1)
+    number("model.dropout", m.dropout, 0, high=0.99)
+    need(bool(cfg.seeds) and all(s >= 0 for s in cfg.seeds), "seeds", "a non-empty list of integers >= 0", cfg.seeds)
+    from .models.backbones import canonical_name
+
+    try:
+        canonical_name(m.backbone)
+    except ValueError as exc:
+        raise ConfigError(str(exc), path=source, field="model.backbone") from None
 
 
 def _read_yaml_with_base(path: Path, depth: int = 0) -> dict[str, Any]:

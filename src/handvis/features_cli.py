@@ -19,14 +19,21 @@ def run(args: argparse.Namespace) -> int:
     from .config import load_config
     import torch
 
-    from .train import build_net, init_seed, prepare_cache, resolve_device
+    from .train import build_net, check_data_root, init_seed, prepare_cache, resolve_device
 
+    from .errors import ConfigError
+
+    splits = [s.strip() for s in args.splits.split(",") if s.strip()]
+    unknown = [s for s in splits if s not in ("train", "val", "test")]
+    if unknown or not splits:
+        raise ConfigError(f"must be a comma-separated subset of train,val,test, got {args.splits!r}", field="--splits")
     cfg = load_config(args.config, args.overrides)
+    check_data_root(cfg)  # before the backbone: a missing dataset is the first thing to fix
     device = resolve_device(cfg.train.device)
     torch.manual_seed(init_seed(cfg))  # as `handvis train` does, so a random-init backbone matches its cache
     net = build_net(cfg).to(device).eval()
     root = Path(cfg.train.cache_dir) if cfg.train.cache_dir else Path(cfg.out) / "features"
-    for split in [s for s in args.splits.split(",") if s]:
+    for split in splits:
         cache = prepare_cache(net, cfg, split, root / split, device=device, progress=not args.quiet)
         print(f"{split}: {len(cache)} rows of {cache.feature_shape} in {cache.folder}")
     return 0

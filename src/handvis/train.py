@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
-from .atomic import atomic_path, write_text
+from .atomic import atomic_path, recover_dir, remove_stale_temps, replace_dir, staging_dir, write_text
 from .config import ExperimentConfig, save_config, to_dict
 from .errors import ConfigError, HandvisError
 
@@ -105,9 +105,14 @@ class Trainer:
 
     # -- checkpoints -------------------------------------------------------------------------
     def save(self, folder: Path, epoch: int) -> None:
-        from .weights import save_pretrained
+        """Write ``folder`` (weights, config.json, trainer_state.pt) as one unit.
 
+        The whole checkpoint is written to ``.<name>.tmp`` and then swapped in
+        (atomic.replace_dir): a kill at any moment leaves either the previous or
+        the new checkpoint, never weights of one epoch with the state of another.
+        """
         from .models.backbones import BACKBONES, canonical_name
+        from .weights import save_pretrained
 
         spec = BACKBONES[canonical_name(self.cfg.model.backbone)]
         # A frozen backbone is stored by reference, unless nothing could resolve it again
@@ -118,26 +123,44 @@ class Trainer:
         provenance = {"experiment": to_dict(self.cfg), "epoch": epoch + 1,
                       "best_" + self.cfg.train.select_metric: self.best,
                       "last_metrics": self.history[-1] if self.history else {}}
-        save_pretrained(self.net, folder, include_backbone=include_backbone, provenance=provenance)
+        tmp = staging_dir(folder)
+        save_pretrained(self.net, tmp, include_backbone=include_backbone, provenance=provenance)
         state = {"epoch": epoch, "best": self.best, "optimizer": self.opt.state_dict(),
                  "scaler": self.scaler.state_dict(), "history": json.dumps(self.history)}
-        with atomic_path(folder / TRAINER_STATE) as tmp:
-            torch.save(state, tmp)
+        with atomic_path(tmp / TRAINER_STATE) as path:
+            torch.save(state, path)
+        replace_dir(tmp, folder)
 
     def try_resume(self) -> bool:
+        """Continue from ``last/`` if it holds a checkpoint; CheckpointError (with the way out) if it is broken."""
+        from .errors import CheckpointError
         from .weights import read_pretrained
 
         last = self.out / "last"
         if not (last / TRAINER_STATE).exists():
             return False
-        state = torch.load(last / TRAINER_STATE, map_location="cpu", weights_only=True)
-        _, weights = read_pretrained(last)
+        hint = "start over with --no-resume (or delete the folder)"
+        try:
+            state = torch.load(last / TRAINER_STATE, map_location="cpu", weights_only=True)
+            _, weights = read_pretrained(last)
+        except HandvisError as exc:
+            raise CheckpointError(f"cannot resume ({exc}); {hint}", path=last) from None
+        except Exception as exc:  # torch.load raises many types for a truncated or foreign file
+            raise CheckpointError(f"cannot resume: {TRAINER_STATE} is truncated or corrupt "
+                                  f"({type(exc).__name__}); {hint}", path=last / TRAINER_STATE) from None
+        if not isinstance(state, dict) or not {"epoch", "best", "optimizer", "scaler", "history"} <= set(state):
+            raise CheckpointError(f"cannot resume: {TRAINER_STATE} lacks the trainer's entries; {hint}",
+                                  path=last / TRAINER_STATE)
         missing, unexpected = self.net.load_state_dict(weights, strict=False)
         if unexpected or any(k.startswith("head.") for k in missing):
-            raise HandvisError(f"cannot resume: checkpoint keys do not match the model "
-                               f"(missing {missing[:3]}, unexpected {unexpected[:3]})", path=last)
-        self.opt.load_state_dict(state["optimizer"])
-        self.scaler.load_state_dict(state["scaler"])
+            raise CheckpointError(f"cannot resume: checkpoint keys do not match the model "
+                                  f"(missing {missing[:3]}, unexpected {unexpected[:3]}); {hint}", path=last)
+        try:
+            self.opt.load_state_dict(state["optimizer"])
+            self.scaler.load_state_dict(state["scaler"])
+        except (ValueError, KeyError, RuntimeError) as exc:
+            raise CheckpointError(f"cannot resume: the optimizer state does not fit this model ({exc}); {hint}",
+                                  path=last / TRAINER_STATE) from None
         self.start_epoch, self.best = int(state["epoch"]) + 1, float(state["best"])
         self.history = json.loads(state["history"])
         return True
@@ -270,14 +293,22 @@ def fresh_head(net) -> None:
     net.head = build_head(m.head, in_channels=net.feat_dim, hidden_dim=m.hidden_dim, presence=m.presence).to(device)
 
 
+def check_data_root(cfg: ExperimentConfig) -> None:
+    """ConfigError naming ``data.root`` when it is unset or does not exist."""
+    root = cfg.data.root
+    if not root:
+        raise ConfigError("not set: give the dataset, e.g. data.root=/path/to/dataset", field="data.root")
+    if not Path(root).exists():
+        raise ConfigError("data root does not exist (set data.root=/path/to/dataset)", path=root,
+                          field="data.root")
+
+
 def build_datasets(cfg: ExperimentConfig, split: str, *, augment: bool, copy: int = 0, seed: int = 0):
     """The dataset of ``split`` (train/val/test) per the data section."""
     from .data.base import build_dataset
 
     d = cfg.data
-    if not d.root or not Path(d.root).exists():
-        raise ConfigError("data root does not exist (set data.root=/path/to/dataset)", path=d.root or None,
-                          field="data.root")
+    check_data_root(cfg)
     subsets = {"train": d.train_subsets, "val": d.val_subsets, "test": d.test_subsets}[split]
     return build_dataset(d.kind, d.root, subsets=subsets, min_bbox_side=d.min_bbox_side,
                          augment=d.augment if augment else "none", seed=seed, copy=copy)
@@ -295,6 +326,7 @@ def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, devic
         dataset=f"{cfg.data.kind}:{Path(cfg.data.root).resolve()}:{split}", sample_ids_sha=ids_sha(ids),
         crop={"size": 256, "expand": 1.25}, augment=cfg.data.augment if copies else "none", copies=copies,
         seed=init_seed(cfg), dtype=cfg.train.cache_dtype)
+    remove_stale_temps(folder)  # shards of a killed extraction that never got their final name
     if (folder / "manifest.json").exists():
         try:
             return FeatureCache(folder, expect=settings)
@@ -315,11 +347,17 @@ def run_training(cfg: ExperimentConfig, *, seed: int | None = None, progress: bo
     """Train one seed of an experiment; return its run folder (``<out>/seed<k>``)."""
     seed = cfg.train.seed if seed is None else seed
     cfg.train.seed = seed
+    check_data_root(cfg)  # before the backbone: a missing dataset is the first thing to fix
+    device = resolve_device(cfg.train.device)
     root = Path(cfg.out)
     out = root / f"seed{seed}"
     out.mkdir(parents=True, exist_ok=True)
+    # What a killed run left: a checkpoint caught between its two renames, temp files of atomic writes.
+    for name in ("last", "best"):
+        recover_dir(out / name)
+        remove_stale_temps(out / name)
+    remove_stale_temps(out)
     save_config(cfg, out / "config.yaml")
-    device = resolve_device(cfg.train.device)
     # The backbone is built from the experiment's init seed, not this run's: all seeds share one
     # feature cache, so a randomly initialised backbone (the test CNN) must be the same in each.
     torch.manual_seed(init_seed(cfg))

@@ -15,15 +15,32 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+def parse_seeds(text: str) -> list[int]:
+    """'0,1,2' -> [0, 1, 2]; ConfigError naming --seeds otherwise."""
+    from .errors import ConfigError
+
+    parts = [p.strip() for p in text.split(",") if p.strip()]
+    try:
+        seeds = [int(p) for p in parts]
+    except ValueError:
+        raise ConfigError(f"must be comma-separated integers like 0,1,2, got {text!r}", field="--seeds") from None
+    if not seeds or any(s < 0 for s in seeds):
+        raise ConfigError(f"must be comma-separated integers >= 0 like 0,1,2, got {text!r}", field="--seeds")
+    return seeds
+
+
 def run(args: argparse.Namespace) -> int:
     from .config import load_config
     from .train import run_training
 
     cfg = load_config(None if args.config == "defaults" else args.config, args.overrides)
-    seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else (cfg.seeds or [cfg.train.seed])
+    seeds = parse_seeds(args.seeds) if args.seeds is not None else (cfg.seeds or [cfg.train.seed])
+    metric = cfg.train.select_metric
     for seed in seeds:
         out = run_training(cfg, seed=seed, progress=not args.quiet, resume=not args.no_resume)
         best = out / "best" / "config.json"
         summary = json.loads(best.read_text()).get("provenance", {}) if best.exists() else {}
-        print(f"seed {seed}: {out} (best {cfg.train.select_metric} = {summary.get('best_' + cfg.train.select_metric)})")
+        value = summary.get("best_" + metric)
+        shown = f"{value:.3f}" if isinstance(value, (int, float)) else "n/a (no epoch improved it)"
+        print(f"seed {seed}: {out} (best {metric} = {shown})")
     return 0
