@@ -149,7 +149,7 @@ def test_unsafe_pickle_is_refused_until_trusted(tmp_path, monkeypatch):
                tmp_path / "unsafe.pt")
     with pytest.raises(UnsafeCheckpointError) as e:
         W.read_hvd_checkpoint(tmp_path / "unsafe.pt")
-    for hint in ("trust_checkpoint=True", "--trust-checkpoint", W.TRUST_ENV, "unsafe.pt"):
+    for hint in ("trust_checkpoint=True", W.TRUST_ENV, "unsafe.pt"):  # no CLI flag: not every verb has one
         assert hint in str(e.value)
     ck = W.read_hvd_checkpoint(tmp_path / "unsafe.pt", trust_checkpoint=True)
     assert torch.equal(ck.head_state["fc.weight"], head["fc.weight"])

@@ -22,6 +22,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true")
 
 
+def with_flag_hint(fn, *args, **kwargs):
+    """Call ``fn``; an UnsafeCheckpointError also names this command's --trust-checkpoint flag."""
+    from .errors import UnsafeCheckpointError
+
+    try:
+        return fn(*args, **kwargs)
+    except UnsafeCheckpointError as exc:
+        raise UnsafeCheckpointError(f"{exc} With this command, --trust-checkpoint opts in too.") from None
+
+
 def resolve_model_path(spec: str) -> str:
     from pathlib import Path
 
@@ -46,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
         label = Path(spec).name if Path(spec).exists() else spec
         while label in names:
             label += "_"
-        names[label] = load_model(path, device=args.device, trust_checkpoint=args.trust_checkpoint)
+        names[label] = with_flag_hint(load_model, path, device=args.device, trust_checkpoint=args.trust_checkpoint)
     subsets = args.subsets.split(",") if args.subsets else (HINT_TEST if args.data == "hint" else [None])
     datasets = {}
     for s in subsets:

@@ -26,6 +26,7 @@ import logging
 import os
 import pickle
 import shutil
+import struct
 import tempfile
 import zipfile
 from dataclasses import dataclass, field
@@ -73,12 +74,18 @@ def read_checkpoint(path: str | Path, *, trust_checkpoint: bool = False) -> Any:
         if "weights only" not in str(e).lower() and "weights_only" not in str(e).lower():
             raise CheckpointError(f"cannot read the checkpoint ({e}); the file is corrupt or truncated",
                                   path=path) from None
+        # torch says "weights only load failed" for garbage too: only a well-formed pickle that asks
+        # for more than tensors is "unsafe"; anything else is a broken file, and trusting it would not help.
+        broken = pickle_problem(path)
+        if broken:
+            raise CheckpointError(f"not a readable checkpoint ({broken}); the file is corrupt, truncated or not "
+                                  "a PyTorch checkpoint (trusting it would not help)", path=path) from None
         if not (trust_checkpoint or trust_from_env()):
             first = str(e).strip().splitlines()[-1][:300] if str(e).strip() else ""
             raise UnsafeCheckpointError(
                 "this pickle needs more than tensors to load (e.g. OmegaConf or Lightning objects), "
                 "which means running code from the file. Only if you trust its source, opt in with "
-                f"trust_checkpoint=True (Python), --trust-checkpoint (command line) or {TRUST_ENV}=1. "
+                f"trust_checkpoint=True (Python) or {TRUST_ENV}=1 (environment, for every command). "
                 f"[{first}]", path=path) from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError, KeyError) as e:
         raise CheckpointError(f"cannot read the checkpoint ({type(e).__name__}: {str(e)[:200]}); "
@@ -89,6 +96,39 @@ def read_checkpoint(path: str | Path, *, trust_checkpoint: bool = False) -> Any:
     except Exception as e:  # anything the pickle raises: it is not a usable checkpoint
         raise CheckpointError(f"cannot read the checkpoint ({type(e).__name__}: {str(e)[:200]})",
                               path=path) from None
+
+
+def pickle_problem(path: str | Path) -> str:
+    """Why ``path`` is not a well-formed torch pickle ('' when it is), without running any of it.
+
+    The pickle opcodes are only parsed (pickletools), never executed: torch's zip
+    format holds them in ``<name>/data.pkl``; the legacy format is a few pickles in a row.
+    """
+    import pickletools
+    import warnings
+
+    try:
+        with warnings.catch_warnings():  # pickletools warns about odd string escapes in garbage
+            warnings.simplefilter("ignore")
+            return _pickle_problem(path, pickletools)
+    except (ValueError, EOFError, zipfile.BadZipFile, KeyError, OSError, UnicodeDecodeError, struct.error) as e:
+        return f"{type(e).__name__}: {str(e)[:120]}"
+
+
+def _pickle_problem(path: str | Path, pickletools) -> str:
+    if zipfile.is_zipfile(path):
+        with zipfile.ZipFile(path) as zf:
+            names = [n for n in zf.namelist() if n.endswith("data.pkl")]
+            if not names:
+                return "a zip file without data.pkl"
+            for _ in pickletools.genops(zf.read(names[0])):
+                pass
+        return ""
+    with open(path, "rb") as fh:
+        for _ in range(4):  # magic number, protocol, sys info, then the object
+            for _ in pickletools.genops(fh):
+                pass
+    return ""
 
 
 def read_safetensors(path: str | Path) -> StateDict:
@@ -310,8 +350,20 @@ def read_hvd_checkpoint(path: str | Path, *, trust_checkpoint: bool = False) -> 
     if not isinstance(cfg, Mapping):
         raise CheckpointError("'config' is not a plain dict", path=path, field="config")
     mcfg = cfg.get("model") or {}
-    backbone = str(mcfg.get("backbone", "wilor"))
-    hidden = int(mcfg.get("hidden_dim", 256))
+    if not isinstance(mcfg, Mapping):
+        raise CheckpointError(f"must be a dict, got {type(mcfg).__name__}", path=path, field="config.model")
+    backbone = mcfg.get("backbone", "wilor")
+    if not isinstance(backbone, str):
+        raise CheckpointError(f"must be a backbone name, got {backbone!r}", path=path, field="config.model.backbone")
+    hidden = mcfg.get("hidden_dim", 256)
+    if isinstance(hidden, bool) or not isinstance(hidden, int) or hidden < 1:
+        raise CheckpointError(f"must be a positive integer, got {hidden!r}", path=path,
+                              field="config.model.hidden_dim")
+    dropout = mcfg.get("dropout", 0.1)
+    if dropout is not None and (isinstance(dropout, bool) or not isinstance(dropout, (int, float))
+                                or not 0 <= dropout < 1):
+        raise CheckpointError(f"must be a number in [0, 1), got {dropout!r}", path=path,
+                              field="config.model.dropout")
     if "head_only" in obj:
         head_only = bool(obj["head_only"])
     else:
@@ -378,6 +430,26 @@ def save_pretrained(net: nn.Module, folder: str | Path, *, include_backbone: boo
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return folder
+
+
+_MODEL_TYPES = {"backbone": (str,), "head": (str,), "hidden_dim": (int,), "dropout": (int, float),
+                "presence": (bool,), "freeze_backbone": (bool,), "backbone_kwargs": (dict,)}
+
+
+def check_model_config(model: Any, path: str | Path) -> dict:
+    """The ``model`` section of a config.json, type-checked: CheckpointError naming the field otherwise."""
+    if not isinstance(model, dict):
+        raise CheckpointError(f"must be an object, got {type(model).__name__}", path=path, field="model")
+    for key, value in model.items():
+        types = _MODEL_TYPES.get(key)
+        if types is None:
+            continue  # unknown keys are reported by ModelConfig.from_dict
+        wrong = not isinstance(value, types) or (isinstance(value, bool) and bool not in types)
+        if wrong or (key == "hidden_dim" and value < 1):
+            want = {"hidden_dim": "a positive integer", "dropout": "a number", "backbone_kwargs": "an object"}.get(
+                key, " or ".join(t.__name__ for t in types))
+            raise CheckpointError(f"must be {want}, got {value!r}", path=path, field=f"model.{key}")
+    return model
 
 
 def is_pretrained_folder(path: str | Path) -> bool:

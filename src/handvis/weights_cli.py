@@ -71,8 +71,10 @@ class convert:
                 assert isinstance(kwargs, dict)
             except (json.JSONDecodeError, AssertionError):
                 raise ConfigError("must be a JSON object", field="--backbone-kwargs") from None
-        net = load_model(args.src, backbone=args.backbone, trust_checkpoint=args.trust_checkpoint,
-                         backbone_kwargs=kwargs)
+        from handvis.evaluate_cli import with_flag_hint
+
+        net = with_flag_hint(load_model, args.src, backbone=args.backbone, trust_checkpoint=args.trust_checkpoint,
+                             backbone_kwargs=kwargs)
         prov = dict(net.provenance)
         prov["converted_from"] = str(args.src)
         out = net.save_pretrained(Path(args.out), include_backbone=args.include_backbone, provenance=prov)

@@ -213,6 +213,11 @@ def load_model(name_or_path: str | Path, *, head: str | Path | None = None, back
     from handvis import weights as W
 
     name = str(name_or_path)
+    if name in SHIPPED or W.is_pretrained_folder(name):
+        # A complete model already has its head: a head= that would be ignored is an error, not a no-op.
+        if head is not None:
+            raise ConfigError(f"'{name}' is a complete model with its own head; head={str(head)!r} cannot be "
+                              "applied to it (pass the head file as the model instead)", field="head")
     if name in SHIPPED:
         folder = SHIPPED[name]
         if not W.is_pretrained_folder(folder):
@@ -220,6 +225,9 @@ def load_model(name_or_path: str | Path, *, head: str | Path | None = None, back
         return _finish(_from_folder(folder, backbone, trust_checkpoint, backbone_kwargs, mano_mean), device, dtype)
     if W.is_pretrained_folder(name):
         return _finish(_from_folder(Path(name), backbone, trust_checkpoint, backbone_kwargs, mano_mean), device, dtype)
+    for given in (name, head):
+        if given is not None and Path(given).is_dir():
+            _not_a_model_folder(Path(given))
 
     try:
         bb_name = canonical_name(name)
@@ -279,14 +287,26 @@ def _load_head(net: VisibilityNet, state: dict, path: Path) -> None:
     W.load_strict(net.head, state, path=path, what=f"the '{net.config.head}' head (C={net.feat_dim})")
 
 
+def _not_a_model_folder(folder: Path) -> None:
+    """CheckpointError for a folder that is not a model folder, saying what it lacks (or is instead)."""
+    from handvis import weights as W
+
+    if (folder / "best" / W.CONFIG_FILE).is_file():
+        raise CheckpointError(f"a training run folder, not a model folder: use {folder / 'best'} "
+                              f"(or {folder / 'last'})", path=folder)
+    has = "has model.safetensors but " if (folder / W.WEIGHTS_FILE).is_file() else ""
+    raise CheckpointError(f"not a model folder: it {has}has no {W.CONFIG_FILE} (a handvis model folder holds "
+                          f"{W.WEIGHTS_FILE} and {W.CONFIG_FILE}, as written by save_pretrained)", path=folder)
+
+
 def _from_folder(folder: Path, backbone: str | Path | None, trust_checkpoint: bool,
                  backbone_kwargs: dict | None, mano_mean) -> VisibilityNet:
     from handvis import weights as W
 
     config, state = W.read_pretrained(folder)
     try:
-        mcfg = ModelConfig.from_dict(dict(config["model"]))
-    except (ConfigError, TypeError) as e:
+        mcfg = ModelConfig.from_dict(dict(W.check_model_config(config["model"], folder / W.CONFIG_FILE)))
+    except (ConfigError, TypeError, ValueError) as e:
         raise CheckpointError(f"bad model config ({e})", path=folder / W.CONFIG_FILE, field="model") from None
     if backbone_kwargs:
         mcfg.backbone_kwargs = {**mcfg.backbone_kwargs, **backbone_kwargs}
@@ -296,6 +316,9 @@ def _from_folder(folder: Path, backbone: str | Path | None, trust_checkpoint: bo
     if other:
         raise CheckpointError(f"unexpected keys: {other[:5]}", path=folder / W.WEIGHTS_FILE)
     if bb_state:
+        if backbone is not None:
+            raise ConfigError(f"{folder} stores its own backbone weights; backbone={str(backbone)!r} cannot be "
+                              "applied to it", field="backbone")
         net = build_model(mcfg, pretrained=False)
         W.load_strict(net.backbone, bb_state, path=folder / W.WEIGHTS_FILE, what=f"the {mcfg.backbone} backbone")
         net.backbone_weights = None
