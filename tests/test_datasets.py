@@ -13,7 +13,7 @@ import torch
 from handvis.augment import AugmentConfig
 from handvis.crop import crop_hand, to_tensor
 from handvis.data.base import DatasetWarning, build_dataset, collate, stable_id
-from handvis.data.coco_wholebody import CocoWholeBodyHands, detect_flag_convention, flags_to_labels
+from handvis.data.coco_wholebody import CocoWholeBodyHands, flags_to_labels, hand_flag_kind
 from handvis.data.hint import HIntDataset
 from handvis.data.jsonl import JsonlHands
 from handvis.errors import AnnotationError, ImageReadError
@@ -235,12 +235,12 @@ def test_coco_float_scores(tmp_path):
     scores_r = np.linspace(0.0, 1.0, 21)            # 0 -> unlabelled, >= .5 visible
     scores_l = np.r_[np.full(10, 0.3), np.full(11, 0.8)]
     path, img_dir = _coco_file(tmp_path, "coco_wholebody_val_v1.0.json", [(scores_r, scores_l), (scores_r, None)])
-    with pytest.warns(DatasetWarning):
-        ds = CocoWholeBodyHands(path, img_dir)
+    with pytest.warns(DatasetWarning, match="0 hands with integer flags 0/1/2 and 5 with float scores"):
+        ds = CocoWholeBodyHands(path, img_dir, score_hands="threshold")  # the scores read as visibility: opt-in
     assert ds.flag_convention == "score"
     c = ds.report.counts["val2017"]
     assert c["kept"] == 3 and c["small_box"] == 1 and c["missing_image"] == 1 and c["no_labels"] == 1
-    assert c["malformed"] == 1 and "righthand_kpts" in ds.report.problems[0][3]
+    assert c["malformed"] == 1 and "righthand_kpts" in next(p[3] for p in ds.report.problems if p[1] == "malformed")
     s = ds[0]
     assert s["image"].shape == (3, 256, 256) and s["meta"]["is_right"] is True
     np.testing.assert_array_equal(s["mask"].numpy(), (scores_r > 0).astype(np.float32))
@@ -251,10 +251,10 @@ def test_coco_float_scores(tmp_path):
     assert left["meta"]["is_right"] is False
     np.testing.assert_array_equal(left["target"].numpy(), np.r_[np.zeros(10), np.ones(11)])
     np.testing.assert_array_equal(left["mask"].numpy(), np.ones(21))
-    strict = CocoWholeBodyHands(path, img_dir, score_threshold=0.85, warn=False)
+    strict = CocoWholeBodyHands(path, img_dir, score_threshold=0.85, score_hands="threshold", warn=False)
     assert strict[1]["target"].sum() == 0
     # The same folder through the factory.
-    built = build_dataset("coco", tmp_path, ["val2017"], warn=False)
+    built = build_dataset("coco", tmp_path, ["val2017"], score_hands="threshold", warn=False)
     assert len(built) == 3 and built.flag_convention == "score"
 
 
@@ -274,11 +274,12 @@ def test_coco_integer_flags(tmp_path):
 
 
 def test_coco_flag_rules():
-    assert detect_flag_convention(np.array([0, 1, 2, 2])) == "coco"
-    assert detect_flag_convention(np.array([0, 0.3, 1.0])) == "score"
-    assert detect_flag_convention(np.array([0, 1, 1])) == "score"  # no 2: a 0/1 score
-    with pytest.raises(AnnotationError):
-        detect_flag_convention(np.array([0.5, 1.5]))
+    assert hand_flag_kind(np.array([0, 1, 2, 2])) == "flags"
+    assert hand_flag_kind(np.array([0, 1, 1])) == "flags"  # integers: COCO's 1 = labelled, occluded
+    assert hand_flag_kind(np.array([0, 0.3, 1.0])) == "scores"
+    for bad in ([0.5, 1.5], [-1, 0], [3, 0]):
+        with pytest.raises(AnnotationError):
+            hand_flag_kind(np.array(bad))
     t, m = flags_to_labels(np.array([0, 0.2, 0.5, 1.0]), "score")
     np.testing.assert_array_equal(t, [0, 0, 1, 1])
     np.testing.assert_array_equal(m, [0, 1, 1, 1])

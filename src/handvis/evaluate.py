@@ -16,7 +16,7 @@ from __future__ import annotations
 import csv
 import io
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -25,6 +25,7 @@ import torch
 from tqdm.auto import tqdm
 
 from .atomic import atomic_path, write_json, write_text
+from .data.base import SkipUnreadable, split_unreadable, warn_unreadable
 from .errors import HandvisError
 from .features import module_fingerprint
 
@@ -39,16 +40,24 @@ class SubsetPredictions:
     ids: np.ndarray              # (N,)
     presence: np.ndarray | None = None          # (N, J) presence probabilities
     presence_target: np.ndarray | None = None   # (N, J)
+    skipped: list[str] = field(default_factory=list)  # samples that could not be read ("file: reason")
+
+
+def _collate(items):
+    items, unreadable = split_unreadable(items)
+    if not items:
+        return {"ids": [], "unreadable": unreadable}
+    return {"image": torch.stack([torch.as_tensor(i["image"]) for i in items]),
+            "target": np.stack([np.asarray(i["target"]) for i in items]),
+            "mask": np.stack([np.asarray(i["mask"]) for i in items]),
+            "presence": np.stack([np.asarray(i.get("presence", i["mask"])) for i in items]),
+            "ids": [str(i["meta"]["id"]) for i in items], "unreadable": unreadable}
 
 
 def _loader(dataset, batch_size: int, num_workers: int):
-    def collate(items):
-        return {"image": torch.stack([torch.as_tensor(i["image"]) for i in items]),
-                "target": np.stack([np.asarray(i["target"]) for i in items]),
-                "mask": np.stack([np.asarray(i["mask"]) for i in items]),
-                "presence": np.stack([np.asarray(i.get("presence", i["mask"])) for i in items]),
-                "ids": [str(i["meta"]["id"]) for i in items]}
-    return torch.utils.data.DataLoader(dataset, batch_size=batch_size, num_workers=num_workers, collate_fn=collate)
+    # Unreadable samples (an undecodable image) are skipped and named instead of aborting the pass.
+    return torch.utils.data.DataLoader(SkipUnreadable(dataset), batch_size=batch_size, num_workers=num_workers,
+                                       collate_fn=_collate)
 
 
 @torch.no_grad()
@@ -68,8 +77,12 @@ def predict_subsets(nets: dict[str, torch.nn.Module], datasets: dict[str, Any], 
             first = nets[names[0]]
             acc: dict[str, dict[str, list]] = {n: {"p": [], "q": []} for n in names}
             labels: dict[str, list] = {"t": [], "m": [], "pt": [], "ids": []}
+            skipped: list[str] = []
             for batch in tqdm(_loader(ds, batch_size, num_workers), desc=f"evaluate {subset}", leave=False,
                               disable=not progress or None):
+                skipped.extend(batch["unreadable"])
+                if not batch["ids"]:
+                    continue
                 feat = first.features(batch["image"].to(device))
                 for n in names:
                     out = nets[n].head_outputs(feat)
@@ -81,12 +94,15 @@ def predict_subsets(nets: dict[str, torch.nn.Module], datasets: dict[str, Any], 
                 labels["pt"].append(batch["presence"])
                 labels["ids"].extend(batch["ids"])
             if not labels["ids"]:
-                raise HandvisError(f"subset {subset!r} has no samples", field="subsets")
+                why = f" that could be read ({'; '.join(skipped[:3])})" if skipped else ""
+                raise HandvisError(f"subset {subset!r} has no samples{why}", field="subsets")
+            if names is next(iter(groups.values())):  # once per subset, not once per backbone group
+                warn_unreadable(skipped, f"evaluate {subset}")
             t, m, pt = (np.concatenate(labels[k]).astype(np.float32) for k in ("t", "m", "pt"))
             for n in names:
                 q = np.concatenate(acc[n]["q"]) if acc[n]["q"] else None
                 result[n][subset] = SubsetPredictions(np.concatenate(acc[n]["p"]), t, m, np.array(labels["ids"]),
-                                                      q, pt if q is not None else None)
+                                                      q, pt if q is not None else None, list(skipped))
     return result
 
 
@@ -198,8 +214,10 @@ def write_plots(result: dict[str, dict[str, SubsetPredictions]], table: dict[str
         per = max(num_examples // max(len(datasets), 1), 1)
         for subset, ds in datasets.items():
             p = result[first][subset]
-            for i in np.linspace(0, len(ds) - 1, num=min(per, len(ds))).astype(int):
-                crops.append(_as_uint8_crop(ds[int(i)]["image"]))
+            # Rows of p are the readable samples only: find each one's dataset index through its id.
+            where = {sid: k for k, sid in enumerate(ds.sample_ids())} if hasattr(ds, "sample_ids") else None
+            for i in np.linspace(0, len(p.ids) - 1, num=min(per, len(p.ids))).astype(int):
+                crops.append(_as_uint8_crop(ds[where[str(p.ids[i])] if where else int(i)]["image"]))
                 gts.append(p.target[i])
                 prs.append(p.probs[i])
         paths.append(plots.plot_examples(np.stack(crops), np.stack(gts), np.stack(prs), out / "examples.png"))

@@ -11,7 +11,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", default="hint", choices=["hint", "coco", "jsonl"], help="dataset format")
     p.add_argument("--root", required=True, help="dataset root (HInt folder, COCO json, or jsonl file)")
     p.add_argument("--subsets", default=None,
-                   help="comma-separated subsets (HInt default: TEST_ego4d_img,TEST_epick_img,TEST_newdays_img)")
+                   help="comma-separated subsets (HInt default: the TEST_* subsets in --root, e.g. "
+                        "TEST_ego4d_img,TEST_epick_img,TEST_newdays_img or TEST_synth_img)")
     p.add_argument("--out", default="runs/eval", help="output folder")
     p.add_argument("--threshold", type=float, default=0.5)
     p.add_argument("--batch-size", type=int, default=64)
@@ -32,6 +33,27 @@ def with_flag_hint(fn, *args, **kwargs):
         raise UnsafeCheckpointError(f"{exc} With this command, --trust-checkpoint opts in too.") from None
 
 
+def default_subsets(kind: str, root) -> list:
+    """The subsets to evaluate when --subsets is not given.
+
+    HInt: the paper's three TEST_* subsets when they are all there, else the TEST_* subsets that
+    exist in ``root`` (``handvis synth`` writes TEST_synth_img), else every subset there.
+    Other formats: the whole file (``[None]``).
+    """
+    from .config import HINT_TEST
+    from .data.hint import discover_subsets
+
+    if kind != "hint":
+        return [None]
+    if not root.is_dir():
+        return list(HINT_TEST)  # the dataset reports the missing root
+    found = discover_subsets(root)
+    if all(s in found for s in HINT_TEST):
+        return list(HINT_TEST)
+    tests = [s for s in found if s.upper().startswith("TEST")]
+    return tests or found or list(HINT_TEST)
+
+
 def resolve_model_path(spec: str) -> str:
     from pathlib import Path
 
@@ -44,7 +66,8 @@ def resolve_model_path(spec: str) -> str:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from .config import HINT_TEST
+    import sys
+
     from .data.base import build_dataset
     from .evaluate import metrics_table, predict_subsets, save_predictions, write_plots, write_tables
     from .models.net import load_model
@@ -57,7 +80,8 @@ def run(args: argparse.Namespace) -> int:
         while label in names:
             label += "_"
         names[label] = with_flag_hint(load_model, path, device=args.device, trust_checkpoint=args.trust_checkpoint)
-    subsets = args.subsets.split(",") if args.subsets else (HINT_TEST if args.data == "hint" else [None])
+    subsets = ([s.strip() for s in args.subsets.split(",") if s.strip()] if args.subsets
+               else default_subsets(args.data, Path(args.root)))
     datasets = {}
     for s in subsets:
         datasets[s or "all"] = build_dataset(args.data, args.root, subsets=[s] if s else None, augment="none")
@@ -67,6 +91,10 @@ def run(args: argparse.Namespace) -> int:
     save_predictions(result, out)
     paths = write_tables(table, out)
     paths += write_plots(result, table, out, datasets, num_examples=args.examples)
+    for s, preds in result[next(iter(result))].items():
+        if preds.skipped:
+            print(f"handvis evaluate: {s}: skipped {len(preds.skipped)} unreadable sample(s): "
+                  f"{'; '.join(preds.skipped[:5])}", file=sys.stderr)
     print((out / "metrics.md").read_text())
     print("wrote: " + ", ".join(str(p) for p in paths))
     return 0

@@ -28,6 +28,7 @@ import torch
 from tqdm.auto import tqdm
 
 from .atomic import atomic_path, write_json
+from .data.base import SkipUnreadable, split_unreadable, warn_unreadable
 from .errors import CacheMismatchError, HandvisError
 
 MANIFEST = "manifest.json"
@@ -137,16 +138,24 @@ def extract_features(
     todo = [s for s in range(num_shards) if not (folder / f"shard_{s:05d}.labels.npz").exists()]
     bar = tqdm(total=total, desc=f"extract {folder.name}", unit="crop", disable=not progress or None)
     bar.update(total - sum(_shard_len(s, total, shard_size) for s in todo))
+    skipped_now: list[str] = []
     for s in todo:
         start, stop = s * shard_size, min((s + 1) * shard_size, total)
         feats, labels = [], {"target": [], "mask": [], "presence": [], "ids": [], "copy": []}
+        skipped: list[str] = []
         # A shard may span two copies: group its global indices by copy.
         for copy in sorted({g // n for g in range(start, stop)}):
             lo, hi = max(start, copy * n) - copy * n, min(stop, (copy + 1) * n) - copy * n
-            subset = torch.utils.data.Subset(dataset_for_copy(copy), range(lo, hi))
+            # Unreadable samples (an undecodable image) are skipped and named, not fatal.
+            subset = torch.utils.data.Subset(SkipUnreadable(dataset_for_copy(copy)), range(lo, hi))
             loader = torch.utils.data.DataLoader(subset, batch_size=batch_size, num_workers=num_workers,
                                                  collate_fn=_collate)
             for batch in loader:
+                if copy == 0:
+                    skipped.extend(batch["unreadable"])
+                bar.update(len(batch["ids"]) + len(batch["unreadable"]))
+                if not batch["ids"]:
+                    continue
                 with torch.inference_mode():
                     f = backbone_fn(batch["image"].to(device))
                 feats.append(_to_storage(f.float().cpu(), settings.dtype))
@@ -154,7 +163,9 @@ def extract_features(
                     labels[key].append(batch[key].numpy().astype(np.float32))
                 labels["ids"].extend(batch["ids"])
                 labels["copy"].extend([copy] * len(batch["ids"]))
-                bar.update(len(batch["ids"]))
+        if not feats:
+            raise HandvisError(f"no sample of shard {s} could be read ({'; '.join(skipped[:3])})", path=folder)
+        skipped_now.extend(skipped)
         with atomic_path(folder / f"shard_{s:05d}.npy") as tmp:
             with open(tmp, "wb") as fh:
                 np.save(fh, np.concatenate(feats))
@@ -163,8 +174,9 @@ def extract_features(
             with open(tmp, "wb") as fh:
                 np.savez(fh, target=np.concatenate(labels["target"]), mask=np.concatenate(labels["mask"]),
                          presence=np.concatenate(labels["presence"]), ids=np.array(labels["ids"], dtype=str),
-                         copy=np.array(labels["copy"], dtype=np.int32))
+                         copy=np.array(labels["copy"], dtype=np.int32), skipped=np.array(skipped, dtype=str))
     bar.close()
+    warn_unreadable(skipped_now, f"extract {folder}")
     manifest = json.loads((folder / MANIFEST).read_text())
     manifest.update(complete=True, num_shards=num_shards)
     write_json(folder / MANIFEST, manifest)
@@ -176,9 +188,14 @@ def _shard_len(s: int, total: int, shard_size: int) -> int:
 
 
 def _collate(items: list[dict]) -> dict[str, Any]:
-    out = {key: torch.stack([torch.as_tensor(it[key]) for it in items]) for key in ("image", "target", "mask")}
+    items, unreadable = split_unreadable(items)
+    if not items:
+        return {"ids": [], "unreadable": unreadable}
+    out: dict[str, Any] = {key: torch.stack([torch.as_tensor(it[key]) for it in items])
+                           for key in ("image", "target", "mask")}
     out["presence"] = torch.stack([torch.as_tensor(it.get("presence", it["mask"])) for it in items])
     out["ids"] = [str(it["meta"]["id"]) for it in items]
+    out["unreadable"] = unreadable
     return out
 
 
@@ -205,6 +222,8 @@ class FeatureCache:
         self.presence = np.concatenate([lab["presence"] for lab in labels])
         self.ids = np.concatenate([lab["ids"] for lab in labels])
         self.copy = np.concatenate([lab["copy"] for lab in labels])
+        # Samples that could not be read when the cache was built (named; empty for older caches).
+        self.skipped = [str(x) for lab in labels if "skipped" in lab.files for x in lab["skipped"]]
         sizes = [len(f) for f in self._feats]
         if sum(sizes) != len(self.target):
             raise CacheMismatchError("feature and label counts differ; delete the cache to rebuild", path=self.folder)

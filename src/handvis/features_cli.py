@@ -35,5 +35,6 @@ def run(args: argparse.Namespace) -> int:
     root = Path(cfg.train.cache_dir) if cfg.train.cache_dir else Path(cfg.out) / "features"
     for split in splits:
         cache = prepare_cache(net, cfg, split, root / split, device=device, progress=not args.quiet)
-        print(f"{split}: {len(cache)} rows of {cache.feature_shape} in {cache.folder}")
+        skipped = f"; skipped {len(cache.skipped)} unreadable: {'; '.join(cache.skipped[:3])}" if cache.skipped else ""
+        print(f"{split}: {len(cache)} rows of {cache.feature_shape} in {cache.folder}{skipped}")
     return 0

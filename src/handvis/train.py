@@ -30,6 +30,7 @@ from tqdm.auto import tqdm
 
 from .atomic import atomic_path, recover_dir, remove_stale_temps, replace_dir, staging_dir, write_text
 from .config import ExperimentConfig, save_config, to_dict
+from .data.base import SkipUnreadable
 from .errors import ConfigError, HandvisError
 
 TRAINER_STATE = "trainer_state.pt"
@@ -391,21 +392,22 @@ def run_training(cfg: ExperimentConfig, *, seed: int | None = None, progress: bo
         train_ds = build_datasets(cfg, "train", augment=cfg.data.augment != "none", seed=seed)
         val_ds = build_datasets(cfg, "val", augment=False) if cfg.data.val_subsets else None
         num_batches = max(len(train_ds) // t.batch_size, 1)
+        unreadable: set[str] = set()  # samples skipped because they could not be read, warned once each
 
         def train_batches(epoch):
             if hasattr(train_ds, "set_epoch"):
                 train_ds.set_epoch(epoch)
             gen = torch.Generator().manual_seed(epoch_seed(seed, epoch))
-            loader = torch.utils.data.DataLoader(train_ds, batch_size=t.batch_size, shuffle=True, generator=gen,
-                                                 drop_last=len(train_ds) >= t.batch_size,
+            loader = torch.utils.data.DataLoader(SkipUnreadable(train_ds), batch_size=t.batch_size, shuffle=True,
+                                                 generator=gen, drop_last=len(train_ds) >= t.batch_size,
                                                  num_workers=cfg.data.num_workers, collate_fn=_collate,
                                                  pin_memory=device.type == "cuda")
-            return (Batch(*b) for b in loader)
+            return _readable(loader, unreadable)
 
         def val_batches():
-            loader = torch.utils.data.DataLoader(val_ds, batch_size=64, num_workers=cfg.data.num_workers,
-                                                 collate_fn=_collate)
-            return (Batch(*b) for b in loader)
+            loader = torch.utils.data.DataLoader(SkipUnreadable(val_ds), batch_size=64,
+                                                 num_workers=cfg.data.num_workers, collate_fn=_collate)
+            return _readable(loader, unreadable)
 
         forward = net.forward_outputs
     trainer = Trainer(net, cfg, out, forward=forward, device=device, progress=progress)
@@ -420,7 +422,25 @@ def _nbytes(cache) -> float:
 
 
 def _collate(items):
+    """(images, target, mask, presence) of the readable items, or None, and the unreadable ones' messages."""
+    from .data.base import split_unreadable
+
+    items, unreadable = split_unreadable(items)
+    if not items:
+        return None, unreadable
     return (torch.stack([torch.as_tensor(it["image"]) for it in items]),
             torch.stack([torch.as_tensor(it["target"]) for it in items]),
             torch.stack([torch.as_tensor(it["mask"]) for it in items]),
-            torch.stack([torch.as_tensor(it.get("presence", it["mask"])) for it in items]))
+            torch.stack([torch.as_tensor(it.get("presence", it["mask"])) for it in items])), unreadable
+
+
+def _readable(loader, seen: set[str]) -> Iterator[Batch]:
+    """Batches of a loader over a SkipUnreadable dataset; each unreadable sample is warned about once."""
+    from .data.base import warn_unreadable
+
+    for tensors, unreadable in loader:
+        new = [m for m in unreadable if m not in seen]
+        seen.update(new)
+        warn_unreadable(new, "train")
+        if tensors is not None:
+            yield Batch(*tensors)

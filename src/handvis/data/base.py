@@ -69,7 +69,7 @@ class HandRecord:
 
 
 # Reasons under which an annotation is skipped (the others are kept with defaults).
-SKIP_REASONS = ("missing_image", "malformed", "small_box", "bad_side", "no_labels")
+SKIP_REASONS = ("missing_image", "malformed", "small_box", "bad_side", "no_labels", "bad_labels", "score_masked")
 
 
 @dataclass
@@ -114,20 +114,27 @@ class DatasetReport:
         return "\n".join(lines)
 
     def one_line(self) -> str:
-        """Everything that was not simply kept, in one line ('' if nothing)."""
+        """Everything that was not simply kept, in one line ('' if nothing), naming the first files of each."""
         totals: Counter = Counter()
         for c in self.counts.values():
             totals.update({k: v for k, v in c.items() if k != "kept"})
         if not +totals:
             return ""
-        parts = ", ".join(f"{k}={v}" for k, v in sorted(totals.items()) if v)
-        return f"kept {self.total('kept')} hands; {parts}"
+        parts = []
+        for reason, count in sorted(totals.items()):
+            if not count:
+                continue
+            files = list(dict.fromkeys(self.files(reason)))
+            named = ", ".join(Path(f).name if len(f) > 60 else f for f in files[:3])
+            more = f", +{len(files) - 3} more" if len(files) > 3 else ""
+            parts.append(f"{reason}={count}" + (f" ({named}{more})" if files else ""))
+        return f"kept {self.total('kept')} hands; " + ", ".join(parts)
 
     def warn(self, what: str) -> None:
         """Emit the one-line summary as a ``DatasetWarning`` if anything was skipped or defaulted."""
         line = self.one_line()
         if line:
-            warnings.warn(f"{what}: {line} (see .report.summary())", DatasetWarning, stacklevel=3)
+            warnings.warn(f"{what}: {line} (all files: .report.problems)", DatasetWarning, stacklevel=3)
 
 
 def read_image_rgb(path: str | Path) -> np.ndarray:
@@ -238,6 +245,41 @@ class HandCropDataset(Dataset):
                 "box": [float(v) for v in rec.box],
             },
         }
+
+
+class SkipUnreadable(Dataset):
+    """A dataset whose samples that cannot be read (image undecodable, box off the image) become markers.
+
+    ``dataset[i]`` raises ImageReadError (or BoxError) for such a sample, and inside a
+    DataLoader that aborts the whole pass. Wrapped, the sample is
+    ``{"unreadable": "<file>: <reason>", "index": i}``; the collate functions of
+    extract, train and evaluate drop these and report them, as a missing image is.
+    """
+
+    def __init__(self, dataset: Dataset):
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        try:
+            return self.dataset[index]
+        except (ImageReadError, BoxError) as exc:
+            return {"unreadable": str(exc), "index": int(index)}
+
+
+def split_unreadable(items: Sequence[dict[str, Any]]) -> tuple[list[dict[str, Any]], list[str]]:
+    """(readable samples, messages of the unreadable ones) of a batch from a SkipUnreadable dataset."""
+    good = [it for it in items if "unreadable" not in it]
+    return good, [it["unreadable"] for it in items if "unreadable" in it]
+
+
+def warn_unreadable(messages: Sequence[str], what: str) -> None:
+    """One DatasetWarning naming the samples skipped because they could not be read."""
+    if messages:
+        shown = "; ".join(messages[:5]) + (f"; +{len(messages) - 5} more" if len(messages) > 5 else "")
+        warnings.warn(f"{what}: skipped {len(messages)} unreadable sample(s): {shown}", DatasetWarning, stacklevel=3)
 
 
 def collate(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:

@@ -5,31 +5,33 @@ Annotation JSON: ``images`` (id, file_name) and ``annotations`` with
 ``{right,left}hand_kpts`` (63 numbers: x, y, v per joint). Joint order is already
 the handvis (OpenPose) order.
 
-The flag ``v``: the published loader casts it to int and uses the COCO rule, but in
-the real COCO-WholeBody files the hand ``v`` values are floats in [0, 1] (scores
-of the annotation process; the dataset author: any value > 0 is a valid label,
-jin-s13/COCO-WholeBody issue #32), so the cast masks almost every label. Here the
-convention is detected once per file (``flag_convention="auto"``), from the ``v``
-of every valid hand in it:
+The flag ``v``: one real annotation file mixes two kinds of hands (jin-s13/COCO-WholeBody's
+own val file has 1454 of one and 2502 of the other), so the kind is decided per hand:
 
-- ``"coco"`` (every v is an integer in {0, 1, 2} and some v is 2):
-  target = v == 2 (visible); mask = v in {1, 2} (labelled; 1 = labelled but occluded);
-  v = 0 is "not labelled" -> mask 0.
-- ``"score"`` (otherwise, every v in [0, 1]): v is a visibility score.
-  mask = v > 0 (labelled, as the dataset author says); target = v >= ``score_threshold``
-  (default 0.5). A keypoint with v = 0 carries no label, whatever its coordinates.
-- values outside both conventions (negative, above 2, or non-integers above 1):
-  AnnotationError naming the file.
+- integer flags (every v of the hand is 0, 1 or 2): COCO's rule. target = v == 2 (visible);
+  mask = v in {1, 2} (labelled; 1 = labelled but occluded); v = 0 is "not labelled" -> mask 0.
+- float scores (every v in [0, 1], some not an integer): confidences of the annotation process
+  (the dataset author: any v > 0 is a reliable keypoint, issue #32), not visibility. By default
+  (``score_hands="mask"``) such a hand is masked out of the visibility targets, so it is skipped
+  and counted (``score_masked``); ``score_hands="threshold"`` reads them as a visibility score
+  instead: mask = v > 0, target = v >= ``score_threshold`` (default 0.5).
+- anything else (negative, above 2, a non-integer above 1): the hand is ``malformed``
+  (skipped and counted; ``strict=True`` raises AnnotationError naming the annotation).
+
+``flag_convention="coco"`` reads every hand as integer flags (a float hand is malformed,
+never rounded); ``"score"`` reads every hand as scores; ``"auto"`` (default) decides per hand.
+How many hands of each kind were read is in ``hand_kinds`` and in the dataset's warning.
 
 ``presence`` is not annotated in COCO; it is set to the mask. A hand is kept when
 ``{side}hand_valid`` is true, its box has w and h >= ``min_bbox_side`` (20 px) and at
-least one keypoint is labelled (mask > 0). Pass ``flag_convention`` explicitly to
-override the detection (e.g. a 0/1 file that means COCO's 0/1).
+least one keypoint is labelled (mask > 0).
 """
 from __future__ import annotations
 
 import json
 import re
+import warnings
+from collections import Counter
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -37,37 +39,52 @@ import numpy as np
 
 from ..errors import AnnotationError
 from ..joints import NUM_JOINTS
-from .base import MIN_BBOX_SIDE, DatasetReport, HandCropDataset, HandRecord, float_array
+from .base import MIN_BBOX_SIDE, DatasetReport, DatasetWarning, HandCropDataset, HandRecord, float_array
 
 SIDES = (("right", True), ("left", False))
 FLAG_CONVENTIONS = ("auto", "coco", "score")
+SCORE_HANDS = ("mask", "threshold")
 
 
-def detect_flag_convention(flags: np.ndarray, path: str = "") -> str:
-    """'coco' for integer 0/1/2 flags with some 2, 'score' for values in [0, 1]; else AnnotationError."""
+def hand_flag_kind(flags: np.ndarray, path: str = "") -> str:
+    """'flags' when every v is 0, 1 or 2; 'scores' when every v is in [0, 1] and some is not an integer.
+
+    Anything else raises AnnotationError (the hand is malformed).
+    """
     v = np.asarray(flags, dtype=np.float64).reshape(-1)
-    if v.size == 0:
-        return "score"
-    integer = np.all(v == np.round(v))
-    if integer and v.min() >= 0 and v.max() <= 2 and np.any(v == 2):
-        return "coco"
-    if v.min() >= 0 and v.max() <= 1:
-        return "score"
-    raise AnnotationError(f"keypoint flags in [{v.min():g}, {v.max():g}] fit neither COCO 0/1/2 nor a [0, 1] score",
-                          path=path, field="hand_kpts")
+    if v.size and np.all(v == np.round(v)) and v.min() >= 0 and v.max() <= 2:
+        return "flags"
+    if v.size and v.min() >= 0 and v.max() <= 1:
+        return "scores"
+    lo, hi = (v.min(), v.max()) if v.size else (float("nan"), float("nan"))
+    raise AnnotationError(f"keypoint flags in [{lo:g}, {hi:g}] are neither COCO's integers 0/1/2 nor scores in "
+                          "[0, 1]", path=path, field="hand_kpts")
 
 
 def flags_to_labels(v: np.ndarray, convention: str, score_threshold: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """(21,) flags -> target (21,), mask (21,) float32 under ``convention`` ('coco' or 'score')."""
     v = np.asarray(v, dtype=np.float64)
     if convention == "coco":
-        vi = np.round(v)
-        return (vi == 2).astype(np.float32), ((vi == 1) | (vi == 2)).astype(np.float32)
+        return (v == 2).astype(np.float32), ((v == 1) | (v == 2)).astype(np.float32)
     if convention == "score":
         mask = v > 0
         return (mask & (v >= score_threshold)).astype(np.float32), mask.astype(np.float32)
     raise AnnotationError(f"unknown flag convention {convention!r}; choose one of {FLAG_CONVENTIONS}",
                           field="flag_convention")
+
+
+def _read_as(kind: str, flag_convention: str, score_hands: str, where: str) -> str | None:
+    """How to read one hand: 'coco', 'score', or None (masked out); AnnotationError when it cannot be read."""
+    if flag_convention == "coco":
+        if kind != "flags":
+            raise AnnotationError("float scores where integer flags 0/1/2 were asked for (flag_convention='coco'); "
+                                  "they are not rounded", path=where, field="hand_kpts")
+        return "coco"
+    if flag_convention == "score":
+        return "score"
+    if kind == "flags":
+        return "coco"
+    return "score" if score_hands == "threshold" else None
 
 
 def _hands(ann: dict, path: str):
@@ -82,14 +99,20 @@ def _hands(ann: dict, path: str):
 
 def scan_coco_wholebody(annotation_file: str | Path, image_dir: str | Path, subset: str, *,
                         min_bbox_side: float = MIN_BBOX_SIDE, flag_convention: str = "auto",
-                        score_threshold: float = 0.5, strict: bool = False,
-                        check_images: bool = True) -> tuple[list[HandRecord], DatasetReport, str]:
-    """Parse one COCO-WholeBody annotation file into hand records; returns (records, report, convention)."""
+                        score_threshold: float = 0.5, score_hands: str = "mask", strict: bool = False,
+                        check_images: bool = True) -> tuple[list[HandRecord], DatasetReport, Counter]:
+    """Parse one COCO-WholeBody annotation file into hand records.
+
+    Returns (records, report, kinds): ``kinds`` counts the valid hands read as 'flags' and 'scores'.
+    """
     annotation_file, image_dir = Path(annotation_file), Path(image_dir)
     path = str(annotation_file)
     if flag_convention not in FLAG_CONVENTIONS:
         raise AnnotationError(f"unknown flag convention {flag_convention!r}; choose one of {FLAG_CONVENTIONS}",
                               field="flag_convention")
+    if score_hands not in SCORE_HANDS:
+        raise AnnotationError(f"unknown score_hands {score_hands!r}; choose one of {SCORE_HANDS}",
+                              field="score_hands")
     try:
         data = json.loads(annotation_file.read_bytes())
     except FileNotFoundError:
@@ -106,24 +129,7 @@ def scan_coco_wholebody(annotation_file: str | Path, image_dir: str | Path, subs
 
     report = DatasetReport()
     report.counts[subset]["kept"] += 0
-    # First pass: the hands that parse, so the flag convention is judged on the whole file.
-    hands = []
-    for k, ann in enumerate(data["annotations"]):
-        where = f"{path} (annotation {k}, id {ann.get('id') if isinstance(ann, dict) else '?'})"
-        try:
-            if not isinstance(ann, dict):
-                raise AnnotationError("expected an object", path=where)
-            for side, is_right, box, kpts in _hands(ann, where):
-                hands.append((k, ann, side, is_right, box, kpts, where))
-        except AnnotationError as e:
-            if strict:
-                raise
-            report.add(subset, "malformed", where, str(e))
-    convention = flag_convention
-    if convention == "auto":
-        flags = np.concatenate([h[5][:, 2] for h in hands]) if hands else np.zeros(0)
-        convention = detect_flag_convention(flags, path)
-
+    kinds: Counter = Counter()
     # One listing of the image folder instead of a stat per hand.
     listing = {p.name for p in image_dir.iterdir()} if check_images and image_dir.is_dir() else set()
 
@@ -131,33 +137,57 @@ def scan_coco_wholebody(annotation_file: str | Path, image_dir: str | Path, subs
         return p.name in listing if p.parent == image_dir else p.is_file()
 
     records: list[HandRecord] = []
-    for k, ann, side, is_right, box_xywh, kpts, where in hands:
-        file_name = images.get(ann.get("image_id"))
-        if file_name is None:
+    for k, ann in enumerate(data["annotations"]):
+        where = f"{path} (annotation {k}, id {ann.get('id') if isinstance(ann, dict) else '?'})"
+        try:
+            if not isinstance(ann, dict):
+                raise AnnotationError("expected an object", path=where)
+            hands = list(_hands(ann, where))
+        except AnnotationError as e:
             if strict:
-                raise AnnotationError(f"image_id {ann.get('image_id')!r} is not in 'images'", path=where,
-                                      field="image_id")
-            report.add(subset, "malformed", where, "image_id not in images")
+                raise
+            report.add(subset, "malformed", where, str(e))
             continue
-        x, y, w, h = box_xywh
-        if w < min_bbox_side or h < min_bbox_side:
-            report.add(subset, "small_box", where, f"{side} hand box {box_xywh.tolist()}")
-            continue
-        target, mask = flags_to_labels(kpts[:, 2], convention, score_threshold)
-        if mask.sum() == 0:
-            report.add(subset, "no_labels", where, f"{side} hand has no labelled keypoint")
-            continue
-        image_path = image_dir / file_name
-        if check_images and not image_exists(image_path):
-            report.add(subset, "missing_image", where, str(image_path))
-            continue
-        records.append(HandRecord(
-            image_path=str(image_path), box=np.array([x, y, x + w, y + h]), is_right=is_right,
-            target=target, mask=mask, presence=mask.copy(),
-            keypoints=np.where(mask[:, None] > 0, kpts[:, :2], np.nan).astype(np.float32),
-            subset=subset, name=f"{ann.get('id', k)}_{side[0]}", source=path))
-        report.add(subset, "kept")
-    return records, report, convention
+        for side, is_right, box_xywh, kpts in hands:
+            try:
+                kind = hand_flag_kind(kpts[:, 2], where)
+                if np.any(kpts[:, 2] > 0):  # a hand without any label is of neither kind (it is no_labels)
+                    kinds[kind] += 1
+                reading = _read_as(kind, flag_convention, score_hands, where)
+            except AnnotationError as e:
+                if strict:
+                    raise
+                report.add(subset, "malformed", where, f"{side} hand: {e}")
+                continue
+            file_name = images.get(ann.get("image_id"))
+            if file_name is None:
+                if strict:
+                    raise AnnotationError(f"image_id {ann.get('image_id')!r} is not in 'images'", path=where,
+                                          field="image_id")
+                report.add(subset, "malformed", where, "image_id not in images")
+                continue
+            if reading is None:
+                report.add(subset, "score_masked", where, f"{side} hand has float scores, not visibility flags")
+                continue
+            x, y, w, h = box_xywh
+            if w < min_bbox_side or h < min_bbox_side:
+                report.add(subset, "small_box", where, f"{side} hand box {box_xywh.tolist()}")
+                continue
+            target, mask = flags_to_labels(kpts[:, 2], reading, score_threshold)
+            if mask.sum() == 0:
+                report.add(subset, "no_labels", where, f"{side} hand has no labelled keypoint")
+                continue
+            image_path = image_dir / file_name
+            if check_images and not image_exists(image_path):
+                report.add(subset, "missing_image", where, str(image_path))
+                continue
+            records.append(HandRecord(
+                image_path=str(image_path), box=np.array([x, y, x + w, y + h]), is_right=is_right,
+                target=target, mask=mask, presence=mask.copy(),
+                keypoints=np.where(mask[:, None] > 0, kpts[:, :2], np.nan).astype(np.float32),
+                subset=subset, name=f"{ann.get('id', k)}_{side[0]}", source=path))
+            report.add(subset, "kept")
+    return records, report, kinds
 
 
 def _split_of(subset: str) -> str:
@@ -172,35 +202,53 @@ class CocoWholeBodyHands(HandCropDataset):
         annotation_file: the COCO-WholeBody JSON.
         image_dir: the folder of its images.
         subset: the name used in meta and reports (default: the image folder's name).
-        flag_convention: 'auto' (per file, see the module docstring), 'coco' or 'score'.
-        score_threshold: visible when v >= this, under the 'score' convention.
+        flag_convention: 'auto' (per hand, see the module docstring), 'coco' or 'score'.
+        score_hands: 'mask' (default: float-score hands carry no visibility and are masked out) or
+            'threshold' (read them as scores).
+        score_threshold: visible when v >= this, where hands are read as scores.
         min_bbox_side, strict, augment, seed, normalize: as for HIntDataset.
-    ``self.flag_convention`` holds the convention used.
+    ``self.hand_kinds[subset]`` counts the hands read with integer 'flags' and float 'scores';
+    ``self.flag_convention`` is 'coco', 'score' or 'mixed' (both kinds read).
     """
 
     def __init__(self, annotation_file: str | Path, image_dir: str | Path, subset: str | None = None, *,
                  min_bbox_side: float = MIN_BBOX_SIDE, flag_convention: str = "auto",
-                 score_threshold: float = 0.5, strict: bool = False, warn: bool = True, **kwargs):
+                 score_threshold: float = 0.5, score_hands: str = "mask", strict: bool = False, warn: bool = True,
+                 **kwargs):
         self._init_many([(annotation_file, image_dir, subset or Path(image_dir).name)],
                         min_bbox_side=min_bbox_side, flag_convention=flag_convention,
-                        score_threshold=score_threshold, strict=strict, warn=warn, **kwargs)
+                        score_threshold=score_threshold, score_hands=score_hands, strict=strict, warn=warn,
+                        **kwargs)
 
-    def _init_many(self, sources, *, min_bbox_side, flag_convention, score_threshold, strict, warn, **kwargs):
+    def _init_many(self, sources, *, min_bbox_side, flag_convention, score_threshold, score_hands, strict, warn,
+                   **kwargs):
         records: list[HandRecord] = []
         report = DatasetReport()
-        conventions = {}
+        self.hand_kinds: dict[str, Counter] = {}
         for annotation_file, image_dir, subset in sources:
-            recs, rep, conv = scan_coco_wholebody(annotation_file, image_dir, subset, min_bbox_side=min_bbox_side,
-                                                  flag_convention=flag_convention,
-                                                  score_threshold=score_threshold, strict=strict)
+            recs, rep, kinds = scan_coco_wholebody(annotation_file, image_dir, subset, min_bbox_side=min_bbox_side,
+                                                   flag_convention=flag_convention, score_threshold=score_threshold,
+                                                   score_hands=score_hands, strict=strict)
             records.extend(recs)
             report.merge(rep)
-            conventions[subset] = conv
+            self.hand_kinds[subset] = kinds
+        if warn:
+            for subset, kinds in self.hand_kinds.items():
+                if kinds["scores"]:
+                    masked = (" are annotation confidences, not visibility: their joints are masked out of the "
+                              "visibility targets (score_hands='threshold' reads them as scores)")
+                    how = masked if flag_convention == "auto" and score_hands == "mask" else " were read as scores"
+                    warnings.warn(f"COCO-WholeBody {subset}: {kinds['flags']} hands with integer flags 0/1/2 and "
+                                  f"{kinds['scores']} with float scores; the float ones{how}", DatasetWarning,
+                                  stacklevel=3)
         if not records:
             raise AnnotationError(f"no usable hands:\n{report.summary()}",
                                   path=", ".join(str(s[0]) for s in sources), field="annotations")
-        self.flag_conventions = conventions
-        self.flag_convention = next(iter(conventions.values())) if len(set(conventions.values())) == 1 else "mixed"
+        total: Counter = sum(self.hand_kinds.values(), Counter())
+        used = {"coco": "flags", "score": "scores"}.get(flag_convention)
+        self.flag_convention = flag_convention if used else (
+            "coco" if not total["scores"] else "score" if not total["flags"] else "mixed")
+        self.flag_conventions = {s: self.flag_convention for s in self.hand_kinds}
         super().__init__(records, report, **kwargs)
         if warn:
             report.warn("COCO-WholeBody hands")
@@ -224,9 +272,9 @@ class CocoWholeBodyHands(HandCropDataset):
                                       field="subsets")
             sources.append((found[0], root / subset, subset))
         self = cls.__new__(cls)
-        init_keys = ("min_bbox_side", "flag_convention", "score_threshold", "strict", "warn")
+        init_keys = ("min_bbox_side", "flag_convention", "score_threshold", "score_hands", "strict", "warn")
         defaults = {"min_bbox_side": MIN_BBOX_SIDE, "flag_convention": "auto", "score_threshold": 0.5,
-                    "strict": False, "warn": True}
+                    "score_hands": "mask", "strict": False, "warn": True}
         opts = {k: kwargs.pop(k, defaults[k]) for k in init_keys}
         self._init_many(sources, **opts, **kwargs)
         return self

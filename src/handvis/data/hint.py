@@ -16,7 +16,8 @@ If ``occlusion`` or ``existence`` is missing or has a length other than 21, it
 defaults to zeros (occlusion) or ones (existence); such hands are kept and counted
 (``occlusion_defaulted`` / ``existence_defaulted``).
 
-Skipped and counted per subset (see ``report``): ``bad_side`` (the base name does
+Skipped and counted per subset (see ``report``): ``bad_labels`` (an occlusion or
+existence value outside [0, 1], e.g. 7 or -1: a broken label is not guessed at), ``bad_side`` (the base name does
 not end in ``_r`` or ``_l``), ``missing_image`` (a JSON without its image, e.g.
 Ego4D frames not downloaded: the published loader skipped these silently),
 ``malformed`` (unparseable JSON, a bbox that is not 4 numbers or has x1 <= x0,
@@ -106,6 +107,15 @@ def parse_hint_annotation(text: str | bytes, path: str) -> tuple[np.ndarray, np.
     return box, occlusion, existence, keypoints, notes
 
 
+def label_problem(occlusion: np.ndarray, existence: np.ndarray) -> str:
+    """'' when both label vectors are in [0, 1] (HInt uses 0 and 1), else what is wrong (field first)."""
+    for name, arr in (("occlusion", occlusion), ("existence", existence)):
+        out = arr[(arr < 0) | (arr > 1)]
+        if out.size:
+            return f"{name} has {out[0]:g} (values must be 0 or 1; 1 = {'occluded' if name == 'occlusion' else 'in the image'})"
+    return ""
+
+
 def scan_hint_subset(root: Path, subset: str, *, min_bbox_side: float = MIN_BBOX_SIDE,
                      strict: bool = False) -> tuple[list[HandRecord], DatasetReport]:
     """Parse every JSON of one subset folder into records (sorted by base name) and a report."""
@@ -131,6 +141,12 @@ def scan_hint_subset(root: Path, subset: str, *, min_bbox_side: float = MIN_BBOX
             if strict:
                 raise
             report.add(subset, "malformed", path, str(e))
+            continue
+        bad = label_problem(occlusion, existence)
+        if bad:
+            if strict:
+                raise AnnotationError(bad, path=path, field=bad.split(" ", 1)[0])
+            report.add(subset, "bad_labels", path, bad)
             continue
         if box[2] - box[0] < min_bbox_side or box[3] - box[1] < min_bbox_side:
             report.add(subset, "small_box", path, f"box {box.tolist()} smaller than {min_bbox_side} px")
