@@ -233,8 +233,12 @@ def test_missing_optional_detectors_give_install_hints(monkeypatch, tmp_path):
             make_detector("mediapipe")
         with pytest.raises(ConfigError, match="--boxes"):
             make_detector(None)
-    with pytest.raises(WeightsNotFoundError, match="detector.pt"):
-        make_detector("yolo")  # the weights are looked for first, offline
+    if not ultralytics_available():  # the package is checked before the weights (issue 14)
+        with pytest.raises(ConfigError, match="ultralytics"):
+            make_detector("yolo")
+    else:
+        with pytest.raises(WeightsNotFoundError, match="detector.pt"):
+            make_detector("yolo")
     with pytest.raises(ConfigError, match="needs --boxes"):
         make_detector("boxes")
 

@@ -7,7 +7,6 @@ import os
 import sys
 
 import cv2
-import numpy as np
 import pytest
 
 from handvis.errors import ConfigError

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
-import os
+import random
 import zipfile
 
 import pytest
@@ -25,11 +25,12 @@ def unsafe_checkpoint(path):
     return path
 
 
-@pytest.mark.parametrize("content", [
-    os.urandom(4096),                              # random bytes
-    b"\x80\x02" + os.urandom(4096),                # starts like a legacy pickle, then garbage
-    b"",                                           # empty
-])
+GARBAGE = [bytes(random.Random(seed).randrange(256) for _ in range(4096)) for seed in range(6)]
+
+
+@pytest.mark.parametrize("content", GARBAGE                                          # random bytes
+                         + [b"\x80\x02" + g for g in GARBAGE]                      # a legacy pickle's start
+                         + [b""])
 def test_a_corrupt_file_is_corrupt_not_unsafe(tmp_path, content):
     path = tmp_path / "broken.pt"
     path.write_bytes(content)
@@ -44,7 +45,7 @@ def test_a_corrupt_file_is_corrupt_not_unsafe(tmp_path, content):
 def test_a_zip_with_a_garbage_pickle_is_corrupt(tmp_path):
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w") as zf:
-        zf.writestr("archive/data.pkl", os.urandom(500))
+        zf.writestr("archive/data.pkl", GARBAGE[0][:500])
         zf.writestr("archive/version", "3\n")
     (tmp_path / "z.pt").write_bytes(buf.getvalue())
     with pytest.raises(CheckpointError) as exc:
@@ -129,3 +130,40 @@ def test_wrong_types_in_a_checkpoint_config_name_the_field(tmp_path, key, value)
     with pytest.raises(CheckpointError) as exc:
         load_model(tmp_path / "best.pt")
     assert f"config.model.{key}" in str(exc.value) and "best.pt" in str(exc.value)
+
+
+# ----------------------------------------------------------------------------- downloads (issue 14, point 5)
+
+def test_an_unreachable_network_fails_fast_without_the_hub_client(tmp_path, monkeypatch):
+    import socket
+
+    from handvis import hub
+    from handvis.errors import WeightsNotFoundError
+
+    monkeypatch.setenv("HANDVIS_CACHE", str(tmp_path))
+    for var in ("HANDVIS_OFFLINE", "HF_HUB_OFFLINE"):
+        monkeypatch.delenv(var, raising=False)
+    tried = []
+
+    def no_network(address, timeout=None, *a, **k):
+        tried.append((address, timeout))
+        raise socket.gaierror(-3, "Temporary failure in name resolution")
+    monkeypatch.setattr(socket, "create_connection", no_network)
+    monkeypatch.setattr(hub, "_fetch", lambda *a, **k: pytest.fail("the client must not be tried (it retries)"))
+    with pytest.raises(WeightsNotFoundError) as exc:
+        hub.download("detector.pt")
+    msg = str(exc.value)
+    assert "cannot reach huggingface.co:443" in msg and "HANDVIS_OFFLINE=1" in msg
+    assert len(tried) == 2 and all(t <= 5 for _, t in tried)  # one short attempt per source, no retry loop
+
+
+def test_offline_yolo_names_the_missing_package_before_the_weights(tmp_path, monkeypatch):
+    from handvis.detectors import make_detector, ultralytics_available
+
+    if ultralytics_available():
+        pytest.skip("ultralytics is installed here")
+    monkeypatch.setenv("HANDVIS_CACHE", str(tmp_path))
+    monkeypatch.setenv("HANDVIS_OFFLINE", "1")
+    with pytest.raises(ConfigError, match="ultralytics") as exc:
+        make_detector("yolo")
+    assert "detector.pt" not in str(exc.value)

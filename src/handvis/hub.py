@@ -198,6 +198,10 @@ def download(name: str, *, force: bool = False) -> Path:
         raise not_found(name, "offline mode: HF_HUB_OFFLINE or HANDVIS_OFFLINE is set")
     errors = []
     for src in entry.sources:
+        unreachable = _unreachable(src)
+        if unreachable:  # fail in seconds, not after a minute of the client's retries
+            errors.append(f"{src.describe()}: {unreachable}")
+            continue
         try:
             tmp = _fetch(src, dest)
         except Exception as e:  # network errors come in many types; try the next source
@@ -211,7 +215,32 @@ def download(name: str, *, force: bool = False) -> Path:
                 Path(tmp).unlink()
         verify(dest, entry)
         return dest
-    raise not_found(name, "download failed: " + "; ".join(errors))
+    raise not_found(name, "download failed: " + "; ".join(errors) + ". Offline? Set HANDVIS_OFFLINE=1 to skip "
+                    "downloads")
+
+
+def _host(src: Source) -> tuple[str, int]:
+    """(host, port) a source downloads from: its URL, or the Hub endpoint ($HF_ENDPOINT)."""
+    from urllib.parse import urlparse
+
+    u = urlparse(src.url or os.environ.get("HF_ENDPOINT", "https://huggingface.co"))
+    return u.hostname or "huggingface.co", u.port or (443 if u.scheme == "https" else 80)
+
+
+def _unreachable(src: Source, timeout: float = 5.0) -> str:
+    """'' when the source's host accepts a connection within ``timeout`` seconds, else why not.
+
+    Without a network, Hub clients retry for about a minute ("Retrying in 8s ...") before
+    failing; one plain connection attempt tells the same in at most ``timeout`` seconds.
+    """
+    import socket
+
+    host, port = _host(src)
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            return ""
+    except OSError as e:
+        return f"cannot reach {host}:{port} ({type(e).__name__}: {e})"
 
 
 def _fetch(src: Source, dest: Path) -> Path:

@@ -26,7 +26,6 @@ import logging
 import os
 import pickle
 import shutil
-import struct
 import tempfile
 import zipfile
 from dataclasses import dataclass, field
@@ -87,7 +86,7 @@ def read_checkpoint(path: str | Path, *, trust_checkpoint: bool = False) -> Any:
                 "which means running code from the file. Only if you trust its source, opt in with "
                 f"trust_checkpoint=True (Python) or {TRUST_ENV}=1 (environment, for every command). "
                 f"[{first}]", path=path) from None
-    except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError, KeyError) as e:
+    except Exception as e:  # RuntimeError, EOFError, BadZipFile, ...: garbage raises whatever it happens to hit
         raise CheckpointError(f"cannot read the checkpoint ({type(e).__name__}: {str(e)[:200]}); "
                               "the file is corrupt or truncated", path=path) from None
     log.warning("loading %s with weights_only=False (trusted by the caller)", path)
@@ -111,7 +110,7 @@ def pickle_problem(path: str | Path) -> str:
         with warnings.catch_warnings():  # pickletools warns about odd string escapes in garbage
             warnings.simplefilter("ignore")
             return _pickle_problem(path, pickletools)
-    except (ValueError, EOFError, zipfile.BadZipFile, KeyError, OSError, UnicodeDecodeError, struct.error) as e:
+    except Exception as e:  # pickletools only parses, but garbage can make it raise anything
         return f"{type(e).__name__}: {str(e)[:120]}"
 
 

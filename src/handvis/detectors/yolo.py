@@ -37,6 +37,9 @@ class YoloHandDetector:
 
     def __init__(self, weights: str | Path | None = None, *, conf: float = 0.3, device: str = "cpu",
                  hvd_rgb_quirk: bool = False):
+        # The package first: without it the weights are of no use, and looking for them may mean a download.
+        if not ultralytics_available():
+            raise ImportError(f"{INSTALL_HINT} (it is not installed)")
         path = resolve_weight_file("detector.pt", weights, hint=WEIGHT_HINT)
         # ultralytics writes a settings file at import time; keep it inside handvis's cache.
         os.environ.setdefault("YOLO_CONFIG_DIR", str(cache_dir() / "ultralytics"))
