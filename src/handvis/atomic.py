@@ -154,3 +154,49 @@ def remove_stale_temps(folder: str | Path) -> list[Path]:
             entry.unlink(missing_ok=True)
             removed.append(entry)
     return removed
+
+
+def ensure_writable_dir(folder: str | Path, *, field: str) -> Path:
+    """Create ``folder`` and check that files can be written in it; ConfigError naming ``field`` otherwise.
+
+    Checked before the work starts, so a read-only or mistyped output folder costs no
+    traceback and no lost hour.
+    """
+    from .errors import ConfigError
+
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".handvis_write_test.", suffix=".tmp", dir=folder)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ConfigError(f"cannot write there ({exc.strerror or exc})", path=folder, field=field) from None
+    return folder
+
+
+@contextlib.contextmanager
+def exclusive(folder: str | Path, what: str) -> Iterator[None]:
+    """Hold an advisory lock on ``folder/.lock`` (released by the OS if the process dies).
+
+    A second process on the same folder gets a ConfigError at once instead of both
+    writing the same checkpoints. A no-op where ``fcntl`` is missing (Windows).
+    """
+    from .errors import ConfigError
+
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    path = Path(folder) / ".lock"
+    fh = open(path, "a+")
+    try:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise ConfigError(f"another {what} is using this folder; wait for it or use another one",
+                              path=folder) from None
+        yield
+    finally:
+        fh.close()

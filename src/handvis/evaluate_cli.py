@@ -72,7 +72,16 @@ def run(args: argparse.Namespace) -> int:
     from .evaluate import metrics_table, predict_subsets, save_predictions, write_plots, write_tables
     from .models.net import load_model
 
-    out = Path(args.out)
+    from .atomic import ensure_writable_dir
+    from .errors import ConfigError
+
+    if not 0.0 <= args.threshold <= 1.0:
+        raise ConfigError(f"must be in [0, 1], got {args.threshold}", field="--threshold")
+    for flag, value, low in (("--batch-size", args.batch_size, 1), ("--workers", args.workers, 0),
+                             ("--examples", args.examples, 0)):
+        if value < low:
+            raise ConfigError(f"must be at least {low}, got {value}", field=flag)
+    out = ensure_writable_dir(args.out, field="--out")
     names = {}
     for spec in args.models:
         path = resolve_model_path(spec)

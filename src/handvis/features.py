@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -207,23 +208,31 @@ class FeatureCache:
         path = self.folder / MANIFEST
         if not path.exists():
             raise CacheMismatchError("not a feature cache (no manifest.json); run `handvis extract` first", path=path)
-        self.manifest = json.loads(path.read_text())
-        if not self.manifest.get("complete"):
+        try:
+            self.manifest = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise CacheMismatchError(f"unreadable cache manifest ({exc}); delete the folder to rebuild",
+                                     path=path) from None
+        if not isinstance(self.manifest, dict) or not self.manifest.get("complete"):
             raise CacheMismatchError("feature cache is incomplete (an extraction was interrupted); "
                                      "rerun the same command to resume it", path=path)
         if expect is not None and self.manifest["settings"] != expect.to_dict():
             _check_manifest(self.folder, expect, self.manifest["num_samples"], self.manifest["shard_size"])
         self.dtype = self.manifest["settings"]["dtype"]
         shards = range(self.manifest["num_shards"])
-        self._feats = [np.load(self.folder / f"shard_{s:05d}.npy", mmap_mode="r") for s in shards]
-        labels = [np.load(self.folder / f"shard_{s:05d}.labels.npz") for s in shards]
+        try:
+            self._feats = [np.load(self.folder / f"shard_{s:05d}.npy", mmap_mode="r") for s in shards]
+            labels = [dict(np.load(self.folder / f"shard_{s:05d}.labels.npz")) for s in shards]
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            raise CacheMismatchError(f"a shard cannot be read ({type(exc).__name__}: {str(exc)[:120]}); delete the "
+                                     "folder to rebuild it", path=self.folder) from None
         self.target = np.concatenate([lab["target"] for lab in labels])
         self.mask = np.concatenate([lab["mask"] for lab in labels])
         self.presence = np.concatenate([lab["presence"] for lab in labels])
         self.ids = np.concatenate([lab["ids"] for lab in labels])
         self.copy = np.concatenate([lab["copy"] for lab in labels])
         # Samples that could not be read when the cache was built (named; empty for older caches).
-        self.skipped = [str(x) for lab in labels if "skipped" in lab.files for x in lab["skipped"]]
+        self.skipped = [str(x) for lab in labels for x in lab.get("skipped", [])]
         sizes = [len(f) for f in self._feats]
         if sum(sizes) != len(self.target):
             raise CacheMismatchError("feature and label counts differ; delete the cache to rebuild", path=self.folder)

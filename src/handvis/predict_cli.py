@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .atomic import atomic_path, write_json
+from .atomic import atomic_path, ensure_writable_dir, write_json
 from .errors import ConfigError, ImageReadError
 
 HELP = "predict per-joint visibility for images, folders and videos (overlays + JSON)"
@@ -110,6 +110,15 @@ def image_record(name: str, image_rgb: np.ndarray, hands, *, model: str, thresho
             "model": model, "threshold": threshold, "hands": [h.to_dict(threshold) for h in hands]}
 
 
+def _unique(paths: list[Path]) -> list[Path]:
+    seen, out = set(), []
+    for p in paths:
+        if p.resolve() not in seen:
+            seen.add(p.resolve())
+            out.append(p)
+    return out
+
+
 def output_names(paths: list[Path]) -> dict[Path, Path]:
     """Input path -> output base name (relative to --out, no suffix); every input gets its own.
 
@@ -150,19 +159,6 @@ def check_no_input_overwritten(inputs: list[Path], outputs: list[Path]) -> None:
         if out.resolve() in given:
             raise ConfigError(f"the output {out} would overwrite the input {given[out.resolve()]}; "
                               "choose another --out folder", field="--out")
-
-
-def prepare_out(out: Path) -> None:
-    """Create --out and check that it is writable (a ConfigError instead of a traceback later)."""
-    import tempfile  # noqa: PLC0415
-
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(prefix=".handvis_write_test.", dir=out)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        raise ConfigError(f"cannot write there ({exc.strerror or exc})", path=out, field="--out") from None
 
 
 class SizeGuard:
@@ -241,8 +237,15 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"must be in [0, 1), got {args.smoothing}", field="--smoothing")
     if args.frame_skip < 1:
         raise ConfigError(f"must be at least 1, got {args.frame_skip}", field="--frame-skip")
+    for flag, value in (("--threshold", args.threshold), ("--conf", args.conf)):
+        if not 0.0 <= value <= 1.0:  # also refuses NaN
+            raise ConfigError(f"must be in [0, 1], got {value}", field=flag)
+    for flag, value in (("--batch-size", args.batch_size), ("--max-frames", args.max_frames)):
+        if value is not None and value < 1:
+            raise ConfigError(f"must be at least 1, got {value}", field=flag)
     max_pixels = max_pixels_from(getattr(args, "max_pixels", None))
     images, videos, problems = collect_inputs(args.paths)
+    images, videos = _unique(images), _unique(videos)  # the same file given twice is predicted once
     for msg in problems:
         print(f"handvis predict: {msg}", file=sys.stderr)
     if not images and not videos:
@@ -263,7 +266,7 @@ def run(args: argparse.Namespace) -> int:
     if args.save_crops and any(p.resolve().parent in crop_dirs for p in images + videos):
         raise ConfigError("--save-crops would overwrite an input in a *_crops folder; choose another --out",
                           field="--out")
-    prepare_out(out)
+    ensure_writable_dir(out, field="--out")
     failed = len(problems)
     totals = {"images": 0, "hands": 0, "empty": 0, "videos": 0}
     pipe = build_pipeline(args) if images else None

@@ -28,7 +28,8 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
-from .atomic import atomic_path, recover_dir, remove_stale_temps, replace_dir, staging_dir, write_text
+from .atomic import (atomic_path, ensure_writable_dir, exclusive, recover_dir, remove_stale_temps, replace_dir,
+                     staging_dir, write_text)
 from .config import ExperimentConfig, save_config, to_dict
 from .data.base import SkipUnreadable
 from .errors import ConfigError, HandvisError
@@ -351,8 +352,13 @@ def run_training(cfg: ExperimentConfig, *, seed: int | None = None, progress: bo
     check_data_root(cfg)  # before the backbone: a missing dataset is the first thing to fix
     device = resolve_device(cfg.train.device)
     root = Path(cfg.out)
-    out = root / f"seed{seed}"
-    out.mkdir(parents=True, exist_ok=True)
+    out = ensure_writable_dir(root / f"seed{seed}", field="out")
+    with exclusive(out, "handvis train"):
+        return _train_locked(cfg, seed, root, out, device, progress=progress, resume=resume)
+
+
+def _train_locked(cfg: ExperimentConfig, seed: int, root: Path, out: Path, device, *, progress: bool,
+                  resume: bool) -> Path:
     # What a killed run left: a checkpoint caught between its two renames, temp files of atomic writes.
     for name in ("last", "best"):
         recover_dir(out / name)

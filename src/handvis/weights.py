@@ -411,6 +411,8 @@ def save_pretrained(net: nn.Module, folder: str | Path, *, include_backbone: boo
                  "normalize": {"mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225]}, "channels": "RGB"},
         "provenance": provenance or getattr(net, "provenance", None) or {},
     }
+    if folder.exists() and not folder.is_dir():
+        raise CheckpointError("exists and is not a folder; a model is saved as a folder", path=folder)
     folder.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", suffix=".tmp", dir=folder.parent))
     umask = os.umask(0)
@@ -469,7 +471,10 @@ def read_pretrained(folder: str | Path) -> tuple[dict, StateDict]:
     if not isinstance(config, dict) or config.get("format") != FORMAT_NAME or "model" not in config:
         raise CheckpointError("not a handvis model config (needs format='handvis' and 'model')", path=cfg_path,
                               field="format")
-    if int(config.get("format_version", 0)) > FORMAT_VERSION:
+    version = config.get("format_version", 0)
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise CheckpointError(f"must be an integer, got {version!r}", path=cfg_path, field="format_version")
+    if version > FORMAT_VERSION:
         raise CheckpointError(f"format_version {config['format_version']} is newer than this handvis "
                               f"understands ({FORMAT_VERSION}); upgrade handvis", path=cfg_path,
                               field="format_version")

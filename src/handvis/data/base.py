@@ -138,7 +138,19 @@ class DatasetReport:
 
 
 def read_image_rgb(path: str | Path) -> np.ndarray:
-    """Read an image file as (H, W, 3) uint8 RGB, or raise ImageReadError naming it."""
+    """Read an image file as (H, W, 3) uint8 RGB, or raise ImageReadError naming it.
+
+    An image whose header gives more pixels than $HANDVIS_MAX_PIXELS (default 64e6) is refused
+    before decoding (a header this reader cannot parse is left to the decoder).
+    """
+    from ..imagesize import image_size, max_pixels_from, read_header
+
+    if Path(path).is_file():
+        size = image_size(read_header(path))
+        limit = max_pixels_from(None)
+        if size is not None and size[0] * size[1] > limit:
+            raise ImageReadError(f"the image is {size[0]}x{size[1]} pixels, more than the limit of {limit} "
+                                 "($HANDVIS_MAX_PIXELS)", path=path, field="image")
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         reason = "no such file" if not Path(path).exists() else "cannot decode"
@@ -214,6 +226,10 @@ class HandCropDataset(Dataset):
         rec = self.records[index]
         image = read_image_rgb(rec.image_path)
         box = rec.box
+        limit = 2 * max(image.shape[:2])  # a larger box is a labelling error, and its crop canvas would be huge
+        if box[2] - box[0] > limit or box[3] - box[1] > limit:
+            raise BoxError(f"box {rec.box.tolist()} is more than twice the size of its "
+                           f"{image.shape[1]}x{image.shape[0]} image", path=rec.source, field="bbox")
         rng = rng_for(self.seed, self.epoch, index, self.copy) if self.augment.enabled else None
         if rng is not None:
             box = jitter_box(box, rng, self.augment.bbox_shift, self.augment.bbox_scale)
