@@ -213,9 +213,13 @@ class FeatureCache:
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise CacheMismatchError(f"unreadable cache manifest ({exc}); delete the folder to rebuild",
                                      path=path) from None
-        if not isinstance(self.manifest, dict) or not self.manifest.get("complete"):
+        if not isinstance(self.manifest, dict):
+            raise CacheMismatchError("cache manifest is not an object; delete the folder to rebuild", path=path)
+        if not self.manifest.get("complete"):
             raise CacheMismatchError("feature cache is incomplete (an extraction was interrupted); "
                                      "rerun the same command to resume it", path=path)
+        if "dtype" not in (self.manifest.get("settings") or {}) or "num_shards" not in self.manifest:
+            raise CacheMismatchError("cache manifest lacks its settings; delete the folder to rebuild", path=path)
         if expect is not None and self.manifest["settings"] != expect.to_dict():
             _check_manifest(self.folder, expect, self.manifest["num_samples"], self.manifest["shard_size"])
         self.dtype = self.manifest["settings"]["dtype"]

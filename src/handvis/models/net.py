@@ -319,7 +319,11 @@ def _from_folder(folder: Path, backbone: str | Path | None, trust_checkpoint: bo
         if backbone is not None:
             raise ConfigError(f"{folder} stores its own backbone weights; backbone={str(backbone)!r} cannot be "
                               "applied to it", field="backbone")
-        net = build_model(mcfg, pretrained=False)
+        try:
+            net = build_model(mcfg, pretrained=False)
+        except (TypeError, ValueError) as e:  # e.g. backbone_kwargs of the wrong type in a hand-edited config
+            raise CheckpointError(f"cannot build the model config.json describes ({type(e).__name__}: {e})",
+                                  path=folder / W.CONFIG_FILE, field="model") from None
         W.load_strict(net.backbone, bb_state, path=folder / W.WEIGHTS_FILE, what=f"the {mcfg.backbone} backbone")
         net.backbone_weights = None
     else:
