@@ -141,7 +141,8 @@ def test_an_unreachable_network_fails_fast_without_the_hub_client(tmp_path, monk
     from handvis.errors import WeightsNotFoundError
 
     monkeypatch.setenv("HANDVIS_CACHE", str(tmp_path))
-    for var in ("HANDVIS_OFFLINE", "HF_HUB_OFFLINE"):
+    for var in ("HANDVIS_OFFLINE", "HF_HUB_OFFLINE", "HTTPS_PROXY", "https_proxy", "HTTP_PROXY", "http_proxy",
+                "ALL_PROXY", "all_proxy"):
         monkeypatch.delenv(var, raising=False)
     tried = []
 

@@ -235,6 +235,9 @@ def _unreachable(src: Source, timeout: float = 5.0) -> str:
     """
     import socket
 
+    if any(os.environ.get(v) for v in ("HTTPS_PROXY", "https_proxy", "HTTP_PROXY", "http_proxy", "ALL_PROXY",
+                                        "all_proxy")):
+        return ""  # behind a proxy a direct connection proves nothing: let the client try
     host, port = _host(src)
     try:
         with socket.create_connection((host, port), timeout=timeout):
