@@ -110,3 +110,33 @@ def test_a_huge_box_in_a_dataset_is_skipped_not_a_memory_error(tmp_path, model_d
     assert code == 0 and "skipped 1 unreadable" in capsys.readouterr().err
     with np.load(tmp_path / "e" / "predictions" / "model" / "TEST_x_img.npz") as z:
         assert len(z["ids"]) == 5
+
+
+def test_a_full_disk_during_a_checkpoint_keeps_the_previous_one(tmp_path, monkeypatch):
+    import errno
+
+    import safetensors.torch
+    from test_reliability_data import config
+    from handvis.config import load_config
+    from handvis.train import run_training
+
+    root = tmp_path / "data"
+    write_task(root, "TRAIN_x_img", 8, seed=0)
+    write_task(root, "TEST_x_img", 4, seed=1)
+    cfg_path = config(tmp_path, root, epochs=3)
+    real, calls = safetensors.torch.save_file, {"n": 0}
+
+    def save_file(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 3:  # epoch 2's first checkpoint
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(*a, **k)
+    monkeypatch.setattr(safetensors.torch, "save_file", save_file)
+    with pytest.raises(CheckpointError, match="No space left on device.*previous one is kept"):
+        run_training(load_config(cfg_path), progress=False)
+    monkeypatch.undo()
+    run = tmp_path / "run" / "seed0"
+    state = torch.load(run / "last" / "trainer_state.pt", weights_only=True)
+    assert state["epoch"] == 0  # epoch 1's checkpoint, whole
+    run_training(load_config(cfg_path), progress=False)
+    assert torch.load(run / "last" / "trainer_state.pt", weights_only=True)["epoch"] == 2

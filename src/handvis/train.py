@@ -32,7 +32,7 @@ from .atomic import (atomic_path, ensure_writable_dir, exclusive, recover_dir, r
                      staging_dir, write_text)
 from .config import ExperimentConfig, save_config, to_dict
 from .data.base import SkipUnreadable
-from .errors import ConfigError, HandvisError
+from .errors import CheckpointError, ConfigError, HandvisError
 
 TRAINER_STATE = "trainer_state.pt"
 
@@ -125,17 +125,21 @@ class Trainer:
         provenance = {"experiment": to_dict(self.cfg), "epoch": epoch + 1,
                       "best_" + self.cfg.train.select_metric: self.best,
                       "last_metrics": self.history[-1] if self.history else {}}
-        tmp = staging_dir(folder)
-        save_pretrained(self.net, tmp, include_backbone=include_backbone, provenance=provenance)
         state = {"epoch": epoch, "best": self.best, "optimizer": self.opt.state_dict(),
                  "scaler": self.scaler.state_dict(), "history": json.dumps(self.history)}
-        with atomic_path(tmp / TRAINER_STATE) as path:
-            torch.save(state, path)
-        replace_dir(tmp, folder)
+        try:
+            tmp = staging_dir(folder)
+            save_pretrained(self.net, tmp, include_backbone=include_backbone, provenance=provenance)
+            with atomic_path(tmp / TRAINER_STATE) as path:
+                torch.save(state, path)
+            replace_dir(tmp, folder)
+        except OSError as exc:  # a full or read-only disk: the previous checkpoint is still whole
+            raise CheckpointError(f"cannot write the checkpoint of epoch {epoch + 1} ({exc.strerror or exc}); the "
+                                  "previous one is kept: make room and rerun the same command to resume",
+                                  path=folder) from None
 
     def try_resume(self) -> bool:
         """Continue from ``last/`` if it holds a checkpoint; CheckpointError (with the way out) if it is broken."""
-        from .errors import CheckpointError
         from .weights import read_pretrained
 
         last = self.out / "last"
@@ -259,7 +263,11 @@ class Trainer:
         return {"best": self.best, "history": self.history}
 
     def _write_log(self, path: Path) -> None:
-        write_text(path, "".join(json.dumps(r) + "\n" for r in self.history))
+        try:
+            write_text(path, "".join(json.dumps(r) + "\n" for r in self.history))
+        except OSError as exc:
+            raise HandvisError(f"cannot write the training log ({exc.strerror or exc}); make room and rerun the "
+                               "same command to resume", path=path) from None
 
 
 def _model_config(cfg: ExperimentConfig):
