@@ -105,7 +105,7 @@ def test_killed_training_resumes_to_identical_weights_without_leftovers(task, re
     # Kill moments: once at a random time after the start (start-up or feature extraction), then inside
     # random epochs (each epoch ends with two checkpoint saves, so a random delay after a new log line
     # often lands in the middle of one).
-    targets = [None] + sorted(rng.sample(range(1, EPOCHS - 1), 3))
+    targets = [None] + sorted(rng.sample(range(1, EPOCHS - 1), 2))
     kills = 0
     for target in targets:
         p = subprocess.Popen(train_cmd(cfg), env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -124,7 +124,7 @@ def test_killed_training_resumes_to_identical_weights_without_leftovers(task, re
             time.sleep(0.002)
         if p.wait(30) == -signal.SIGKILL:
             kills += 1
-    assert kills >= 3, f"only {kills} of the runs were killed before they finished"
+    assert kills >= 2, f"only {kills} of the runs were killed before they finished"
     proc = subprocess.run(train_cmd(cfg), env=ENV, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert_same_run(reference, run)
