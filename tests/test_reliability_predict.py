@@ -7,6 +7,7 @@ import os
 import sys
 
 import cv2
+import numpy as np
 import pytest
 
 from handvis.errors import ConfigError
@@ -152,3 +153,16 @@ def test_a_decompression_bomb_is_refused_from_its_header(tmp_path, model_dir, ca
     cli, args = _predict_args([tmp_path / "ok.png"], tmp_path / "out3", model=model_dir,
                               boxes=boxes_json(tmp_path, {"ok.png": entry(boxes, sides)}))
     assert cli.run(args) == 1 and "HANDVIS_MAX_PIXELS" in capsys.readouterr().err
+
+
+def test_a_video_over_the_pixel_limit_is_refused_before_decoding(tmp_path, model_dir, capsys):
+    path = tmp_path / "v.avi"
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (64, 48))
+    for i in range(3):
+        w.write(np.full((48, 64, 3), 40 * i, np.uint8))
+    w.release()
+    cli, args = _predict_args([path], tmp_path / "out", model=model_dir, boxes=boxes_json(tmp_path, {}),
+                              max_pixels=1000)
+    assert cli.run(args) == 1
+    err = capsys.readouterr().err
+    assert "v.avi" in err and "64x48" in err and not (tmp_path / "out" / "v.jsonl").exists()

@@ -230,7 +230,7 @@ def run(args: argparse.Namespace) -> int:
 
     from .crop import crop_hands  # noqa: PLC0415
     from .imagesize import max_pixels_from  # noqa: PLC0415
-    from .video import process_video  # noqa: PLC0415
+    from .video import process_video, video_info  # noqa: PLC0415
     from .viz import draw_hands  # noqa: PLC0415
 
     if not 0.0 <= args.smoothing < 1.0:
@@ -315,6 +315,11 @@ def run(args: argparse.Namespace) -> int:
             _say(f"{path}: {found} -> {base.with_suffix('.png')}, {base.with_suffix('.json')}")
     for path in videos:
         try:
+            info = video_info(path)
+            if info.width * info.height > max_pixels:
+                raise ImageReadError(f"frames of {info.width}x{info.height} pixels are over the limit of "
+                                     f"{max_pixels / 1e6:.1f} megapixels (--max-pixels or $HANDVIS_MAX_PIXELS)",
+                                     path=path)
             vpipe = build_pipeline(args, video=True)  # a fresh detector: MediaPipe tracks within one video
             if _unlisted(vpipe.detector, path.name, video=True):
                 print(f"handvis predict: warning: {path}: the boxes file {args.boxes} has no entry for any frame "
