@@ -140,3 +140,18 @@ def test_a_full_disk_during_a_checkpoint_keeps_the_previous_one(tmp_path, monkey
     assert state["epoch"] == 0  # epoch 1's checkpoint, whole
     run_training(load_config(cfg_path), progress=False)
     assert torch.load(run / "last" / "trainer_state.pt", weights_only=True)["epoch"] == 2
+
+
+def test_unwritable_outputs_of_extract_and_convert_are_one_line_errors(tmp_path, model_dir, capsys):
+    from test_reliability_data import config
+
+    root = tmp_path / "data"
+    write_task(root, "TRAIN_x_img", 4, seed=0)
+    (tmp_path / "blocked").write_text("a file where a folder should be")
+    code = cli.main(["extract", str(config(tmp_path, root)), f"train.cache_dir={tmp_path / 'blocked' / 'f'}",
+                     "--splits", "train", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "train.cache_dir" in err and "Traceback" not in err, err
+    code = cli.main(["convert", str(model_dir), "--out", str(tmp_path / "blocked" / "m")])
+    err = capsys.readouterr().err
+    assert code == 2 and "--out" in err and "Traceback" not in err, err

@@ -336,6 +336,7 @@ def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, devic
         dataset=f"{cfg.data.kind}:{Path(cfg.data.root).resolve()}:{split}", sample_ids_sha=ids_sha(ids),
         crop={"size": 256, "expand": 1.25}, augment=cfg.data.augment if copies else "none", copies=copies,
         seed=init_seed(cfg), dtype=cfg.train.cache_dtype)
+    ensure_writable_dir(folder, field="train.cache_dir")
     remove_stale_temps(folder)  # shards of a killed extraction that never got their final name
     if (folder / "manifest.json").exists():
         try:

@@ -62,8 +62,10 @@ class convert:
 
     @staticmethod
     def run(args: argparse.Namespace) -> int:
+        from handvis.atomic import ensure_writable_dir
         from handvis.models.net import load_model
 
+        ensure_writable_dir(Path(args.out).expanduser().resolve().parent, field="--out")  # before a long load
         kwargs = None
         if args.backbone_kwargs:
             try:
