@@ -336,14 +336,14 @@ def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, devic
         dataset=f"{cfg.data.kind}:{Path(cfg.data.root).resolve()}:{split}", sample_ids_sha=ids_sha(ids),
         crop={"size": 256, "expand": 1.25}, augment=cfg.data.augment if copies else "none", copies=copies,
         seed=init_seed(cfg), dtype=cfg.train.cache_dtype)
-    ensure_writable_dir(folder, field="train.cache_dir")
-    remove_stale_temps(folder)  # shards of a killed extraction that never got their final name
-    if (folder / "manifest.json").exists():
+    if (folder / "manifest.json").exists():  # a complete cache is only read (it may be on read-only storage)
         try:
             return FeatureCache(folder, expect=settings)
         except HandvisError as exc:
             if "incomplete" not in str(exc):
                 raise
+    ensure_writable_dir(folder, field="train.cache_dir")
+    remove_stale_temps(folder)  # shards of a killed extraction that never got their final name
 
     def dataset_for_copy(k: int):
         return base if k == 0 else build_datasets(cfg, split, augment=True, copy=k, seed=settings.seed)
