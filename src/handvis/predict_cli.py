@@ -136,8 +136,11 @@ def output_names(paths: list[Path]) -> dict[Path, Path]:
             names[members[0]] = Path(members[0].stem)
             continue
         resolved = [m.resolve() for m in members]
-        root = Path(os.path.commonpath([r.parent for r in resolved]))
-        folders = [r.parent.relative_to(root) for r in resolved]
+        try:
+            root = Path(os.path.commonpath([r.parent for r in resolved]))
+            folders = [r.parent.relative_to(root) for r in resolved]
+        except ValueError:  # no common parent (Windows drives): keep the drive as the first folder
+            folders = [Path(r.drive.rstrip(":\\/") or "root") / r.parent.relative_to(r.anchor) for r in resolved]
         for m, folder in zip(members, folders):
             same_folder = sum(1 for f in folders if str(f).lower() == str(folder).lower()) > 1
             stem = f"{m.stem}_{m.suffix.lstrip('.').lower()}" if same_folder else m.stem
@@ -184,7 +187,9 @@ class SizeGuard:
                               stacklevel=2)
         return keep
 
-    def __getattr__(self, item):  # lookup(), entries, ... of the wrapped detector
+    def __getattr__(self, item):  # lookup(), entries, close(), ... of the wrapped detector
+        if item == "detector":  # not set yet (e.g. while unpickling): no recursion
+            raise AttributeError(item)
         return getattr(self.detector, item)
 
 
