@@ -199,40 +199,48 @@ def test_bad_config_values_are_one_line_errors_naming_the_field(override, field)
     assert f"field '{field}'" in msg and "\n" not in msg, msg
 
 
-def run_cli(*args, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "handvis", *map(str, args)], cwd=cwd, env=ENV,
-                          capture_output=True, text=True, timeout=120)
+def run_cli(*args, capsys) -> tuple[int, str, str]:
+    """`handvis ...` in this process (as the command line runs it): exit status, stdout, stderr."""
+    from handvis import cli
+
+    code = cli.main([str(a) for a in args])
+    out = capsys.readouterr()
+    return code, out.out, out.err
 
 
-def one_error_line(proc: subprocess.CompletedProcess, *needles: str) -> str:
-    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
-    assert "Traceback" not in proc.stderr, proc.stderr
-    errors = [line for line in proc.stderr.splitlines() if ": error: " in line]
-    assert len(errors) == 1, proc.stderr
+def one_error_line(result: tuple[int, str, str], *needles: str) -> str:
+    code, out, err = result
+    assert code == 2, (code, out, err)
+    assert "Traceback" not in err, err
+    errors = [line for line in err.splitlines() if ": error: " in line]
+    assert len(errors) == 1, err
     for needle in needles:
         assert needle in errors[0], errors[0]
     return errors[0]
 
 
-def test_command_line_values_are_checked_in_one_line(task, tmp_path):
+def test_command_line_values_are_checked_in_one_line(task, tmp_path, capsys):
     cfg = write_config(tmp_path, task, tmp_path / "run", epochs=1)
-    one_error_line(run_cli("train", cfg, "--seeds", "a,b", "--quiet", cwd=tmp_path), "--seeds", "a,b")
-    one_error_line(run_cli("extract", cfg, "--splits", "foo", "--quiet", cwd=tmp_path), "--splits", "foo")
-    one_error_line(run_cli("train", cfg, "train.epochs=-5", "--quiet", cwd=tmp_path), "train.epochs")
+    one_error_line(run_cli("train", cfg, "--seeds", "a,b", "--quiet", capsys=capsys), "--seeds", "a,b")
+    one_error_line(run_cli("extract", cfg, "--splits", "foo", "--quiet", capsys=capsys), "--splits", "foo")
+    one_error_line(run_cli("train", cfg, "train.epochs=-5", "--quiet", capsys=capsys), "train.epochs")
     assert not (tmp_path / "run").exists()  # refused before anything was written
 
 
-def test_train_names_a_missing_data_root_before_the_backbone_weights(tmp_path):
+def test_train_names_a_missing_data_root_before_the_backbone_weights(tmp_path, capsys, monkeypatch):
     # table1/ours needs WiLoR's 2.5 GB checkpoint, which is not here; data.root is unset.
-    line = one_error_line(run_cli("train", "table1/ours", f"out={tmp_path / 'r'}", "--quiet", cwd=tmp_path),
+    monkeypatch.setenv("HANDVIS_OFFLINE", "1")
+    monkeypatch.setenv("HANDVIS_CACHE", str(tmp_path / "cache"))
+    line = one_error_line(run_cli("train", "table1/ours", f"out={tmp_path / 'r'}", "--quiet", capsys=capsys),
                           "data.root")
     assert "wilor" not in line.lower()
 
 
-def test_train_prints_the_best_score_rounded(task, tmp_path):
+def test_train_prints_the_best_score_rounded(task, tmp_path, capsys):
+    torch.set_num_threads(1)
     cfg = write_config(tmp_path, task, tmp_path / "run", epochs=2)
-    proc = run_cli("train", cfg, "--quiet", cwd=tmp_path)
-    assert proc.returncode == 0, proc.stderr
-    line = next(line for line in proc.stdout.splitlines() if line.startswith("seed 0:"))
+    code, out, err = run_cli("train", cfg, "--quiet", capsys=capsys)
+    assert code == 0, err
+    line = next(line for line in out.splitlines() if line.startswith("seed 0:"))
     value = line.split("best mAP = ")[1].rstrip(")")
     assert len(value.split(".")[1]) == 3, line
