@@ -69,7 +69,7 @@ class HandRecord:
 
 
 # Reasons under which an annotation is skipped (the others are kept with defaults).
-SKIP_REASONS = ("missing_image", "malformed", "small_box", "bad_side", "no_labels")
+SKIP_REASONS = ("missing_image", "malformed", "small_box", "bad_side", "no_labels", "bad_labels", "score_masked")
 
 
 @dataclass
@@ -114,24 +114,43 @@ class DatasetReport:
         return "\n".join(lines)
 
     def one_line(self) -> str:
-        """Everything that was not simply kept, in one line ('' if nothing)."""
+        """Everything that was not simply kept, in one line ('' if nothing), naming the first files of each."""
         totals: Counter = Counter()
         for c in self.counts.values():
             totals.update({k: v for k, v in c.items() if k != "kept"})
         if not +totals:
             return ""
-        parts = ", ".join(f"{k}={v}" for k, v in sorted(totals.items()) if v)
-        return f"kept {self.total('kept')} hands; {parts}"
+        parts = []
+        for reason, count in sorted(totals.items()):
+            if not count:
+                continue
+            files = list(dict.fromkeys(self.files(reason)))
+            named = ", ".join(Path(f).name if len(f) > 60 else f for f in files[:3])
+            more = f", +{len(files) - 3} more" if len(files) > 3 else ""
+            parts.append(f"{reason}={count}" + (f" ({named}{more})" if files else ""))
+        return f"kept {self.total('kept')} hands; " + ", ".join(parts)
 
     def warn(self, what: str) -> None:
         """Emit the one-line summary as a ``DatasetWarning`` if anything was skipped or defaulted."""
         line = self.one_line()
         if line:
-            warnings.warn(f"{what}: {line} (see .report.summary())", DatasetWarning, stacklevel=3)
+            warnings.warn(f"{what}: {line} (all files: .report.problems)", DatasetWarning, stacklevel=3)
 
 
 def read_image_rgb(path: str | Path) -> np.ndarray:
-    """Read an image file as (H, W, 3) uint8 RGB, or raise ImageReadError naming it."""
+    """Read an image file as (H, W, 3) uint8 RGB, or raise ImageReadError naming it.
+
+    An image whose header gives more pixels than $HANDVIS_MAX_PIXELS (default 64e6) is refused
+    before decoding (a header this reader cannot parse is left to the decoder).
+    """
+    from ..imagesize import image_size, max_pixels_from, read_header
+
+    if Path(path).is_file():
+        size = image_size(read_header(path))
+        limit = max_pixels_from(None)
+        if size is not None and size[0] * size[1] > limit:
+            raise ImageReadError(f"the image is {size[0]}x{size[1]} pixels, more than the limit of {limit} "
+                                 "($HANDVIS_MAX_PIXELS)", path=path, field="image")
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         reason = "no such file" if not Path(path).exists() else "cannot decode"
@@ -207,6 +226,10 @@ class HandCropDataset(Dataset):
         rec = self.records[index]
         image = read_image_rgb(rec.image_path)
         box = rec.box
+        limit = 2 * max(image.shape[:2])  # a larger box is a labelling error, and its crop canvas would be huge
+        if box[2] - box[0] > limit or box[3] - box[1] > limit:
+            raise BoxError(f"box {rec.box.tolist()} is more than twice the size of its "
+                           f"{image.shape[1]}x{image.shape[0]} image", path=rec.source, field="bbox")
         rng = rng_for(self.seed, self.epoch, index, self.copy) if self.augment.enabled else None
         if rng is not None:
             box = jitter_box(box, rng, self.augment.bbox_shift, self.augment.bbox_scale)
@@ -238,6 +261,41 @@ class HandCropDataset(Dataset):
                 "box": [float(v) for v in rec.box],
             },
         }
+
+
+class SkipUnreadable(Dataset):
+    """A dataset whose samples that cannot be read (image undecodable, box off the image) become markers.
+
+    ``dataset[i]`` raises ImageReadError (or BoxError) for such a sample, and inside a
+    DataLoader that aborts the whole pass. Wrapped, the sample is
+    ``{"unreadable": "<file>: <reason>", "index": i}``; the collate functions of
+    extract, train and evaluate drop these and report them, as a missing image is.
+    """
+
+    def __init__(self, dataset: Dataset):
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        try:
+            return self.dataset[index]
+        except (ImageReadError, BoxError) as exc:
+            return {"unreadable": str(exc), "index": int(index)}
+
+
+def split_unreadable(items: Sequence[dict[str, Any]]) -> tuple[list[dict[str, Any]], list[str]]:
+    """(readable samples, messages of the unreadable ones) of a batch from a SkipUnreadable dataset."""
+    good = [it for it in items if "unreadable" not in it]
+    return good, [it["unreadable"] for it in items if "unreadable" in it]
+
+
+def warn_unreadable(messages: Sequence[str], what: str) -> None:
+    """One DatasetWarning naming the samples skipped because they could not be read."""
+    if messages:
+        shown = "; ".join(messages[:5]) + (f"; +{len(messages) - 5} more" if len(messages) > 5 else "")
+        warnings.warn(f"{what}: skipped {len(messages)} unreadable sample(s): {shown}", DatasetWarning, stacklevel=3)
 
 
 def collate(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
