@@ -34,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenes", type=int, default=24, help="number of rendered multi-view scenes (default 24)")
     p.add_argument("--views", type=int, default=6, help="cameras per scene, 2-8 (default 6)")
     p.add_argument("--seed", type=int, default=0, help="seed of the rendered scenes and the simulated detector")
-    p.add_argument("--model", default="synth", help="model name or folder (default: the embedded 'synth')")
+    p.add_argument("--model", default="lite", help="model name or folder (default: the embedded 'lite')")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
     p.add_argument("--threshold", type=float, default=0.5, help="probability above which a joint is 'visible'")
     p.add_argument("--image", default=None, help="run on this image instead of rendered scenes")

@@ -21,8 +21,9 @@ IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("paths", nargs="+", metavar="PATH", help="images, folders of images, or videos")
     p.add_argument("--out", default="handvis_out", help="output folder (default: handvis_out)")
-    p.add_argument("--model", default="synth",
-                   help="'synth' (embedded offline model), a model name (wilor, hamer, ...) or a model folder")
+    p.add_argument("--model", default="lite",
+                   help="'lite' (the embedded offline default), 'synth' (the older embedded model), a model name "
+                        "(wilor, hamer, ...) or a model folder")
     p.add_argument("--detector", choices=("boxes", "yolo", "mediapipe", "whole"), default=None,
                    help="hand detector (default: boxes if --boxes is given, else mediapipe if installed); "
                         "'whole' treats each image as one hand crop")

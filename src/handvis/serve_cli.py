@@ -8,7 +8,7 @@ HELP = "web demo: upload an image or a short video, see the overlay and per-join
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", default="synth", help="'synth' (embedded offline model), a model name or folder")
+    p.add_argument("--model", default="lite", help="'lite' (the embedded offline default), 'synth', a model name or folder")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
     p.add_argument("--port", type=int, default=7860, help="port (default 7860; 0 picks a free one)")
     p.add_argument("--detector", choices=("auto", "mediapipe", "whole"), default="auto",
