@@ -89,3 +89,18 @@ def test_built_model_trains_on_tokens():
         loss.backward()
         opt.step()
     assert float(loss) < 0.5 * first
+
+
+def test_config_layer_knows_every_head():
+    from handvis.config import HEAD_KINDS
+    from handvis.models.heads import HEADS
+
+    assert set(HEAD_KINDS) == set(HEADS)
+
+
+@pytest.mark.parametrize("name", ["lite", "lite-hint"])
+def test_shipped_configs_build_the_lite_architecture(name):
+    from handvis.config import load_config
+
+    cfg = load_config(name, [])
+    assert cfg.model.backbone == "mediapipe_joints" and cfg.model.head == "joint"

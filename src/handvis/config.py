@@ -41,7 +41,7 @@ class ModelSection:
     backbone: str = "wilor"
     backbone_weights: str | None = None   # a file or a registered name; None = the backbone's default
     pretrained: bool = True             # false: a randomly initialised backbone (stored with the head)
-    head: str = "gau"                   # gau | no_gau | kim
+    head: str = "gau"                   # gau | no_gau | kim | joint
     hidden_dim: int = 256
     dropout: float = 0.1
     presence: bool = False              # second 21-logit output: "inside the image"
@@ -192,7 +192,7 @@ CACHE_DTYPES = ("float16", "bfloat16", "float32")
 SELECT_METRICS = ("mAP", "f1", "precision", "recall", "accuracy", "roc_auc", "pr_auc")
 DATA_KINDS = ("hint", "coco", "jsonl")
 AUGMENT_PRESETS = ("hint", "coco", "none")
-HEAD_KINDS = ("gau", "no_gau", "kim")
+HEAD_KINDS = ("gau", "no_gau", "kim", "joint")  # the keys of models.heads.HEADS (tests check; no torch import here)
 
 
 def validate(cfg: ExperimentConfig, *, source: str = "<config>") -> None:

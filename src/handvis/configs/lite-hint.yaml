@@ -1,11 +1,14 @@
-# A CPU real-time model on real data: the MediaPipe lite backbone + GAU head trained on HInt.
+# The `lite` architecture (MediaPipe joint tokens + self-occlusion geometry + joint-token head) trained
+# on real hands: HInt's visibility labels, with presence from HInt's `existence`.
 # `handvis train configs/lite-hint.yaml data.root=/path/to/HInt`
 base: hint.yaml
 name: lite-hint
 out: runs/lite-hint
 model:
-  backbone: mediapipe_hand
+  backbone: mediapipe_joints
   backbone_weights: null
+  head: joint
+  hidden_dim: 128
   presence: true
 train:
   cache_dtype: float16
