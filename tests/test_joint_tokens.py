@@ -84,11 +84,11 @@ def test_built_model_trains_on_tokens():
     first = None
     for _ in range(30):
         loss = torch.nn.functional.binary_cross_entropy_with_logits(net.head_logits(feat), target)
-        first = first if first is not None else float(loss)
+        first = first if first is not None else loss.item()
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(loss) < 0.5 * first
+    assert loss.item() < 0.5 * first
 
 
 def test_config_layer_knows_every_head():
@@ -104,3 +104,15 @@ def test_shipped_configs_build_the_lite_architecture(name):
 
     cfg = load_config(name, [])
     assert cfg.model.backbone == "mediapipe_joints" and cfg.model.head == "joint"
+
+
+def test_integral_image_padding_equals_the_box_filter():
+    """border_padding reads box sums from an integral image; that must equal a 15x15 box mean sampled by grid_sample."""
+    import torch.nn.functional as F
+
+    img = (torch.rand(2, 3, 224, 224) > 0.7).float()
+    uv = torch.rand(2, 21, 2) * 2 - 1
+    mask = (img.amax(1, keepdim=True) <= 1e-3).float()
+    box = F.avg_pool2d(mask, 15, stride=1, padding=7, count_include_pad=False)
+    want = F.grid_sample(box, uv[:, :, None], mode="bilinear", padding_mode="zeros", align_corners=False)
+    assert torch.allclose(JT.border_padding(img, uv), want.reshape(2, 21), atol=1e-5)

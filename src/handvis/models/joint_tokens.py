@@ -98,18 +98,39 @@ class MediaPipeJointTokens(nn.Module):
         return torch.cat(parts, 1), heads                                  # (B, C, 21, 1)
 
 
-def border_padding(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+def border_padding(img: torch.Tensor, uv: torch.Tensor, radius: int = 7) -> torch.Tensor:
     """How much black padding surrounds each joint: img (B, 3, H, W) in [0, 1], uv (B, J, 2) in [-1, 1].
 
     crop.py pastes zeros where a crop runs over the image border; a joint there is outside the
-    image (what the presence output predicts).  The mask is blurred over 15 px so that a joint
-    predicted near the border counts; a joint outside the crop counts as padding.  -> (B, J).
+    image (what the presence output predicts).  The value is the padding fraction of the
+    (2 radius + 1)^2 box around the joint (clipped at the crop's edge), bilinearly interpolated
+    like ``grid_sample`` (align_corners=False, zeros outside); a joint outside the crop counts as
+    padding.  Box sums come from an integral image, so only the 4 pixels round each joint are
+    visited.  -> (B, J).
     """
     b, j = uv.shape[:2]
-    pad = (img.amax(1, keepdim=True) <= 1e-3).to(img.dtype)
-    pad = F.avg_pool2d(pad, 15, stride=1, padding=7, count_include_pad=False)
-    out = F.grid_sample(pad, uv[:, :, None, :].to(pad.dtype), mode="bilinear", padding_mode="zeros",
-                        align_corners=False).reshape(b, j).float()
+    h, w = img.shape[-2:]
+    mask = (img.amax(1) <= 1e-3).to(torch.float64)                          # (B, H, W)
+    integral = F.pad(mask.cumsum(1).cumsum(2), (1, 0, 1, 0))                # (B, H+1, W+1)
+    x = ((uv[..., 0].double() + 1) * w - 1) / 2                            # pixel coordinates
+    y = ((uv[..., 1].double() + 1) * h - 1) / 2
+    x0, y0 = x.floor(), y.floor()
+    out = torch.zeros(b, j, dtype=torch.float64, device=img.device)
+    rows = torch.arange(b, device=img.device)[:, None]
+    for dx in (0, 1):
+        for dy in (0, 1):
+            px, py = x0 + dx, y0 + dy
+            wt = (1 - (x - px).abs()) * (1 - (y - py).abs())
+            valid = (px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
+            c0 = (px - radius).clamp(0, w - 1).long()
+            c1 = (px + radius).clamp(0, w - 1).long()
+            r0 = (py - radius).clamp(0, h - 1).long()
+            r1 = (py + radius).clamp(0, h - 1).long()
+            total = (integral[rows, r1 + 1, c1 + 1] - integral[rows, r0, c1 + 1]
+                     - integral[rows, r1 + 1, c0] + integral[rows, r0, c0])
+            mean = total / ((r1 - r0 + 1) * (c1 - c0 + 1))
+            out = out + torch.where(valid, wt * mean, torch.zeros_like(mean))
+    out = out.float()
     return torch.where((uv.abs() > 1).any(-1), torch.ones_like(out), out)
 
 
