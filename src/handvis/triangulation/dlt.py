@@ -187,6 +187,180 @@ def _solve_homogeneous(A: np.ndarray, method: str) -> tuple[np.ndarray, np.ndarr
     raise ValueError(f"method must be 'svd' or 'eigh', got {method!r}")
 
 
+# The 10 distinct entries of a symmetric 4x4 matrix, row-major upper triangle.
+_IU = np.triu_indices(4)
+
+
+def _fast_gram(Q: np.ndarray) -> np.ndarray:
+    """(4V, 10) matrix G such that coef (b, 4V) @ G = upper triangle of the normal matrix (b, 10).
+
+    Q (V, 3, 4) conditioned projections with rows q1, q2, q3. For pixel (u, v) and weight w the
+    view adds ``w^2 [(u^2+v^2) q3q3' - u (q1q3'+q3q1') - v (q2q3'+q3q2') + q1q1' + q2q2']`` to
+    ``A'A`` (rows ``u q3 - q1`` and ``v q3 - q2``), so the per-point coefficients are
+    ``[w^2 (u^2+v^2), -w^2 u, -w^2 v, w^2]`` and one matrix product forms every normal matrix.
+    """
+    q1, q2, q3 = Q[:, 0], Q[:, 1], Q[:, 2]
+    outer = lambda a, b: a[:, :, None] * b[:, None, :]  # noqa: E731
+    mats = np.stack([outer(q3, q3), outer(q1, q3) + outer(q3, q1), outer(q2, q3) + outer(q3, q2),
+                     outer(q1, q1) + outer(q2, q2)], axis=1)                    # (V, 4, 4, 4)
+    return mats[:, :, _IU[0], _IU[1]].reshape(-1, 10)
+
+
+def _smallest_eigvec(m: np.ndarray, iterations: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Smallest eigenvector of symmetric PSD 4x4 matrices given by their upper triangles m (10, b).
+
+    Writes M = [[A, b], [b', c]] and the eigenvector as [y, 1]: then (A - l I) y = -b and
+    l = c + b'y. Start at l = 0 (y = -A^-1 b, the least-squares point with X4 = 1, exact on
+    noise-free data) and take Newton steps on g(l) = c + b'y(l) - l, whose derivative is
+    -(1 + |y|^2). The first step is the Rayleigh quotient of [y0, 1]; convergence is quadratic.
+    Measured on 2 px noise (benchmarks/triangulation.py): 0 steps differ from the SVD's null
+    vector by ~1e-4 of the noise-induced error, 1 step by ~1e-6, 2 steps by ~1e-12. Every 3x3
+    solve is a closed-form (adjugate) solve over the whole batch. Returns y (3, b) (Euclidean coordinates) and
+    sqrt(l / mu) (b,) where mu <= mu_min(A) <= lambda_2(M) (Cauchy interlacing), so the
+    ratio is an upper bound on sigma4/sigma3 of the DLT matrix.
+    """
+    a00, a01, a02, b0, a11, a12, b1, a22, b2, c = m
+    # cofactors of A (unshifted)
+    k00, k11, k22 = a11 * a22 - a12 * a12, a00 * a22 - a02 * a02, a00 * a11 - a01 * a01
+    k01, k02, k12 = a02 * a12 - a01 * a22, a01 * a12 - a02 * a11, a01 * a02 - a00 * a12
+    det_a = a00 * k00 + a01 * k01 + a02 * k02
+
+    def solve(lam: np.ndarray | None) -> np.ndarray:
+        if lam is None:  # no shift: the cofactors above
+            c00, c11, c22, c01, c02, c12, det = k00, k11, k22, k01, k02, k12, det_a
+        else:
+            d0, d1, d2 = a00 - lam, a11 - lam, a22 - lam
+            c01, c02, c12 = k01 + lam * a01, k02 + lam * a02, k12 + lam * a12
+            c00, c11, c22 = d1 * d2 - a12 * a12, d0 * d2 - a02 * a02, d0 * d1 - a01 * a01
+            det = d0 * c00 + a01 * c01 + a02 * c02
+        inv = -1.0 / det
+        return np.stack([(c00 * b0 + c01 * b1 + c02 * b2) * inv, (c01 * b0 + c11 * b1 + c12 * b2) * inv,
+                         (c02 * b0 + c12 * b1 + c22 * b2) * inv])
+
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        y = solve(None)
+        lam = 0.0
+        for _ in range(int(iterations)):
+            g = c + b0 * y[0] + b1 * y[1] + b2 * y[2] - lam
+            lam = lam + g / (1.0 + y[0] * y[0] + y[1] * y[1] + y[2] * y[2])
+            y = solve(lam)
+        lam = np.maximum(lam, 0.0)
+        # mu_min(A): Newton on the characteristic cubic from mu = det / s2 (<= mu_min, harmonic
+        # bound). The cubic is concave and increasing left of its first root, so every step stays
+        # below mu_min: the ratio stays an upper bound.
+        tr, s2 = a00 + a11 + a22, k00 + k11 + k22
+        mu = det_a / s2
+        for _ in range(2):
+            f = ((mu - tr) * mu + s2) * mu - det_a
+            mu = mu - f / ((3.0 * mu - 2.0 * tr) * mu + s2)
+        ratio = np.sqrt(lam / mu)
+    return y, np.where(np.isfinite(ratio), np.minimum(ratio, 1.0), 1.0)
+
+
+def _similarity(m: np.ndarray, c: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Upper triangles (10, b) of H' M H for H = [[d I, c], [0, 1]] (X = d X' + c), c (3, b), d (b,)."""
+    a00, a01, a02, b0, a11, a12, b1, a22, b2, cc = m
+    # A c + b
+    g0 = a00 * c[0] + a01 * c[1] + a02 * c[2] + b0
+    g1 = a01 * c[0] + a11 * c[1] + a12 * c[2] + b1
+    g2 = a02 * c[0] + a12 * c[1] + a22 * c[2] + b2
+    # c'Ac + 2 b'c + cc = c'(A c + b) + b'c + cc
+    c_new = c[0] * g0 + c[1] * g1 + c[2] * g2 + b0 * c[0] + b1 * c[1] + b2 * c[2] + cc
+    d2 = d * d
+    return np.stack([a00 * d2, a01 * d2, a02 * d2, g0 * d, a11 * d2, a12 * d2, g1 * d, a22 * d2, g2 * d, c_new])
+
+
+def _triangulate_fast(u: np.ndarray, v: np.ndarray, w: np.ndarray, Pn: np.ndarray, pp: np.ndarray, C: np.ndarray,
+                      scale: float, depth_reweight: bool, angles: bool
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Closed-form weighted DLT of B points with shared projections, component-major layout.
+
+    u, v (V, B) pixels (anything where w = 0), w (V, B) normalised weights (0 = unused),
+    Pn (V, 3, 4) normalised projections, pp (V, 2) principal points, C (V, 3) centres.
+    Returns X (3, B), sv ratio (B,), depths (V, B) and the widest angle between used rays
+    in degrees (B,) (zeros when ``angles`` is False).
+    """
+    V = len(Pn)
+    # One world similarity for the whole rig (X = d X' + c0), and the pixel conditioning of
+    # _solve_chunk: the per-view 4x4 forms are then fixed and one matrix product gives every
+    # point's normal matrix.
+    c0 = C.mean(0)
+    d = float(np.linalg.norm(C - c0, axis=-1).mean())
+    d = d if np.isfinite(d) and d > 0 else 1.0
+    P1 = Pn.copy()
+    P1[:, :2, :] = (Pn[:, :2, :] - pp[:, :, None] * Pn[:, 2:3, :]) / scale
+    H = np.eye(4)
+    H[:3, :3] *= d
+    H[:3, 3] = c0
+    G = _fast_gram(P1 @ H)                                                      # (4V, 10)
+    us = (u - pp[:, 0:1]) * (1.0 / scale)
+    vs = (v - pp[:, 1:2]) * (1.0 / scale)
+    r2 = us * us + vs * vs
+
+    # The world conditioning must depend only on the views a point uses (so that a zero weight
+    # and a dropped view give the same answer, as in _solve_chunk): points that do not use every
+    # view get their normal matrix moved to the similarity of their used views' centres.
+    used = w > 0
+    full = np.all(used, axis=0)
+    partial = np.flatnonzero(~full)
+    if len(partial):
+        Cr = (C - c0) / d                                                        # centres, rig-conditioned
+        up = used[:, partial].astype(np.float64)                                 # (V, b)
+        n = np.maximum(up.sum(0), 1.0)
+        cp = (Cr.T @ up) / n                                                     # (3, b) used views' centre
+        dist = np.sqrt(np.maximum(np.sum(Cr * Cr, 1)[:, None] - 2.0 * (Cr @ cp) + np.sum(cp * cp, 0), 0.0))
+        dp = (dist * up).sum(0) / n
+        dp = np.where(np.isfinite(dp) & (dp > 0), dp, 1.0)
+
+    def solve(weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        w2 = weights * weights
+        coef = np.empty((V, 4) + w2.shape[1:])
+        np.multiply(w2, r2, out=coef[:, 0])
+        np.multiply(w2, us, out=coef[:, 1])
+        np.negative(coef[:, 1], out=coef[:, 1])
+        np.multiply(w2, vs, out=coef[:, 2])
+        np.negative(coef[:, 2], out=coef[:, 2])
+        coef[:, 3] = w2
+        m = G.T @ coef.reshape(4 * V, -1)                                        # (10, B)
+        if len(partial):
+            m[:, partial] = _similarity(m[:, partial], cp, dp)
+        y, ratio = _smallest_eigvec(m)
+        if len(partial):
+            y[:, partial] = y[:, partial] * dp + cp
+        return y * d + c0[:, None], ratio
+
+    X, ratio = solve(w)
+    with np.errstate(invalid="ignore"):
+        depth = Pn[:, 2, :3] @ X + Pn[:, 2, 3:4]                                 # (V, B)
+    if depth_reweight:
+        with np.errstate(invalid="ignore"):
+            ok = depth > 0
+        w2 = np.where(ok, w / np.where(ok, depth, 1.0), w)
+        mx = w2.max(0, keepdims=True)
+        w2 = np.where(mx > 0, w2 / np.where(mx > 0, mx, 1.0), 0.0)
+        redo = np.all(ok | ~(w > 0), axis=0)
+        X2, ratio2 = solve(w2)
+        X = np.where(redo, X2, X)
+        ratio = np.where(redo, ratio2, ratio)
+        with np.errstate(invalid="ignore"):
+            depth = Pn[:, 2, :3] @ X + Pn[:, 2, 3:4]
+    angle = np.zeros(X.shape[1])
+    if angles and V > 1:
+        # cos of the angle at X between the rays to C_i and C_j from |X|^2, X.C and C.C only
+        CC = C @ C.T
+        with np.errstate(invalid="ignore", divide="ignore"):
+            XC = C @ X                                                          # (V, B)
+            X2 = X[0] * X[0] + X[1] * X[1] + X[2] * X[2]
+            rn = 1.0 / np.sqrt(X2 - 2.0 * XC + np.diag(CC)[:, None])            # 1 / |X - C_v|
+            cmin = np.ones(X.shape[1])
+            for i in range(V):
+                for j in range(i + 1, V):
+                    cos = (X2 - XC[i] - XC[j] + CC[i, j]) * (rn[i] * rn[j])
+                    np.minimum(cmin, np.where(used[i] & used[j], cos, 1.0), out=cmin)
+            angle = np.degrees(np.arccos(np.clip(cmin, -1.0, 1.0)))
+    return X, ratio, depth, angle
+
+
 def _solve_chunk(x: np.ndarray, w: np.ndarray, Pn: np.ndarray, C: np.ndarray, pp: np.ndarray, scale: float,
                  method: str, depth_reweight: bool) -> tuple[np.ndarray, np.ndarray]:
     """Solve b points. x (b,V,2) pixels, w (b,V) normalised weights (0 = unused), Pn (b|1,V,3,4),
@@ -232,19 +406,56 @@ def _solve_chunk(x: np.ndarray, w: np.ndarray, Pn: np.ndarray, C: np.ndarray, pp
     return X, ratio
 
 
+def _triangulate_fast_batch(pts: np.ndarray, w: np.ndarray, Pn: np.ndarray, pp: np.ndarray, C: np.ndarray,
+                            scale: float, batch: tuple[int, ...], V: int, J: int, min_weight: float,
+                            depth_reweight: bool, chunk_size: int, min_views: int, max_sv_ratio: float,
+                            min_angle_deg: float) -> TriangulationResult:
+    """The "fast" method for shared projections: pts (*batch, V, J, 2), w (*batch, V, J) weights."""
+    N = int(np.prod(batch)) if batch else 1
+    B = N * J
+    # component-major (V, B) arrays, B = N * J in (frame, joint) order: every step below is a
+    # contiguous elementwise operation or a small matrix product
+    u = np.ascontiguousarray(np.moveaxis(pts[..., 0].reshape(N, V, J), 1, 0)).reshape(V, B)
+    v = np.ascontiguousarray(np.moveaxis(pts[..., 1].reshape(N, V, J), 1, 0)).reshape(V, B)
+    wv = np.ascontiguousarray(np.moveaxis(w.reshape(N, V, J), 1, 0)).reshape(V, B)
+    missing = ~(np.isfinite(u) & np.isfinite(v))
+    wv[missing] = 0.0
+    u[missing] = 0.0
+    v[missing] = 0.0
+    mx = wv.max(0)
+    with np.errstate(divide="ignore"):
+        wv *= np.where(mx > 0, 1.0 / mx, 0.0)
+    wv[wv <= min_weight] = 0.0
+    X_c, ratio_f = np.empty((3, B)), np.empty(B)
+    depth_c, angle_f = np.empty((V, B)), np.zeros(B)
+    step = max(1, int(chunk_size))
+    for s in range(0, B, step):
+        sl = slice(s, min(B, s + step))
+        X_c[:, sl], ratio_f[sl], depth_c[:, sl], angle_f[sl] = _triangulate_fast(
+            u[:, sl], v[:, sl], wv[:, sl], Pn, pp, C, scale, depth_reweight, min_angle_deg > 0)
+    used = wv > 0
+    behind = np.any(used & ~(depth_c > 0), axis=0)
+    return _finish(X_c.T, ratio_f, behind, angle_f, used.sum(0), batch, J, min_views, max_sv_ratio, min_angle_deg)
+
+
 def triangulate(points_2d: Any, cameras_or_projections: Any, weights: Any = None, *, min_views: int = 2,
-                method: str = "svd", depth_reweight: bool = False, min_weight: float = 1e-6,
+                method: str = "fast", depth_reweight: bool = False, min_weight: float = 1e-6,
                 max_sv_ratio: float = 0.5, min_angle_deg: float = 1.0, undistort: bool = True,
-                chunk_size: int = 50_000) -> TriangulationResult:
+                chunk_size: int = 16_384) -> TriangulationResult:
     """Weighted DLT triangulation of many joints in many frames at once.
 
     points_2d (..., V, J, 2) pixels, NaN = missing (weight 0). cameras_or_projections: a
     CameraRig (points are undistorted with its distortion), a list of Cameras, projections
     (V, 3, 4), or per-frame projections (..., V, 3, 4) broadcastable to the points' batch.
     weights (..., V, J) per view and joint, or (..., V) per view; None = all ones.
-    min_views: fewer usable views -> NaN and ``too_few_views``. method: "svd" (SVD of the
-    (2V, 4) matrix) or "eigh" (eigenvector of the 4x4 normal matrix; faster, squares the
-    condition number). depth_reweight: second pass with rows scaled by w / z_v(X0).
+    min_views: fewer usable views -> NaN and ``too_few_views``. method: "fast" (default: the
+    4x4 normal matrices of all points from one matrix product, then the smallest eigenvector
+    by closed-form 3x3 solves and two Newton steps, see :func:`_smallest_eigvec`; the world is
+    conditioned once for the whole rig; per-frame projections use "eigh"), "svd" (SVD of the
+    (2V, 4) matrix, world conditioned per point) or "eigh" (numpy eigh of the 4x4 normal
+    matrix). All three give the same point to ~1e-12 relative on exact data and the same
+    accuracy on noisy data; "fast"'s sv_ratio is sqrt(lambda_1 / mu_min(A)), an upper bound
+    on sigma4/sigma3. depth_reweight: second pass with rows scaled by w / z_v(X0).
     Points are flagged ``degenerate`` when sv_ratio > max_sv_ratio or the widest angle
     between used rays is below min_angle_deg; ``behind_camera`` when a used camera sees
     the point at depth <= 0. See the module docstring for the weighting convention.
@@ -263,32 +474,38 @@ def triangulate(points_2d: Any, cameras_or_projections: Any, weights: Any = None
                              f"{pts.shape} (batch {batch})", field="projections")
     if int(min_views) < 1:
         raise ValueError("min_views must be >= 1")
-    w = _broadcast_weights(weights, batch, V, J)
-    missing = ~np.all(np.isfinite(pts), axis=-1)
-    w[missing] = 0.0
-    mx = w.max(axis=-2, keepdims=True)
-    w = np.where(mx > 0, w / np.where(mx > 0, mx, 1.0), 0.0)
-    w[w <= min_weight] = 0.0
-    x = np.where(missing[..., None], 0.0, pts)
-
+    if method not in ("fast", "svd", "eigh"):
+        raise ValueError(f"method must be 'fast', 'svd' or 'eigh', got {method!r}")
     Pn = _normalize_projections(P)
     C = _centers(Pn)                                                            # (..., V, 3)
     pp = np.einsum("...vrk,...vk->...vr", Pn[..., :2, :3], Pn[..., 2, :3])      # principal points
     Mrows = Pn[..., :2, :3]
     scale = float(np.mean(np.linalg.norm(np.cross(Mrows[..., 0, :], Pn[..., 2, :3]), axis=-1)))
     scale = scale if np.isfinite(scale) and scale > 0 else 1.0
-
     N = int(np.prod(batch)) if batch else 1
     B = N * J
-    # Point-major flat layout: point p = (frame n, joint j) with n = p // J.
-    x_f = np.moveaxis(x.reshape(N, V, J, 2), 2, 1).reshape(B, V, 2)
-    w_f = np.moveaxis(w.reshape(N, V, J), 2, 1).reshape(B, V)
     shared = P.ndim == 3
+    if method == "fast" and not shared:
+        method = "eigh"  # per-frame projections have no fixed per-view forms
+    w = _broadcast_weights(weights, batch, V, J)
+    if method == "fast":
+        return _triangulate_fast_batch(pts, w, Pn, pp, C, scale, batch, V, J, min_weight, depth_reweight,
+                                       chunk_size, min_views, max_sv_ratio, min_angle_deg)
+    missing = ~(np.isfinite(pts[..., 0]) & np.isfinite(pts[..., 1]))
+    w[missing] = 0.0
+    mx = w.max(axis=-2, keepdims=True)
+    w = np.where(mx > 0, w / np.where(mx > 0, mx, 1.0), 0.0)
+    w[w <= min_weight] = 0.0
+    x = np.where(missing[..., None], 0.0, pts)
+
     if not shared:
         Pn_n = np.broadcast_to(Pn, batch + (V, 3, 4)).reshape(N, V, 3, 4)
         C_n = np.broadcast_to(C, batch + (V, 3)).reshape(N, V, 3)
         pp_n = np.broadcast_to(pp, batch + (V, 2)).reshape(N, V, 2)
 
+    # Point-major flat layout: point p = (frame n, joint j) with n = p // J.
+    x_f = np.moveaxis(x.reshape(N, V, J, 2), 2, 1).reshape(B, V, 2)
+    w_f = np.moveaxis(w.reshape(N, V, J), 2, 1).reshape(B, V)
     X_f = np.full((B, 3), np.nan)
     ratio_f = np.full(B, np.nan)
     depth_f = np.full((B, V), np.nan)
@@ -317,11 +534,19 @@ def triangulate(points_2d: Any, cameras_or_projections: Any, weights: Any = None
                 angle_f[sl] = np.degrees(np.arccos(np.clip(cmin, -1.0, 1.0)))
 
     used_f = w_f > 0
-    num_views = used_f.sum(1)
+    behind = np.any(used_f & ~(depth_f > 0), axis=1)
+    return _finish(X_f, ratio_f, behind, angle_f, used_f.sum(1), batch, J, min_views, max_sv_ratio, min_angle_deg)
+
+
+def _finish(X_f: np.ndarray, ratio_f: np.ndarray, behind: np.ndarray, angle_f: np.ndarray, num_views: np.ndarray,
+            batch: tuple[int, ...], J: int, min_views: int, max_sv_ratio: float, min_angle_deg: float
+            ) -> TriangulationResult:
+    """Flags and the result's shapes from flat arrays: X_f (B, 3), the rest (B,), B = prod(batch) * J.
+    ``behind``: some used camera sees the point at depth <= 0."""
     too_few = num_views < int(min_views)
     X_f[too_few] = np.nan
     ratio_f[too_few] = np.nan
-    behind = np.any(used_f & ~(depth_f > 0), axis=1) & ~too_few
+    behind = behind & ~too_few
     finite = np.all(np.isfinite(X_f), axis=1)
     degenerate = ~too_few & (~finite | ~(ratio_f <= max_sv_ratio))
     if min_angle_deg > 0:

@@ -28,7 +28,7 @@ def _prior(points: np.ndarray, weights: Any) -> np.ndarray:
 
 def triangulate_ransac(points_2d: Any, cameras_or_projections: Any, weights: Any = None, *,
                        threshold_px: float = 10.0, min_views: int = 2, max_pairs: int = 66, seed: int = 0,
-                       method: str = "svd", **kwargs: Any) -> tuple[TriangulationResult, np.ndarray]:
+                       method: str = "fast", **kwargs: Any) -> tuple[TriangulationResult, np.ndarray]:
     """RANSAC over view pairs with the weights as a prior; returns (result, inliers (..., V, J) bool).
 
     Every candidate is the two-view DLT of a view pair (all pairs when C(V,2) <= max_pairs,
@@ -86,7 +86,7 @@ def triangulate_ransac(points_2d: Any, cameras_or_projections: Any, weights: Any
 
 
 def triangulate_irls(points_2d: Any, cameras_or_projections: Any, weights: Any = None, *, loss: str = "huber",
-                     scale_px: float = 5.0, iterations: int = 5, min_views: int = 2, method: str = "svd",
+                     scale_px: float = 5.0, iterations: int = 5, min_views: int = 2, method: str = "fast",
                      **kwargs: Any) -> TriangulationResult:
     """Iteratively reweighted DLT: weights = prior * sqrt(rho'(r)/r) on the pixel residual r.
 
