@@ -1,0 +1,1 @@
+"""``handvis capture``: 3D hands from synchronised, calibrated videos."""

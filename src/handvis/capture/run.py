@@ -1,0 +1,214 @@
+"""``run_capture``: N synchronised videos + a calibration in, 3D hands per frame out.
+
+Steps (one module each): per-view detection (:mod:`.detect`), synchronisation (:mod:`.sync`),
+the body in 3D (:mod:`.body`), association across views (:mod:`.associate`), robust
+triangulation with visibility as the RANSAC prior (``handvis.triangulation.robust``), temporal
+filtering (:mod:`.filters`), quality figures (:mod:`.metrics`) and the files (:mod:`.outputs`).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from handvis.errors import CalibrationError, ConfigError
+from handvis.triangulation.cameras import CameraRig
+
+from . import metrics
+from .associate import SIDES, associate
+from .body import triangulate_body
+from .detect import ViewDetections, detect_view
+from .filters import smooth
+from .sync import SyncResult, apply_offsets, estimate_offsets
+
+__all__ = ["CaptureResult", "run_capture", "match_cameras"]
+
+
+@dataclass
+class CaptureResult:
+    """Everything ``handvis capture`` computes. F frames, V views, H = 2 hands (left, right).
+
+    points_3d (F, H, 21, 3) calibration units; valid (F, H, 21); views_used (F, V, H, 21);
+    points_2d (F, V, H, 21, 2) the detections each hand was built from (distorted px, NaN where
+    missing); visibility (F, V, H, 21); side (H,); fps; offsets (V,); camera_names (V,);
+    points_3d_raw the unfiltered triangulation; body_wrists (F, H, 3); seen_views (F, H) views
+    whose body wrist is visible; sync (None when offsets were given); figures a dict of the
+    summary figures; timings seconds per step.
+    """
+
+    points_3d: np.ndarray
+    valid: np.ndarray
+    views_used: np.ndarray
+    points_2d: np.ndarray
+    visibility: np.ndarray
+    side: np.ndarray
+    fps: float
+    offsets: np.ndarray
+    camera_names: np.ndarray
+    points_3d_raw: np.ndarray
+    body_wrists: np.ndarray
+    seen_views: np.ndarray
+    reprojection: np.ndarray
+    leave_one_out: np.ndarray
+    sync: SyncResult | None = None
+    figures: dict[str, Any] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+    units: str = ""
+
+
+def match_cameras(videos: Sequence[Path], rig: CameraRig) -> list[int]:
+    """Camera index of each video: by name when every video's stem names a camera (``cam01.mp4``
+    <-> camera ``cam01``), else in order."""
+    names = [c.name for c in rig]
+    stems = [Path(v).stem for v in videos]
+    if all(s in names for s in stems) and len(set(stems)) == len(stems):
+        return [names.index(s) for s in stems]
+    if len(videos) != len(rig):
+        raise CalibrationError(f"{len(videos)} videos but {len(rig)} cameras, and the video names "
+                               f"{stems} do not name cameras {names}", field="cameras")
+    return list(range(len(videos)))
+
+
+def guess_units(rig: CameraRig) -> str:
+    """'mm' or 'm' from the size of the rig (camera centres further apart than 50 units -> mm)."""
+    C = rig.centers()
+    spread = float(np.linalg.norm(C - C.mean(0), axis=1).mean())
+    return "mm" if spread > 50 else "m"
+
+
+def _undistort(rig: CameraRig, v: int, pts: np.ndarray) -> np.ndarray:
+    return rig[v].undistort_points(pts) if rig[v].has_distortion else pts
+
+
+def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRig, out_dir: str | Path | None = None,
+                *, offsets: Sequence[int] | None = None, max_offset: int = 10, filter: str = "butterworth",
+                cutoff_hz: float = 8.0, ransac_px: float = 15.0, pair_px: float = 20.0, add_px: float = 25.0,
+                max_frames: int | None = None, progress: bool = True, pipeline: Any = None,
+                write: bool = True, overlays: bool = True, plot: bool = True, overlay_scale: float = 0.5,
+                units: str | None = None, log=print) -> CaptureResult:
+    """3D hands from synchronised videos. ``offsets`` None = estimate them (see :mod:`.sync`).
+
+    out_dir: where the outputs (and the per-view detection cache, ``cache/``) go; None with
+    ``write=False`` runs in memory. The remaining options are those of ``handvis capture``.
+    """
+    from handvis.triangulation.calibration import load_calibration
+    from handvis.triangulation.robust import triangulate_ransac
+
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    videos = [Path(v) for v in videos]
+    if len(videos) < 2:
+        raise ConfigError("give at least 2 videos", field="videos")
+    for v in videos:
+        if not v.is_file():
+            raise ConfigError("video not found", field=str(v))
+    rig_all = calibration if isinstance(calibration, CameraRig) else load_calibration(calibration)
+    order = match_cameras(videos, rig_all)
+    rig = rig_all.subset(order)
+    V = len(videos)
+    out = Path(out_dir) if out_dir is not None else None
+    cache = out / "cache" if (out is not None and write) else None
+
+    t0 = time.perf_counter()
+    dets: list[ViewDetections] = []
+    for v, video in enumerate(videos):
+        dets.append(detect_view(video, cache_dir=cache, max_frames=max_frames, pipeline=pipeline, progress=progress,
+                                desc=f"detect {rig[v].name} ({v + 1}/{V})"))
+    timings["detection"] = time.perf_counter() - t0
+    for v, d in enumerate(dets):
+        cam = rig[v]
+        if cam.width is not None and (abs(cam.width - d.width) > 16 or abs(cam.height - d.height) > 16):
+            raise CalibrationError(f"camera '{cam.name}' is calibrated for {cam.width}x{cam.height} but "
+                                   f"{videos[v].name} is {d.width}x{d.height}", field="size")
+
+    t0 = time.perf_counter()
+    P = rig.projections()
+    body_u = [_undistort(rig, v, d.body) for v, d in enumerate(dets)]
+    sync = None
+    if offsets is None:
+        sync = estimate_offsets(body_u, [np.where(d.body_vis >= 0.5, d.body_vis, 0.0) for d in dets], P,
+                                max_offset=max_offset)
+        off = sync.offsets
+        log(sync.describe(rig.names))
+    else:
+        off = np.asarray(offsets, int)
+        if len(off) != V:
+            raise ConfigError(f"{len(off)} offsets for {V} videos", field="--offsets")
+        off = off - off.min()
+    timings["sync"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    body2d, F = apply_offsets(body_u, off)                                         # (F, V, 33, 2)
+    body_vis, _ = apply_offsets([d.body_vis for d in dets], off)
+    cands, _ = apply_offsets([d.hands for d in dets], off)                         # (F, V, K, 21, 2) distorted
+    cand_vis, _ = apply_offsets([d.hand_vis for d in dets], off)
+    looks_right, _ = apply_offsets([d.hand_looks_right for d in dets], off)
+    cands_u = np.stack([_undistort(rig, v, cands[:, v]) for v in range(V)], axis=1)
+    body = triangulate_body(body2d, body_vis, P)
+    body_wrists = np.stack([body.wrist(s) for s in SIDES], axis=1)                 # (F, 2, 3)
+    assoc = associate(cands_u, cand_vis, looks_right, P, body_wrists=body_wrists, scale=body.forearm,
+                      pair_px=pair_px, add_px=add_px)
+    timings["association"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    H = 2
+    m = assoc.members                                                              # (F, H, V)
+    f_idx = np.arange(F)[:, None, None]
+    v_idx = np.arange(V)[None, None, :]
+    mk = np.maximum(m, 0)
+    pts2d = np.where((m >= 0)[..., None, None], cands[f_idx, v_idx, mk], np.nan)   # (F, H, V, 21, 2)
+    vis = np.where((m >= 0)[..., None], cand_vis[f_idx, v_idx, mk], np.nan)       # (F, H, V, 21)
+    prior = np.where(np.isfinite(vis), np.clip(vis, 0.05, 1.0), 0.0)
+    res, inliers = triangulate_ransac(pts2d, rig, prior, threshold_px=ransac_px, min_views=2)
+    valid = res.valid
+    views_used = inliers & valid[:, :, None, :]
+    raw = np.where(valid[..., None], res.points_3d, np.nan)
+    timings["triangulation"] = time.perf_counter() - t0
+    fps = float(dets[0].fps)
+    smoothed = smooth(raw, fps, filter, cutoff_hz)
+    points_3d = np.where(valid[..., None], smoothed, np.nan)
+
+    # to the output layout (F, V, H, ...)
+    points_2d = np.moveaxis(pts2d, 2, 1)
+    visibility = np.moveaxis(vis, 2, 1)
+    used = np.moveaxis(views_used, 2, 1)
+    t0 = time.perf_counter()
+    reproj = metrics.reprojection_errors(points_3d, points_2d, used, rig)
+    loo = metrics.leave_one_out_errors(points_2d, np.nan_to_num(np.moveaxis(prior, 2, 1)), used, rig)
+    # a view sees a hand when the body's wrist there is visible and inside the frame
+    wr = body.points_2d[:, :, [15, 16]]                                            # (F, V, 2, 2) undistorted
+    inside = np.stack([(wr[:, v, :, 0] >= 0) & (wr[:, v, :, 0] < dets[v].width) & (wr[:, v, :, 1] >= 0)
+                       & (wr[:, v, :, 1] < dets[v].height) for v in range(V)], axis=1)
+    seen_views = ((body.weights[:, :, [15, 16]] >= 0.5) & inside).sum(1)             # (F, 2)
+    wrist_d = metrics.wrist_distance(points_3d, valid, body_wrists)
+    cov = metrics.coverage(valid, seen_views)
+    units = units or guess_units(rig)
+    figures = {
+        "frames": F, "views": V, "offsets": off.tolist(),
+        "reprojection_mean_px": float(np.nanmean(reproj)), "reprojection_median_px": float(np.nanmedian(reproj)),
+        "leave_one_out_median_px": float(np.nanmedian(loo)) if np.isfinite(loo).any() else float("nan"),
+        "leave_one_out_mean_px": float(np.nanmean(loo)) if np.isfinite(loo).any() else float("nan"),
+        "both_hands_fraction": cov["both_fraction"], "both_hands_frames_seen": cov["both_frames_seen"],
+        "left_fraction": cov["hand0_fraction"], "right_fraction": cov["hand1_fraction"],
+        "wrist_to_body_median": float(np.nanmedian(wrist_d)) if np.isfinite(wrist_d).any() else float("nan"),
+        "units": units, "joints_output": int(valid.sum()),
+        "views_per_joint": float(used.sum(1)[valid].mean()) if valid.any() else float("nan"),
+        "sides_from_body": float((assoc.how == 1).mean()),
+    }
+    timings["metrics"] = time.perf_counter() - t0
+    result = CaptureResult(points_3d=points_3d, valid=valid, views_used=used, points_2d=points_2d,
+                           visibility=visibility, side=np.array(SIDES), fps=fps, offsets=off,
+                           camera_names=np.array(rig.names), points_3d_raw=raw, body_wrists=body_wrists,
+                           seen_views=seen_views, reprojection=reproj, leave_one_out=loo, sync=sync,
+                           figures=figures, timings=timings, units=units)
+    if write and out is not None:
+        from . import outputs
+        t0 = time.perf_counter()
+        outputs.write_all(result, out, videos=videos, rig=rig, overlays=overlays, plot=plot,
+                          overlay_scale=overlay_scale, progress=progress, log=log)
+        timings["outputs"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - t_start
+    return result

@@ -1,0 +1,134 @@
+"""Integer frame offsets between views, from the reprojection error of detected keypoints.
+
+Convention: ``offsets[v] = o`` means frame ``k`` of the capture is frame ``k + o`` of view v;
+offsets are >= 0 with at least one 0. For pose2sim-demo the answer is (0, 0, 4, 0).
+
+``estimate_offsets`` tries every shift of each view against a reference view (pairwise,
+then one round of all-view refinement): for a shift, the keypoints of the overlapping frames
+are triangulated (weighted DLT) and the cost is the median reprojection error. With the
+right shift the views see the same instant, so the error drops sharply. ``clarity`` is the
+second-lowest cost away from the best (more than one frame off) divided by the best: 1 means
+no preference, the demo's views give 2-5.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from handvis.errors import ConfigError
+from handvis.triangulation.dlt import triangulate
+from handvis.triangulation.errors_stats import project_points
+
+__all__ = ["SyncResult", "estimate_offsets", "parse_offsets", "apply_offsets"]
+
+
+@dataclass
+class SyncResult:
+    """offsets (V,) >= 0; shifts (S,) the relative shifts tried; costs (V, S) median reprojection
+    error (px) of each view at each shift relative to the reference (NaN: too little overlap);
+    clarity (V,) second-best / best cost (inf for the reference view); reference the view index."""
+
+    offsets: np.ndarray
+    shifts: np.ndarray
+    costs: np.ndarray
+    clarity: np.ndarray
+    reference: int
+
+    def describe(self, names: list[str] | None = None) -> str:
+        names = names or [f"view{v}" for v in range(len(self.offsets))]
+        parts = []
+        for v, name in enumerate(names):
+            if v == self.reference:
+                parts.append(f"{name} {self.offsets[v]} (reference)")
+            else:
+                best = np.nanmin(self.costs[v])
+                parts.append(f"{name} {self.offsets[v]} (median error {best:.1f} px, next best "
+                             f"{self.clarity[v]:.1f}x higher)")
+        return "offsets: " + ", ".join(parts)
+
+
+def parse_offsets(text: str, num_views: int) -> np.ndarray | None:
+    """'auto' -> None; '0,0,4,0' -> array; anything else -> ConfigError naming --offsets."""
+    if text.strip().lower() == "auto":
+        return None
+    try:
+        values = [int(x) for x in text.replace(" ", "").split(",") if x != ""]
+    except ValueError:
+        raise ConfigError(f"expected 'auto' or {num_views} comma-separated integers, got {text!r}",
+                          field="--offsets") from None
+    if len(values) != num_views:
+        raise ConfigError(f"{len(values)} offsets for {num_views} videos", field="--offsets")
+    arr = np.array(values)
+    return arr - arr.min()
+
+
+def apply_offsets(arrays: list[np.ndarray], offsets: np.ndarray) -> tuple[np.ndarray, int]:
+    """Stack per-view arrays (F_v, ...) into (F, V, ...) with view v starting at frame offsets[v]."""
+    F = min(len(a) - int(o) for a, o in zip(arrays, offsets))
+    if F <= 0:
+        raise ConfigError(f"the offsets {offsets.tolist()} leave no common frame (lengths "
+                          f"{[len(a) for a in arrays]})", field="--offsets")
+    return np.stack([a[int(o):int(o) + F] for a, o in zip(arrays, offsets)], axis=1), F
+
+
+def _cost(points: list[np.ndarray], weights: list[np.ndarray], P: np.ndarray, shifts: np.ndarray,
+          min_frames: int) -> float:
+    """Median reprojection error with view v shifted by shifts[v] (frame k of view 0 = k + s_v)."""
+    base = -int(shifts.min())
+    starts = base + shifts
+    F = min(len(p) - int(s) for p, s in zip(points, starts))
+    if F < min_frames:
+        return np.nan
+    pts = np.stack([p[int(s):int(s) + F] for p, s in zip(points, starts)], axis=1)   # (F, V, J, 2)
+    w = np.stack([q[int(s):int(s) + F] for q, s in zip(weights, starts)], axis=1)    # (F, V, J)
+    res = triangulate(pts, P, w, min_views=2)
+    err = np.linalg.norm(project_points(res.points_3d, P) - pts, axis=-1)            # (F, V, J)
+    used = (w > 0) & res.valid[:, None, :]
+    return float(np.median(err[used])) if used.sum() >= min_frames else np.nan
+
+
+def estimate_offsets(points: list[np.ndarray], weights: list[np.ndarray], projections: np.ndarray, *,
+                     max_offset: int = 10, reference: int = 0, min_frames: int = 10) -> SyncResult:
+    """Offsets from keypoints seen in several views.
+
+    points: per view (F_v, J, 2) undistorted pixels (NaN = missing); weights: per view (F_v, J)
+    (e.g. pose visibility, 0 = unused); projections (V, 3, 4). Shifts in [-max_offset, max_offset]
+    relative to ``reference`` are tried.
+    """
+    V = len(points)
+    if V < 2:
+        raise ConfigError("synchronisation needs at least 2 videos", field="videos")
+    shifts = np.arange(-int(max_offset), int(max_offset) + 1)
+    P = np.asarray(projections, float)
+    current = np.zeros(V, int)
+    costs = np.full((V, len(shifts)), np.nan)
+    for v in range(V):  # pairwise against the reference
+        if v == reference:
+            continue
+        idx = [reference, v]
+        for i, s in enumerate(shifts):
+            costs[v, i] = _cost([points[u] for u in idx], [weights[u] for u in idx], P[idx], np.array([0, s]),
+                                min_frames)
+        if np.isfinite(costs[v]).any():
+            current[v] = shifts[np.nanargmin(costs[v])]
+    if V > 2:  # one round of refinement with all views
+        for v in range(V):
+            if v == reference:
+                continue
+            for i, s in enumerate(shifts):
+                trial = current.copy()
+                trial[v] = s
+                costs[v, i] = _cost(points, weights, P, trial - trial[reference], min_frames)
+            if np.isfinite(costs[v]).any():
+                current[v] = shifts[np.nanargmin(costs[v])]
+    clarity = np.full(V, np.inf)
+    for v in range(V):
+        if v == reference or not np.isfinite(costs[v]).any():
+            continue
+        b = int(np.nanargmin(costs[v]))
+        away = np.abs(np.arange(len(shifts)) - b) > 1
+        rest = costs[v][away]
+        clarity[v] = float(np.nanmin(rest) / costs[v, b]) if np.isfinite(rest).any() and costs[v, b] > 0 else np.inf
+    rel = current - current[reference]
+    return SyncResult(offsets=rel - rel.min(), shifts=shifts, costs=costs, clarity=clarity, reference=reference)
