@@ -22,6 +22,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "extract": ("handvis.features_cli", ""),
     "synth": ("handvis.data.synth_cli", ""),
     "triangulate": ("handvis.triangulation.cli", ""),
+    "capture": ("handvis.capture.cli", ""),
     "download": ("handvis.weights_cli", "download"),
     "convert": ("handvis.weights_cli", "convert"),
     "serve": ("handvis.serve_cli", ""),

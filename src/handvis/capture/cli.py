@@ -1,0 +1,70 @@
+"""`handvis capture`: 3D hands from synchronised, calibrated videos."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from handvis.errors import ConfigError
+
+HELP = "3D hands from N synchronised videos and their calibration (hands3d.npz, TRC, overlays)"
+
+EXAMPLE = """example:
+  handvis capture cam01.mp4 cam02.mp4 cam03.mp4 cam04.mp4 --calibration Calib.qca.txt --out capture/
+  handvis capture cam*.mp4 --calibration calib.toml --offsets 0,0,4,0 --filter none
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.description = (
+        "Find the hands in every view (MediaPipe Pose guides MediaPipe Hands; the embedded model gives each "
+        "joint's visibility), synchronise the views, associate detections across views by geometry, triangulate "
+        "robustly with visibility as the RANSAC prior, filter over time and write DIR/hands3d.npz, "
+        "DIR/hands3d.trc, one overlay video per view, DIR/errors.png and a summary. Detections are cached in "
+        "DIR/cache, so a second run (or one after a crash) skips them.")
+    parser.epilog = EXAMPLE
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.add_argument("videos", nargs="+", help="one video per camera (matched to cameras by name, e.g. "
+                        "cam01.mp4 -> camera cam01, else in order)")
+    parser.add_argument("--calibration", required=True,
+                        help="Qualisys .qca.txt, Pose2Sim/aniposelib .toml, or OpenCV .yml/.json")
+    parser.add_argument("--out", default="capture", help="output folder (default: ./capture)")
+    parser.add_argument("--offsets", default="auto",
+                        help="'auto' (default: estimated from the keypoints) or one integer per video: frame k of "
+                             "the capture is frame k + offset of that video, e.g. 0,0,4,0")
+    parser.add_argument("--max-offset", type=int, default=10, help="largest offset tried by --offsets auto "
+                        "(frames, default 10)")
+    parser.add_argument("--filter", choices=("butterworth", "one-euro", "none"), default="butterworth",
+                        help="temporal filter of the 3D result (default: zero-phase Butterworth, order 4)")
+    parser.add_argument("--cutoff", type=float, default=8.0, help="filter cut-off in Hz (default 8)")
+    parser.add_argument("--ransac-px", type=float, default=15.0,
+                        help="inlier threshold of the robust triangulation in px (default 15)")
+    parser.add_argument("--units", help="units of the calibration for the TRC file (default: guessed, mm or m)")
+    parser.add_argument("--no-overlays", action="store_true", help="skip the overlay videos")
+    parser.add_argument("--overlay-scale", type=float, default=0.5, help="size of the overlay videos (default 0.5)")
+    parser.add_argument("--no-plot", action="store_true", help="skip errors.png")
+    parser.add_argument("--max-frames", type=int, help="only the first N frames of each video")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    import os
+
+    os.environ.setdefault("GLOG_minloglevel", "2")        # MediaPipe's C++ log lines
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+    from .outputs import summary_table
+    from .run import run_capture
+    from .sync import parse_offsets
+
+    if args.max_frames is not None and args.max_frames < 1:
+        raise ConfigError("must be >= 1", field="--max-frames")
+    offsets = parse_offsets(args.offsets, len(args.videos))
+    out = Path(args.out)
+    result = run_capture(args.videos, args.calibration, out, offsets=offsets, max_offset=args.max_offset,
+                         filter=args.filter, cutoff_hz=args.cutoff, ransac_px=args.ransac_px,
+                         max_frames=args.max_frames, progress=not args.quiet, overlays=not args.no_overlays,
+                         plot=not args.no_plot, overlay_scale=args.overlay_scale, units=args.units)
+    print(summary_table(result))
+    print(f"wrote {out}/hands3d.npz, hands3d.trc, summary.md/json"
+          + ("" if args.no_plot else ", errors.png")
+          + ("" if args.no_overlays else ", " + ", ".join(f"overlay_{n}.mp4" for n in result.camera_names)))
+    return 0
