@@ -148,8 +148,34 @@ def _dedupe(cands: list[tuple[np.ndarray, float, bool]]) -> list[tuple[np.ndarra
     return keep[:MAX_CANDIDATES]
 
 
+class _TrackingHands:
+    """MediaPipe Hands (tracking mode, one hand) -> [Detection] through the pipeline detector's own
+    conversion (``detection_from_landmarks``), with MediaPipe's tracking threshold exposed."""
+
+    def __init__(self, mp, min_detection: float, min_tracking: float):
+        self._hands = mp.solutions.hands.Hands(static_image_mode=False, max_num_hands=1, model_complexity=1,
+                                               min_detection_confidence=min_detection,
+                                               min_tracking_confidence=min_tracking)
+
+    def __call__(self, image_rgb: np.ndarray) -> list:
+        from handvis.detectors.mediapipe_hands import detection_from_landmarks
+
+        h, w = image_rgb.shape[:2]
+        res = self._hands.process(np.ascontiguousarray(image_rgb))
+        out = []
+        for lms, hd in zip(res.multi_hand_landmarks or [], res.multi_handedness or []):
+            kp = np.array([[p.x * w, p.y * h] for p in lms.landmark], float)
+            cat = hd.classification[0]
+            out.append(detection_from_landmarks(kp, cat.label, float(cat.score)))
+        return out
+
+    def close(self) -> None:
+        self._hands.close()
+
+
 def detect_view(video: str | Path, *, cache_dir: str | Path | None = None, crop_size: int = 256,
                 min_crop: float = 96.0, pose_scale: float = 0.5, max_frames: int | None = None,
+                min_detection: float = 0.2, min_tracking: float = 0.3,
                 pipeline: Any = None, progress: bool = True, desc: str | None = None,
                 on_frame: Callable[[int, np.ndarray], None] | None = None) -> ViewDetections:
     """Body pose, hand candidates and visibility for every frame of one video.
@@ -162,14 +188,14 @@ def detect_view(video: str | Path, *, cache_dir: str | Path | None = None, crop_
     import cv2
 
     from handvis.crop import crop_hands
-    from handvis.detectors.mediapipe_hands import MediaPipeHandsDetector, _import_hands
+    from handvis.detectors.mediapipe_hands import _import_hands
     from handvis.integrations.mediapipe import torch_threads
     from handvis.video import read_frames, video_info
 
     video = Path(video)
     info = video_info(video)
     settings = {"crop": crop_size, "min_crop": min_crop, "pose_scale": pose_scale, "max_frames": max_frames,
-                "version": 1}
+                "min_detection": min_detection, "min_tracking": min_tracking, "version": 2}
     cache_path = None
     if cache_dir is not None:
         cache_path = Path(cache_dir) / f"{video.stem}.npz"
@@ -191,8 +217,8 @@ def detect_view(video: str | Path, *, cache_dir: str | Path | None = None, crop_
     # One MediaPipe Hands per body side, in tracking mode: its crop follows that wrist, so after
     # the first detection MediaPipe tracks the hand's landmarks from frame to frame (no palm
     # detection: faster, and it keeps motion-blurred hands the palm detector misses).
-    hands_det = {side: MediaPipeHandsDetector(static_image_mode=False, max_num_hands=1, min_confidence=0.3)
-                 for side in ("left", "right")}
+    # Low thresholds: a false or wrong hand is rejected later by geometry, a missed one is lost.
+    hands_det = {side: _TrackingHands(mp, min_detection, min_tracking) for side in ("left", "right")}
     total = info.frame_count if max_frames is None else min(info.frame_count or max_frames, max_frames)
     body, body_vis, hands, scores, rights = [], [], [], [], []
     crops, crop_index = [], []

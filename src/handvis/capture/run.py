@@ -22,7 +22,7 @@ from .associate import SIDES, associate
 from .body import triangulate_body
 from .detect import ViewDetections, detect_view
 from .filters import smooth
-from .sync import SyncResult, apply_offsets, estimate_offsets
+from .sync import SyncResult, apply_offsets, estimate_offsets, estimate_offsets_hands
 
 __all__ = ["CaptureResult", "run_capture", "match_cameras"]
 
@@ -129,8 +129,12 @@ def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRi
     body_u = [_undistort(rig, v, d.body) for v, d in enumerate(dets)]
     sync = None
     if offsets is None:
-        sync = estimate_offsets(body_u, [np.where(d.body_vis >= 0.5, d.body_vis, 0.0) for d in dets], P,
-                                max_offset=max_offset)
+        # hands first (sharp keypoints, fast motion); the body where hands are too rare
+        hands_u = [_undistort(rig, v, d.hands) for v, d in enumerate(dets)]
+        sync = estimate_offsets_hands(hands_u, P, max_offset=max_offset)
+        if sync is None:
+            sync = estimate_offsets(body_u, [np.where(d.body_vis >= 0.5, d.body_vis, 0.0) for d in dets], P,
+                                    max_offset=max_offset)
         off = sync.offsets
         log(sync.describe(rig.names))
     else:
@@ -140,19 +144,24 @@ def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRi
         off = off - off.min()
     timings["sync"] = time.perf_counter() - t0
 
-    t0 = time.perf_counter()
-    body2d, F = apply_offsets(body_u, off)                                         # (F, V, 33, 2)
-    body_vis, _ = apply_offsets([d.body_vis for d in dets], off)
-    cands, _ = apply_offsets([d.hands for d in dets], off)                         # (F, V, K, 21, 2) distorted
-    cand_vis, _ = apply_offsets([d.hand_vis for d in dets], off)
-    looks_right, _ = apply_offsets([d.hand_looks_right for d in dets], off)
-    cands_u = np.stack([_undistort(rig, v, cands[:, v]) for v in range(V)], axis=1)
-    body = triangulate_body(body2d, body_vis, P)
-    body_wrists = np.stack([body.wrist(s) for s in SIDES], axis=1)                 # (F, 2, 3)
-    assoc = associate(cands_u, cand_vis, looks_right, P, body_wrists=body_wrists, scale=body.forearm,
-                      pair_px=pair_px, add_px=add_px)
-    timings["association"] = time.perf_counter() - t0
+    hands_u = [_undistort(rig, v, d.hands) for v, d in enumerate(dets)]
 
+    def align_and_associate(off: np.ndarray):
+        body2d, F = apply_offsets(body_u, off)                                     # (F, V, 33, 2)
+        body_vis, _ = apply_offsets([d.body_vis for d in dets], off)
+        cands_u, _ = apply_offsets(hands_u, off)                                   # (F, V, K, 21, 2)
+        cand_vis, _ = apply_offsets([d.hand_vis for d in dets], off)
+        looks_right, _ = apply_offsets([d.hand_looks_right for d in dets], off)
+        body = triangulate_body(body2d, body_vis, P)
+        body_wrists = np.stack([body.wrist(s) for s in SIDES], axis=1)             # (F, 2, 3)
+        assoc = associate(cands_u, cand_vis, looks_right, P, body_wrists=body_wrists, scale=body.forearm,
+                          pair_px=pair_px, add_px=add_px)
+        return F, body, body_wrists, cands_u, cand_vis, assoc
+
+    t0 = time.perf_counter()
+    F, body, body_wrists, cands_u, cand_vis, assoc = align_and_associate(off)
+    timings["association"] = time.perf_counter() - t0
+    cands, _ = apply_offsets([d.hands for d in dets], off)                         # distorted, as detected
     t0 = time.perf_counter()
     H = 2
     m = assoc.members                                                              # (F, H, V)

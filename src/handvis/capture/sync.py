@@ -6,7 +6,11 @@ offsets are >= 0 with at least one 0. For pose2sim-demo the answer is (0, 0, 4, 
 ``estimate_offsets`` tries every shift of each view against a reference view (pairwise,
 then one round of all-view refinement): for a shift, the keypoints of the overlapping frames
 are triangulated (weighted DLT) and the cost is the median reprojection error. With the
-right shift the views see the same instant, so the error drops sharply. ``clarity`` is the
+right shift the views see the same instant, so the error drops sharply.
+``estimate_offsets_hands`` does the same with hand candidates, whose identity across views is
+not known yet: per frame, the pair of candidates (one per view) that triangulates best is
+taken. Hands move faster and their keypoints are sharper than the body's, so their minimum
+is much clearer (body landmarks of pose2sim-demo: 15 px at every shift within 1-2 frames). ``clarity`` is the
 second-lowest cost away from the best (more than one frame off) divided by the best: 1 means
 no preference, the demo's views give 2-5.
 """
@@ -20,7 +24,7 @@ from handvis.errors import ConfigError
 from handvis.triangulation.dlt import triangulate
 from handvis.triangulation.errors_stats import project_points
 
-__all__ = ["SyncResult", "estimate_offsets", "parse_offsets", "apply_offsets"]
+__all__ = ["SyncResult", "estimate_offsets", "estimate_offsets_hands", "parse_offsets", "apply_offsets"]
 
 
 @dataclass
@@ -42,9 +46,7 @@ class SyncResult:
             if v == self.reference:
                 parts.append(f"{name} {self.offsets[v]} (reference)")
             else:
-                best = np.nanmin(self.costs[v])
-                parts.append(f"{name} {self.offsets[v]} (median error {best:.1f} px, next best "
-                             f"{self.clarity[v]:.1f}x higher)")
+                parts.append(f"{name} {self.offsets[v]} (next best shift {self.clarity[v]:.1f}x the cost)")
         return "offsets: " + ", ".join(parts)
 
 
@@ -132,3 +134,80 @@ def estimate_offsets(points: list[np.ndarray], weights: list[np.ndarray], projec
         clarity[v] = float(np.nanmin(rest) / costs[v, b]) if np.isfinite(rest).any() and costs[v, b] > 0 else np.inf
     rel = current - current[reference]
     return SyncResult(offsets=rel - rel.min(), shifts=shifts, costs=costs, clarity=clarity, reference=reference)
+
+
+def _hand_pair_cost(ref: np.ndarray, other: np.ndarray, P2: np.ndarray, shift: int, min_frames: int) -> float:
+    """Median over frames of the best candidate pair's median joint error; ref/other (F_v, K, 21, 2)."""
+    a0, b0 = max(0, -shift), max(0, shift)
+    F = min(len(ref) - a0, len(other) - b0)
+    if F < min_frames:
+        return np.nan
+    A, B = ref[a0:a0 + F], other[b0:b0 + F]
+    K = A.shape[1]
+    pts = np.stack([np.repeat(A, K, axis=1), np.tile(B, (1, K, 1, 1))], axis=2)    # (F, K*K, 2, 21, 2)
+    res = triangulate(pts, P2, min_views=2, min_angle_deg=0.0, max_sv_ratio=np.inf)
+    err = np.linalg.norm(project_points(res.points_3d, P2) - pts, axis=-1).max(2)   # (F, K*K, 21)
+    with np.errstate(all="ignore"):
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            best = np.nanmin(np.nanmedian(err, axis=-1), axis=-1)                    # (F,)
+    best = best[np.isfinite(best)]
+    return float(np.median(best)) if len(best) >= min_frames else np.nan
+
+
+def estimate_offsets_hands(cands: list[np.ndarray], projections: np.ndarray, *, max_offset: int = 10,
+                           reference: int = 0, min_frames: int = 10, top_k: int = 2) -> SyncResult | None:
+    """Offsets from hand candidates: cands per view (F_v, K, 21, 2) undistorted px (NaN = none).
+
+    Every pair of views gives a cost curve over relative shifts (the best candidate pair per
+    frame, see :func:`_hand_pair_cost`; the ``top_k`` best-scored candidates of each view). The
+    offsets minimise the sum over pairs of each curve divided by its own minimum, so that no
+    pair dominates and a pair with poor geometry (two cameras facing each other across the
+    subject) is outvoted by the others. None when some pair shares too few hand frames.
+    Returns ``costs[v]``: the summed cost as view v's offset varies, the others at their best.
+    """
+    from itertools import combinations, product
+
+    V = len(cands)
+    shifts = np.arange(-int(max_offset), int(max_offset) + 1)
+    S = len(shifts)
+    P = np.asarray(projections, float)
+    cands = [c[:, :top_k] for c in cands]
+    pairs = list(combinations(range(V), 2))
+    curves = {}
+    for a, b in pairs:
+        c = np.array([_hand_pair_cost(cands[a], cands[b], P[[a, b]], int(sh), min_frames) for sh in shifts])
+        if np.isfinite(c).any():
+            curves[(a, b)] = c / np.nanmin(c)
+    if not curves:
+        return None
+    others = [v for v in range(V) if v != reference]
+
+    def total(rel: np.ndarray) -> float:
+        t = 0.0
+        for (a, b), c in curves.items():
+            d = int(rel[b] - rel[a]) + int(max_offset)
+            t += c[d] if 0 <= d < S and np.isfinite(c[d]) else 1e3
+        return t
+
+    best, best_t = np.zeros(V, int), np.inf
+    for combo in product(shifts, repeat=len(others)):
+        rel = np.zeros(V, int)
+        rel[others] = combo
+        t = total(rel)
+        if t < best_t:
+            best, best_t = rel, t
+    costs = np.full((V, S), np.nan)
+    clarity = np.full(V, np.inf)
+    for v in others:
+        for i, sh in enumerate(shifts):
+            rel = best.copy()
+            rel[v] = sh
+            costs[v, i] = total(rel)
+        b = int(np.nanargmin(costs[v]))
+        rest = costs[v][np.abs(np.arange(S) - b) > 1]
+        # clarity on the excess over the ideal (every pair at its own minimum = len(curves))
+        ideal = len(curves)
+        clarity[v] = float((np.nanmin(rest) - ideal + 1) / (costs[v, b] - ideal + 1)) if rest.size else np.inf
+    return SyncResult(offsets=best - best.min(), shifts=shifts, costs=costs, clarity=clarity, reference=reference)
