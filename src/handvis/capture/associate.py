@@ -115,8 +115,9 @@ def associate(cands: np.ndarray, vis: np.ndarray, looks_right: np.ndarray, proje
     hw = np.where((members >= 0)[..., None], w[f_idx, v_idx, np.maximum(members, 0)], 0.0)
     Xh = triangulate(hp, P, hw, min_views=2, min_angle_deg=0.0, max_sv_ratio=np.inf).points_3d
     eh = _median_err(Xh, P, hp)
-    with np.errstate(invalid="ignore"):
-        cost = np.where(alive, np.nanmean(np.where(members >= 0, eh, np.nan), axis=-1), np.inf)
+    n_err = ((members >= 0) & np.isfinite(eh)).sum(-1)
+    sum_err = np.where((members >= 0) & np.isfinite(eh), eh, 0.0).sum(-1)
+    cost = np.where(alive & (n_err > 0), sum_err / np.maximum(n_err, 1), np.inf)
     wrist = Xh[:, :, 0]                                                       # (F, Q, 3)
     votes = np.where(members >= 0, np.where(looks_right[f_idx, v_idx, np.maximum(members, 0)], 1, -1), 0).sum(-1)
 

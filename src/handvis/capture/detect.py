@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Callable
@@ -28,7 +27,7 @@ from typing import Any, Callable
 import numpy as np
 
 from handvis.atomic import atomic_path
-from handvis.errors import ConfigError, ImageReadError
+from handvis.errors import ImageReadError
 
 __all__ = ["ViewDetections", "detect_view", "BODY_WRIST", "BODY_ELBOW", "BODY_HAND_POINTS", "MAX_CANDIDATES"]
 

@@ -95,7 +95,6 @@ def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRi
     ``write=False`` runs in memory. The remaining options are those of ``handvis capture``.
     """
     from handvis.triangulation.calibration import load_calibration
-    from handvis.triangulation.robust import triangulate_ransac
 
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
@@ -118,11 +117,36 @@ def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRi
         dets.append(detect_view(video, cache_dir=cache, max_frames=max_frames, pipeline=pipeline, progress=progress,
                                 desc=f"detect {rig[v].name} ({v + 1}/{V})"))
     timings["detection"] = time.perf_counter() - t0
+    result = reconstruct(dets, rig, offsets=offsets, max_offset=max_offset, filter=filter, cutoff_hz=cutoff_hz,
+                         ransac_px=ransac_px, pair_px=pair_px, add_px=add_px, units=units, log=log)
+    result.timings = {**timings, **result.timings}
+    if write and out is not None:
+        from . import outputs
+        t0 = time.perf_counter()
+        outputs.write_all(result, out, videos=videos, rig=rig, overlays=overlays, plot=plot,
+                          overlay_scale=overlay_scale, progress=progress, log=log)
+        result.timings["outputs"] = time.perf_counter() - t0
+    result.timings["total"] = time.perf_counter() - t_start
+    return result
+
+
+def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequence[int] | None = None,
+                max_offset: int = 10, filter: str = "butterworth", cutoff_hz: float = 8.0, ransac_px: float = 15.0,
+                pair_px: float = 20.0, add_px: float = 25.0, units: str | None = None, log=print) -> CaptureResult:
+    """Everything after detection: sync, body, association, robust triangulation, filter, figures.
+
+    dets: one :class:`ViewDetections` per camera of ``rig`` (same order)."""
+    from handvis.triangulation.robust import triangulate_ransac
+
+    timings: dict[str, float] = {}
+    V = len(dets)
+    if V != len(rig):
+        raise ConfigError(f"{V} views of detections for {len(rig)} cameras", field="cameras")
     for v, d in enumerate(dets):
         cam = rig[v]
         if cam.width is not None and (abs(cam.width - d.width) > 16 or abs(cam.height - d.height) > 16):
             raise CalibrationError(f"camera '{cam.name}' is calibrated for {cam.width}x{cam.height} but "
-                                   f"{videos[v].name} is {d.width}x{d.height}", field="size")
+                                   f"its video is {d.width}x{d.height}", field="size")
 
     t0 = time.perf_counter()
     P = rig.projections()
@@ -163,7 +187,6 @@ def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRi
     timings["association"] = time.perf_counter() - t0
     cands, _ = apply_offsets([d.hands for d in dets], off)                         # distorted, as detected
     t0 = time.perf_counter()
-    H = 2
     m = assoc.members                                                              # (F, H, V)
     f_idx = np.arange(F)[:, None, None]
     v_idx = np.arange(V)[None, None, :]
@@ -213,11 +236,4 @@ def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRi
                            camera_names=np.array(rig.names), points_3d_raw=raw, body_wrists=body_wrists,
                            seen_views=seen_views, reprojection=reproj, leave_one_out=loo, sync=sync,
                            figures=figures, timings=timings, units=units)
-    if write and out is not None:
-        from . import outputs
-        t0 = time.perf_counter()
-        outputs.write_all(result, out, videos=videos, rig=rig, overlays=overlays, plot=plot,
-                          overlay_scale=overlay_scale, progress=progress, log=log)
-        timings["outputs"] = time.perf_counter() - t0
-    timings["total"] = time.perf_counter() - t_start
     return result

@@ -1,0 +1,243 @@
+"""handvis capture on generated multi-view scenes (known 3D; misses, false detections and wrong
+side labels injected), its filters and files, and a few frames of the real pose2sim-demo clip."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from handvis.capture.associate import associate
+from handvis.capture.detect import MAX_CANDIDATES, ViewDetections
+from handvis.capture.filters import butterworth, one_euro, smooth
+from handvis.capture.outputs import write_all, write_trc
+from handvis.capture.run import reconstruct
+from handvis.capture.sync import apply_offsets, estimate_offsets_hands, parse_offsets
+from handvis.errors import ConfigError
+from handvis.triangulation.cameras import Camera, CameraRig
+
+DEMO = Path("/work/shared/data/pose2sim-demo")
+W, H, FPS = 1080, 1920, 60.0
+
+
+def look_at(centre, target, f=1700.0):
+    z = target - centre
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, [0, 0, 1.0])
+    x = x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
+    return Camera(K, R, -R @ centre, width=W, height=H)
+
+
+def rig4():
+    target = np.array([0, 0, 1.0])
+    cams = [look_at(np.array([3 * np.cos(a), 3 * np.sin(a), 1.6]), target) for a in np.radians([10, 100, 190, 280])]
+    for i, c in enumerate(cams):
+        c.name = f"cam{i + 1:02d}"
+    return CameraRig(cams)
+
+
+def hand_points(wrist, direction, spread):
+    """21 joints: 5 fingers of 4 joints fanning out along ``direction``, 18 cm long."""
+    d = direction / np.linalg.norm(direction)
+    s = spread / np.linalg.norm(spread)
+    pts = [wrist]
+    for k, off in enumerate(np.linspace(-0.04, 0.04, 5)):
+        base = wrist + 0.08 * d + off * s
+        for t in range(1, 5):
+            pts.append(base + 0.025 * t * d + 0.1 * off * t * s)
+    return np.array(pts)
+
+
+def scene(F=40, seed=0):
+    """Body landmarks (F, 33, 3) and hands (F, 2, 21, 3), left then right, moving fast."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(F) / FPS
+    body = np.zeros((F, 33, 3)) + np.array([0, 0, 1.0])
+    body += rng.normal(0, 0.02, (1, 33, 3))
+    body[:, 0] = [0.1, 0, 1.65]                 # nose in front (+x)
+    body[:, 11], body[:, 12] = [0, 0.2, 1.45], [0, -0.2, 1.45]     # left shoulder at +y (facing +x)
+    body[:, 23], body[:, 24] = [0, 0.12, 0.95], [0, -0.12, 0.95]
+    hands = np.zeros((F, 2, 21, 3))
+    for h, side in enumerate((1, -1)):
+        wrist = np.stack([0.3 + 0.15 * np.sin(2 * np.pi * 1.5 * t + h), side * (0.35 + 0.1 * np.cos(2 * np.pi * t)),
+                          1.1 + 0.25 * np.sin(2 * np.pi * 1.2 * t + 2 * h)], 1)
+        elbow = wrist + np.array([-0.2, 0, -0.1])
+        body[:, 15 if h == 0 else 16] = wrist
+        body[:, 13 if h == 0 else 14] = elbow
+        for f in range(F):
+            hands[f, h] = hand_points(wrist[f], np.array([1.0, 0.2 * side, 0.3]), np.array([0, 0, 1.0]))
+        for j in (17, 19, 21) if h == 0 else (18, 20, 22):
+            body[:, j] = hands[:, h, 9]
+    return body, hands
+
+
+def detections(rig, body, hands, *, offsets=(0, 0, 0, 0), noise=1.0, miss=0.1, false=0.2, seed=0):
+    """One ViewDetections per camera; view v starts ``offsets[v]`` frames late (so its frame k+o is
+    the scene's frame k). Candidates are shuffled, some hands missing, some false hands added,
+    and MediaPipe's side label is random (it must not matter)."""
+    rng = np.random.default_rng(seed)
+    F = len(body)
+    out, truth = [], []
+    for v, cam in enumerate(rig):
+        o = offsets[v]
+        n = F + o
+        bd = np.full((n, 33, 2), np.nan)
+        bd[o:] = cam.project(body) + rng.normal(0, noise, (F, 33, 2))
+        bv = np.zeros((n, 33))
+        bv[o:] = 0.9
+        kp = np.full((n, MAX_CANDIDATES, 21, 2), np.nan)
+        score = np.zeros((n, MAX_CANDIDATES))
+        slot_of = np.full((n, 2), -1)
+        for f in range(F):
+            slots = rng.permutation(MAX_CANDIDATES)
+            for h in range(2):
+                if rng.random() < miss:
+                    continue
+                kp[f + o, slots[h]] = cam.project(hands[f, h]) + rng.normal(0, noise, (21, 2))
+                score[f + o, slots[h]] = 0.9
+                slot_of[f + o, h] = slots[h]
+            if rng.random() < false:  # a hand-shaped false detection somewhere else in the frame
+                fake = cam.project(hands[f, 0]) + rng.uniform([-400, -600], [400, 600])
+                kp[f + o, slots[2]] = fake
+                score[f + o, slots[2]] = 0.8
+        vis = np.where(score[..., None] > 0, rng.uniform(0.3, 1.0, (n, MAX_CANDIDATES, 21)), 0.0)
+        out.append(ViewDetections(body=bd, body_vis=bv, hands=kp, hand_vis=vis, hand_score=score,
+                                  hand_looks_right=rng.random((n, MAX_CANDIDATES)) < 0.5, width=W, height=H, fps=FPS))
+        truth.append(slot_of)
+    return out, truth
+
+
+@pytest.fixture(scope="module")
+def world():
+    rig = rig4()
+    body, hands = scene()
+    return rig, body, hands
+
+
+def test_association_is_geometric_and_drops_false_hands(world):
+    rig, body, hands = world
+    dets, truth = detections(rig, body, hands, miss=0.15, false=0.3, seed=1)
+    cands, F = apply_offsets([d.hands for d in dets], np.zeros(4, int))
+    vis, _ = apply_offsets([d.hand_vis for d in dets], np.zeros(4, int))
+    lr, _ = apply_offsets([d.hand_looks_right for d in dets], np.zeros(4, int))
+    wr = np.stack([body[:, 15], body[:, 16]], 1)
+    res = associate(cands, vis, lr, rig.projections(), body_wrists=wr, scale=0.22)
+    truth = np.stack(truth, 2)                                    # (F, 2, V)
+    have = truth >= 0
+    # every true detection seen by >= 2 views is found, and nothing else is used
+    enough = have.sum(-1) >= 2
+    assert (res.members[enough[..., None] & have] == truth[enough[..., None] & have]).mean() > 0.97
+    assert not np.any((res.members >= 0) & ~have)                 # no false or swapped detection
+    assert (res.how[enough] == 1).all()                           # sides came from the body's wrists
+
+
+def test_reconstruct_recovers_hands_offsets_and_sides(world):
+    rig, body, hands = world
+    dets, _ = detections(rig, body, hands, offsets=(0, 2, 0, 1), seed=2)
+    logs = []
+    res = reconstruct(dets, rig, offsets=None, max_offset=4, log=logs.append)
+    assert res.offsets.tolist() == [0, 2, 0, 1] and "offsets" in logs[0]
+    F = res.points_3d.shape[0]
+    err = np.linalg.norm(res.points_3d - hands[:F], axis=-1)     # left = hand 0, right = hand 1
+    assert np.nanmedian(err) < 0.01 and res.valid.mean() > 0.85
+    assert list(res.side) == ["left", "right"]
+    fig = res.figures
+    assert fig["reprojection_median_px"] < 3 and fig["leave_one_out_median_px"] < 5
+    assert fig["both_hands_fraction"] > 0.85 and fig["wrist_to_body_median"] < 0.02
+    # views used per joint are recorded and only where a detection exists
+    assert res.views_used.shape == (F, 4, 2, 21)
+    assert not np.any(res.views_used & ~np.isfinite(res.points_2d[..., 0]))
+
+
+def test_given_offsets_and_wrong_offsets(world):
+    rig, body, hands = world
+    dets, _ = detections(rig, body, hands, offsets=(0, 3, 0, 0), seed=3, false=0.0)
+    good = reconstruct(dets, rig, offsets=[0, 3, 0, 0], filter="none")
+    bad = reconstruct(dets, rig, offsets=[0, 0, 0, 0], filter="none")
+    # the unsynchronised view disagrees: it is dropped from joints (fewer views) and what is left agrees less
+    assert good.figures["leave_one_out_median_px"] < bad.figures["leave_one_out_median_px"]
+    assert good.figures["views_per_joint"] > bad.figures["views_per_joint"] + 0.3
+    assert parse_offsets("auto", 4) is None
+    assert parse_offsets("1, 1, 5, 1", 4).tolist() == [0, 0, 4, 0]
+    with pytest.raises(ConfigError, match="--offsets"):
+        parse_offsets("0,0,4", 4)
+    with pytest.raises(ConfigError, match="--offsets"):
+        parse_offsets("a,b", 2)
+
+
+def test_sync_of_hands_reports_a_clear_minimum(world):
+    rig, body, hands = world
+    dets, _ = detections(rig, body, hands, offsets=(1, 0, 3, 0), seed=4, false=0.0)
+    P = rig.projections()
+    s = estimate_offsets_hands([d.hands for d in dets], P, max_offset=5)
+    assert s.offsets.tolist() == [1, 0, 3, 0]
+    assert np.all(s.clarity[1:] > 1.5)
+
+
+def test_filters_keep_gaps_and_cut_high_frequencies():
+    t = np.arange(300) / FPS
+    slow, fast = np.sin(2 * np.pi * 1.0 * t), 0.5 * np.sin(2 * np.pi * 20 * t)
+    x = (slow + fast)[:, None].copy()
+    x[100:104] = np.nan
+    y = butterworth(x, FPS, cutoff_hz=6.0)
+    assert np.isnan(y[100:104]).all() and np.isfinite(y[:100]).all()
+    core = np.r_[20:80, 130:280]
+    assert np.abs(y[core, 0] - slow[core]).max() < 0.05          # the 20 Hz part is gone
+    z = one_euro(x, FPS)
+    assert np.isnan(z[100:104]).all() and np.std(np.diff(z[130:280, 0])) < np.std(np.diff(x[130:280, 0]))
+    np.testing.assert_array_equal(smooth(x, FPS, "none"), x)
+    with pytest.raises(ConfigError, match="cut-off"):
+        butterworth(x, FPS, cutoff_hz=40.0)
+
+
+def test_outputs_files(world, tmp_path):
+    rig, body, hands = world
+    dets, _ = detections(rig, body, hands, seed=5)
+    res = reconstruct(dets, rig, offsets=[0, 0, 0, 0])
+    written = write_all(res, tmp_path, videos=[], rig=rig, overlays=False, plot=True, progress=False)
+    z = np.load(written["npz"])
+    F = res.points_3d.shape[0]
+    assert z["points_3d"].shape == (F, 2, 21, 3) and z["valid"].shape == (F, 2, 21)
+    assert z["views_used"].shape == (F, 4, 2, 21) and z["points_2d"].shape == (F, 4, 2, 21, 2)
+    assert z["visibility"].shape == (F, 4, 2, 21) and list(z["side"]) == ["left", "right"]
+    assert z["offsets"].shape == (4,) and list(z["camera_names"]) == rig.names and float(z["fps"]) == FPS
+    lines = Path(written["trc"]).read_text().splitlines()
+    assert lines[0].startswith("PathFileType") and lines[2].split("\t")[2:4] == [str(F), "42"]
+    assert lines[3].split("\t")[2] == "L_wrist" and len(lines) == 6 + F
+    assert len(lines[6].split("\t")) == 2 + 42 * 3
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["figures"]["frames"] == F and (tmp_path / "errors.png").stat().st_size > 1000
+
+
+def test_trc_marks_missing_values_empty(tmp_path):
+    pts = np.zeros((2, 2, 21, 3))
+    pts[1, 0, 0] = np.nan
+    path = write_trc(pts, ["left", "right"], 30.0, "mm", tmp_path / "x.trc")
+    row = path.read_text().splitlines()[7].split("\t")
+    assert row[2:5] == ["", "", ""] and row[5] == "0.000"
+
+
+@pytest.mark.skipif(not (DEMO / "cam01.mp4").is_file(), reason="pose2sim-demo footage not in /work/shared/data")
+def test_real_clip_few_frames(tmp_path):
+    pytest.importorskip("mediapipe")
+    from handvis.capture.detect import detect_view
+    from handvis.triangulation.calibration import load_calibration
+
+    rig = load_calibration(DEMO / "Calib.qca.txt")
+    d = detect_view(DEMO / "cam02.mp4", cache_dir=tmp_path, max_frames=3, progress=False)
+    assert d.num_frames == 3 and (d.width, d.height) == (1080, 1920)
+    assert np.isfinite(d.body[:, [15, 16]]).all()                 # both wrists found by the body pose
+    assert d.num_candidates.max() >= 1
+    found = d.hand_score > 0
+    assert ((d.hand_vis[found] >= 0) & (d.hand_vis[found] <= 1)).all() and d.hand_vis[found].std() > 0
+    # candidates lie near a body wrist, and the camera sees the body in front of it
+    wr = d.body[:, None, [15, 16]]
+    dist = np.linalg.norm(d.hands[:, :, 0, None] - wr, axis=-1).min(-1)
+    assert np.nanmax(dist[found]) < 150
+    again = detect_view(DEMO / "cam02.mp4", cache_dir=tmp_path, max_frames=3, progress=False)   # from the cache
+    np.testing.assert_array_equal(again.hands, d.hands)
+    assert rig[1].name == "cam02"
