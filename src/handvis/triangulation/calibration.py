@@ -5,8 +5,8 @@
 (world-to-camera ``x_cam = R X + t``, OpenCV k1 k2 p1 p2 k3 distortion, units of the file).
 
 Qualisys facts (the ``pose2sim-demo`` calibration is one): each ``camera`` element has
-``transform`` = camera centre (x, y, z, mm) and rotation r11..r33 *camera-to-world*, with the
-camera looking along its -z axis (so y and z are flipped to get OpenCV's camera frame);
+``transform`` = camera centre (x, y, z, mm) and rotation r11..r33 *camera-to-world* (the nine
+numbers fill the matrix column by column), with the camera looking along its -z axis (so y and z are flipped to get OpenCV's camera frame);
 ``intrinsic`` holds focal lengths, principal point and distortion in 1/64 pixel units
 (distortion terms are plain numbers); the principal point is on the full sensor, so the
 ``fov_video`` left/top offsets are subtracted for video pixels.
@@ -82,8 +82,10 @@ def read_qualisys(path: str | Path) -> CameraRig:
             if elem is None:
                 raise CalibrationError(f"camera '{name}' has no <{tag}>", path=path, field=f"{where}.{tag}")
         centre = np.array([_float(tr, k, path, f"{where}.transform") for k in ("x", "y", "z")])
-        r_c2w = np.array([[_float(tr, f"r{a}{b}", path, f"{where}.transform") for b in (1, 2, 3)] for a in (1, 2, 3)])
-        r_c2w = r_c2w @ _QUALISYS_TO_OPENCV
+        r = np.array([[_float(tr, f"r{a}{b}", path, f"{where}.transform") for b in (1, 2, 3)] for a in (1, 2, 3)])
+        # r_ij fill the camera-to-world rotation column by column (checked on pose2sim-demo: read
+        # row by row, the four optical axes meet 8 m away from the rig and behind the cameras)
+        r_c2w = r.T @ _QUALISYS_TO_OPENCV
         R = r_c2w.T
         t = -R @ centre
         left, top = _float(fov, "left", path, f"{where}.fov_video"), _float(fov, "top", path, f"{where}.fov_video")

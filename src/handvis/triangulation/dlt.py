@@ -206,15 +206,16 @@ def _fast_gram(Q: np.ndarray) -> np.ndarray:
     return mats[:, :, _IU[0], _IU[1]].reshape(-1, 10)
 
 
-def _smallest_eigvec(m: np.ndarray, iterations: int = 1) -> tuple[np.ndarray, np.ndarray]:
+def _smallest_eigvec(m: np.ndarray, iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Smallest eigenvector of symmetric PSD 4x4 matrices given by their upper triangles m (10, b).
 
     Writes M = [[A, b], [b', c]] and the eigenvector as [y, 1]: then (A - l I) y = -b and
     l = c + b'y. Start at l = 0 (y = -A^-1 b, the least-squares point with X4 = 1, exact on
     noise-free data) and take Newton steps on g(l) = c + b'y(l) - l, whose derivative is
     -(1 + |y|^2). The first step is the Rayleigh quotient of [y0, 1]; convergence is quadratic.
-    Measured on 2 px noise (benchmarks/triangulation.py): 0 steps differ from the SVD's null
-    vector by ~1e-4 of the noise-induced error, 1 step by ~1e-6, 2 steps by ~1e-12. Every 3x3
+    Measured with 2 px noise on a 4-camera ring: 1 step differs from the SVD's null vector by
+    ~1e-5 of the noise-induced error, 2 steps by ~1e-11 (on noisier matrices 1 step can stay
+    ~1e-4 off, hence 2). Every 3x3
     solve is a closed-form (adjugate) solve over the whole batch. Returns y (3, b) (Euclidean coordinates) and
     sqrt(l / mu) (b,) where mu <= mu_min(A) <= lambda_2(M) (Cauchy interlacing), so the
     ratio is an upper bound on sigma4/sigma3 of the DLT matrix.
