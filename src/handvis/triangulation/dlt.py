@@ -304,6 +304,7 @@ def _triangulate_fast(u: np.ndarray, v: np.ndarray, w: np.ndarray, Pn: np.ndarra
     used = w > 0
     full = np.all(used, axis=0)
     partial = np.flatnonzero(~full)
+    full_all = len(partial) == 0
     if len(partial):
         Cr = (C - c0) / d                                                        # centres, rig-conditioned
         up = used[:, partial].astype(np.float64)                                 # (V, b)
@@ -347,18 +348,23 @@ def _triangulate_fast(u: np.ndarray, v: np.ndarray, w: np.ndarray, Pn: np.ndarra
             depth = Pn[:, 2, :3] @ X + Pn[:, 2, 3:4]
     angle = np.zeros(X.shape[1])
     if angles and V > 1:
-        # cos of the angle at X between the rays to C_i and C_j from |X|^2, X.C and C.C only
-        CC = C @ C.T
+        # cos of the angle at X between the rays to C_i and C_j from |X|^2, X.C and C.C only, in
+        # float32 (the angle is only compared with a threshold of ~1 degree; 0.02 degree resolution)
+        Xr = (X - c0[:, None]).astype(np.float32)                               # rig-centred
+        Cr = (C - c0).astype(np.float32)
+        CC = Cr @ Cr.T
         with np.errstate(invalid="ignore", divide="ignore"):
-            XC = C @ X                                                          # (V, B)
-            X2 = X[0] * X[0] + X[1] * X[1] + X[2] * X[2]
+            XC = Cr @ Xr                                                        # (V, B)
+            X2 = Xr[0] * Xr[0] + Xr[1] * Xr[1] + Xr[2] * Xr[2]
             rn = 1.0 / np.sqrt(X2 - 2.0 * XC + np.diag(CC)[:, None])            # 1 / |X - C_v|
-            cmin = np.ones(X.shape[1])
+            cmin = np.ones(X.shape[1], np.float32)
             for i in range(V):
                 for j in range(i + 1, V):
                     cos = (X2 - XC[i] - XC[j] + CC[i, j]) * (rn[i] * rn[j])
-                    np.minimum(cmin, np.where(used[i] & used[j], cos, 1.0), out=cmin)
-            angle = np.degrees(np.arccos(np.clip(cmin, -1.0, 1.0)))
+                    if not full_all:
+                        cos = np.where(used[i] & used[j], cos, np.float32(1.0))
+                    np.minimum(cmin, cos, out=cmin)
+            angle = np.degrees(np.arccos(np.clip(cmin, -1.0, 1.0))).astype(np.float64)
     return X, ratio, depth, angle
 
 
@@ -414,29 +420,33 @@ def _triangulate_fast_batch(pts: np.ndarray, w: np.ndarray, Pn: np.ndarray, pp: 
     """The "fast" method for shared projections: pts (*batch, V, J, 2), w (*batch, V, J) weights."""
     N = int(np.prod(batch)) if batch else 1
     B = N * J
-    # component-major (V, B) arrays, B = N * J in (frame, joint) order: every step below is a
-    # contiguous elementwise operation or a small matrix product
-    u = np.ascontiguousarray(np.moveaxis(pts[..., 0].reshape(N, V, J), 1, 0)).reshape(V, B)
-    v = np.ascontiguousarray(np.moveaxis(pts[..., 1].reshape(N, V, J), 1, 0)).reshape(V, B)
-    wv = np.ascontiguousarray(np.moveaxis(w.reshape(N, V, J), 1, 0)).reshape(V, B)
-    missing = ~(np.isfinite(u) & np.isfinite(v))
-    wv[missing] = 0.0
-    u[missing] = 0.0
-    v[missing] = 0.0
-    mx = wv.max(0)
-    with np.errstate(divide="ignore"):
-        wv *= np.where(mx > 0, 1.0 / mx, 0.0)
-    wv[wv <= min_weight] = 0.0
+    pts = pts.reshape(N, V, J, 2)
+    w = w.reshape(N, V, J)
     X_c, ratio_f = np.empty((3, B)), np.empty(B)
-    depth_c, angle_f = np.empty((V, B)), np.zeros(B)
-    step = max(1, int(chunk_size))
-    for s in range(0, B, step):
-        sl = slice(s, min(B, s + step))
-        X_c[:, sl], ratio_f[sl], depth_c[:, sl], angle_f[sl] = _triangulate_fast(
-            u[:, sl], v[:, sl], wv[:, sl], Pn, pp, C, scale, depth_reweight, min_angle_deg > 0)
-    used = wv > 0
-    behind = np.any(used & ~(depth_c > 0), axis=0)
-    return _finish(X_c.T, ratio_f, behind, angle_f, used.sum(0), batch, J, min_views, max_sv_ratio, min_angle_deg)
+    behind, angle_f = np.empty(B, bool), np.zeros(B)
+    num_views = np.empty(B, np.int64)
+    step = max(1, int(chunk_size) // J)                                          # frames per chunk
+    for n0 in range(0, N, step):
+        n1 = min(N, n0 + step)
+        sl = slice(n0 * J, n1 * J)
+        # component-major (V, b) arrays, b = frames x joints: gathered chunk by chunk (in cache),
+        # then every step is a contiguous elementwise operation or a small matrix product
+        u = np.moveaxis(pts[n0:n1, :, :, 0], 1, 0).reshape(V, -1)
+        v = np.moveaxis(pts[n0:n1, :, :, 1], 1, 0).reshape(V, -1)
+        wv = np.moveaxis(w[n0:n1], 1, 0).reshape(V, -1)
+        missing = ~(np.isfinite(u) & np.isfinite(v))
+        if missing.any():
+            u, v, wv = np.where(missing, 0.0, u), np.where(missing, 0.0, v), np.where(missing, 0.0, wv)
+        mx = wv.max(0)
+        with np.errstate(divide="ignore"):
+            wv = wv * np.where(mx > 0, 1.0 / mx, 0.0)
+        wv[wv <= min_weight] = 0.0
+        X_c[:, sl], ratio_f[sl], depth, angle_f[sl] = _triangulate_fast(
+            u, v, wv, Pn, pp, C, scale, depth_reweight, min_angle_deg > 0)
+        used = wv > 0
+        behind[sl] = np.any(used & ~(depth > 0), axis=0)
+        num_views[sl] = used.sum(0)
+    return _finish(X_c.T, ratio_f, behind, angle_f, num_views, batch, J, min_views, max_sv_ratio, min_angle_deg)
 
 
 def triangulate(points_2d: Any, cameras_or_projections: Any, weights: Any = None, *, min_views: int = 2,
