@@ -1,16 +1,28 @@
-"""Speed of handvis's batched weighted DLT against a per-point Python loop (measured in the same run).
+"""Speed and accuracy of handvis's triangulation core against a plain batched numpy SVD DLT
+(and aniposelib's CameraGroup.triangulate when it is installed), measured in the same run.
 
-    python benchmarks/triangulation.py [--points 10000 50000 200000] [--views 2 4 8 12] [--loop-points 5000]
+    python benchmarks/triangulation.py [--frames 23391] [--joints 21] [--views 4] [--repeat 3]
 
-Baseline: the way most libraries triangulate, one point at a time, building the (2V, 4)
-matrix and calling numpy's SVD. The loop is timed on --loop-points points and reported
-as points/s (it is linear in the number of points). aniposelib's CameraGroup.triangulate
-is added when aniposelib is importable (it is not installed by handvis: it pulls jax/numba).
-Accuracy columns: max |X - X_svd| of each method against handvis SVD, in mm.
+The default size is the H2O test split: 23,391 frames x 21 joints x 4 views. Rows:
+
+* handvis fast: ``handvis.triangulate(points, P, weights)`` with its defaults (method "fast": the
+  4x4 normal matrices from one matrix product, closed-form 3x3 solves and two Newton steps for
+  the smallest eigenvector), including every flag it returns (views, depth, ray angles,
+  degeneracy);
+* handvis svd: the same call with ``method="svd"``;
+* plain SVD: the (2V, 4) weighted DLT matrices of all points and one batched ``np.linalg.svd``,
+  no conditioning and no flags (what most code does);
+* aniposelib: ``CameraGroup.triangulate(points, undistort=True)`` (unweighted; not installed by
+  handvis: it pulls numba/jax).
+
+Accuracy on exact data: max |X - X_true| / max |X_true| (relative). On noisy data (2 px): mean
+3D error, and the largest difference to the plain SVD relative to that mean error.
+Set OMP_NUM_THREADS=1 on a shared machine; timings are the best of --repeat runs.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -19,23 +31,19 @@ from handvis.triangulation import CameraRig, triangulate
 from handvis.triangulation.simulate import ring_rig
 
 
-def loop_dlt(points: np.ndarray, P: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """points (V, N, 2), P (V, 3, 4), w (V, N) -> (N, 3): the per-point baseline."""
-    V, N, _ = points.shape
-    out = np.empty((N, 3))
-    for n in range(N):
-        A = np.empty((2 * V, 4))
-        for v in range(V):
-            u, y = points[v, n]
-            A[2 * v] = w[v, n] * (u * P[v, 2] - P[v, 0])
-            A[2 * v + 1] = w[v, n] * (y * P[v, 2] - P[v, 1])
-        X = np.linalg.svd(A)[2][-1]
-        out[n] = X[:3] / X[3]
-    return out
+def plain_svd(points: np.ndarray, P: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """points (F, V, J, 2), P (V, 3, 4), w (F, V, J) -> (F, J, 3): batched SVD of the raw DLT rows."""
+    F, V, J, _ = points.shape
+    x = np.moveaxis(points, 2, 1).reshape(-1, V, 2)
+    ww = np.moveaxis(w, 2, 1).reshape(-1, V)[..., None]
+    A = np.concatenate([(x[..., 0:1] * P[None, :, 2] - P[None, :, 0]) * ww,
+                        (x[..., 1:2] * P[None, :, 2] - P[None, :, 1]) * ww], axis=1)     # (B, 2V, 4)
+    Xh = np.linalg.svd(A)[2][:, -1]
+    return (Xh[:, :3] / Xh[:, 3:]).reshape(F, J, 3)
 
 
-def timed(fn, repeat: int = 1):
-    best = np.inf
+def best_of(fn, repeat: int):
+    best, out = np.inf, None
     for _ in range(repeat):
         t0 = time.perf_counter()
         out = fn()
@@ -45,53 +53,60 @@ def timed(fn, repeat: int = 1):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--points", type=int, nargs="+", default=[10_000, 50_000, 200_000])
-    ap.add_argument("--views", type=int, nargs="+", default=[2, 4, 8, 12])
-    ap.add_argument("--loop-points", type=int, default=3000)
+    ap.add_argument("--frames", type=int, default=23_391)
+    ap.add_argument("--joints", type=int, default=21)
+    ap.add_argument("--views", type=int, default=4)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--noise", type=float, default=2.0, help="pixel noise of the noisy run")
     args = ap.parse_args()
     try:
-        import aniposelib  # noqa: F401
         from aniposelib.cameras import Camera as ACamera, CameraGroup
-    except Exception:
+    except ImportError:
         CameraGroup = None
-        print("aniposelib not importable: skipping its column")
-
     rng = np.random.default_rng(0)
-    hdr = (f"{'V':>3} {'points':>8} | {'loop pts/s':>11} | {'svd pts/s':>11} {'x loop':>7} | {'eigh pts/s':>11} "
-           f"{'x loop':>7} | {'|eigh-svd| mm':>13} {'|loop-svd| mm':>13}")
+    K, R, t = ring_rig(rng, 1, args.views)
+    rig = CameraRig.from_matrices(K[0], R[0], t[0])
+    P = rig.projections()
+    F, J, V = args.frames, args.joints, args.views
+    X = rig.convergence_point() + rng.normal(0, 0.05, (F, J, 3))
+    exact = rig.project(X)                                                         # (F, V, J, 2)
+    noisy = exact + rng.normal(0, args.noise, exact.shape)
+    w = rng.uniform(0.05, 1.0, exact.shape[:-1])
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"{F} frames x {J} joints x {V} views = {F * J} points, weights U(0.05, 1); "
+          f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, load average {load:.1f}, "
+          f"{os.cpu_count()} CPUs")
+    methods = {"handvis fast": lambda p: triangulate(p, P, w).points_3d,
+               "handvis svd": lambda p: triangulate(p, P, w, method="svd").points_3d,
+               "plain SVD": lambda p: plain_svd(p, P, w)}
     if CameraGroup is not None:
-        hdr += f" | {'anipose pts/s':>13} {'|anip-svd| mm':>13}"
+        import cv2
+        group = CameraGroup([ACamera(matrix=c.K, rvec=cv2.Rodrigues(c.R)[0].ravel(), tvec=c.t, dist=np.zeros(5))
+                             for c in rig])
+        methods["aniposelib (unweighted)"] = lambda p: group.triangulate(
+            np.moveaxis(p, 1, 0).reshape(V, -1, 2), undistort=True).reshape(F, J, 3)
+    rows = {}
+    for name, fn in methods.items():
+        out_exact, t_exact = best_of(lambda: fn(exact), args.repeat)
+        out_noisy, _ = best_of(lambda: fn(noisy), 1)
+        rows[name] = (t_exact, out_exact, out_noisy)
+    ref_noisy = rows["plain SVD"][2]
+    t_plain = rows["plain SVD"][0]
+    err_plain = np.nanmean(np.linalg.norm(ref_noisy - X, axis=-1))
+    hdr = (f"{'method':<24} {'time (s)':>9} {'speed-up':>9} {'exact: max rel err':>19} "
+           f"{'noisy: mean err (mm)':>21} {'|X - plain SVD| / mean err':>27}")
     print(hdr)
     print("-" * len(hdr))
-    for V in args.views:
-        K, R, t = ring_rig(rng, 1, V)
-        rig = CameraRig.from_matrices(K[0], R[0], t[0])
-        P = rig.projections()
-        for N in args.points:
-            X = rng.normal(0, 0.05, (N, 3))
-            pts = rig.project(X[None])[0] + rng.normal(0, 2.0, (V, N, 2))  # (V, N, 2) = (V, J=N, 2)
-            w = rng.uniform(0.05, 1.0, (V, N))
-            res_svd, t_svd = timed(lambda: triangulate(pts, P, w, method="svd"))
-            res_eig, t_eig = timed(lambda: triangulate(pts, P, w, method="eigh"))
-            nl = min(N, args.loop_points)
-            X_loop, t_loop = timed(lambda: loop_dlt(pts[:, :nl], P, w[:, :nl]))
-            loop_rate = nl / t_loop
-            d_eig = np.nanmax(np.abs(res_eig.points_3d - res_svd.points_3d)) * 1000
-            # the loop uses raw P (no conditioning, no P normalisation): compare unweighted-equivalent scale
-            d_loop = np.nanmax(np.abs(X_loop - triangulate(pts[:, :nl], P, w[:, :nl]).points_3d)) * 1000
-            line = (f"{V:>3} {N:>8} | {loop_rate:>11.0f} | {N / t_svd:>11.0f} {N / t_svd / loop_rate:>6.0f}x | "
-                    f"{N / t_eig:>11.0f} {N / t_eig / loop_rate:>6.0f}x | {d_eig:>13.2e} {d_loop:>13.2e}")
-            if CameraGroup is not None:
-                cams = [ACamera(matrix=c.K, rvec=__import__("cv2").Rodrigues(c.R)[0].ravel(), tvec=c.t,
-                                dist=np.zeros(5)) for c in rig]
-                group = CameraGroup(cams)
-                # aniposelib triangulates normalised points with [R|t]; undistort=True maps pixels through K^-1.
-                Xa, t_a = timed(lambda: group.triangulate(pts, undistort=True))
-                ref_unw = triangulate(pts, P).points_3d
-                line += f" | {N / t_a:>13.0f} {np.nanmax(np.abs(Xa - ref_unw)) * 1000:>13.2e}"
-            print(line, flush=True)
-    print("\n|loop-svd| differs from 0 only by conditioning: the loop uses raw P; handvis normalises P's scale "
-          "and conditions the matrix (same weights, same w^2 normal equations).")
+    for name, (t_, ex, no) in rows.items():
+        rel = np.nanmax(np.abs(ex - X)) / np.abs(X).max()
+        err = np.nanmean(np.linalg.norm(no - X, axis=-1))
+        diff = np.nanmax(np.linalg.norm(no - ref_noisy, axis=-1)) / err_plain
+        print(f"{name:<24} {t_:>9.3f} {t_plain / t_:>8.1f}x {rel:>19.1e} {err * 1000:>21.4f} {diff:>27.1e}")
+    if CameraGroup is None:
+        print("aniposelib is not installed here (pip install aniposelib): no aniposelib row")
+    print("The weighted DLT minimises an algebraic error that depends on the world frame; handvis conditions "
+          "the world and the pixels, the plain SVD does not, so on noisy data they differ slightly: the last "
+          "column shows by how much, relative to the noise-induced error.")
 
 
 if __name__ == "__main__":
