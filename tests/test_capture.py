@@ -241,3 +241,19 @@ def test_real_clip_few_frames(tmp_path):
     again = detect_view(DEMO / "cam02.mp4", cache_dir=tmp_path, max_frames=3, progress=False)   # from the cache
     np.testing.assert_array_equal(again.hands, d.hands)
     assert rig[1].name == "cam02"
+
+
+def test_cli_help_and_bad_arguments(tmp_path, capsys):
+    from handvis.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["capture", "--help"])
+    text = capsys.readouterr().out
+    assert "example:" in text and "--offsets" in text and "--calibration" in text
+    vid = tmp_path / "a.mp4"
+    vid.write_bytes(b"")
+    assert main(["capture", str(vid), str(vid), "--calibration", str(tmp_path / "none.toml"),
+                 "--offsets", "0,1,2"]) == 2
+    assert "--offsets" in capsys.readouterr().err
+    assert main(["capture", str(vid), str(tmp_path / "missing.mp4"), "--calibration", "x.toml"]) == 2
+    assert "missing.mp4" in capsys.readouterr().err

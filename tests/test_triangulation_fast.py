@@ -180,3 +180,12 @@ def test_toml_json_and_yaml_readers_round_trip(tmp_path):
     (tmp_path / "m.json").write_text(json.dumps({"cameras": [{"name": "a", "K": np.eye(3).tolist()}]}))
     with pytest.raises(CalibrationError, match="cameras\\[0\\].R"):
         read_opencv(tmp_path / "m.json")
+
+
+def test_cli_simulate_without_out_writes_a_default_folder(tmp_path, monkeypatch, capsys):
+    from handvis.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["triangulate", "--simulate", "20", "--views", "3", "--auc", "0.9", "--no-plot"]) == 0
+    assert (tmp_path / "triangulation" / "triangulation.json").is_file()
+    assert "wrote to triangulation/" in capsys.readouterr().out

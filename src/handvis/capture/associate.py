@@ -53,7 +53,7 @@ def _median_err(X: np.ndarray, P: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 def associate(cands: np.ndarray, vis: np.ndarray, looks_right: np.ndarray, projections: np.ndarray, *,
               body_wrists: np.ndarray | None = None, scale: float = float("nan"), pair_px: float = 20.0,
-              add_px: float = 25.0, gate: float = 0.8) -> Association:
+              add_px: float = 25.0, gate: float = 1.5) -> Association:
     """Associate hand candidates across views, frame by frame.
 
     cands (F, V, K, 21, 2) undistorted px (NaN rows = no candidate); vis (F, V, K, 21) visibility;

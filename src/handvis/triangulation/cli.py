@@ -14,7 +14,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "and write triangulation.csv/.json/.md and a box plot. Inputs: a predictions NPZ with cameras, "
         "a dataset with --dataset/--root/--predictions, or the synthetic benchmark with --simulate N.")
     parser.add_argument("predictions_npz", nargs="?", help="predictions NPZ (handvis-multiview format) with cameras")
-    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--out", default="triangulation", help="output folder (default: ./triangulation)")
     parser.add_argument("--dataset", choices=("dexycb", "ho3d", "h2o", "multiview"),
                         help="read cameras and ground truth from this dataset")
     parser.add_argument("--root", help="dataset root (for multiview: the scene folder)")
@@ -54,5 +54,5 @@ def run(args: argparse.Namespace) -> int:
         comps = [study.run_predictions(args.predictions_npz, **kw)]
     paths = study.write_outputs(comps, args.out, plot=not args.no_plot, params={k: v for k, v in vars(args).items() if not k.startswith("_")})
     print(open(paths["md"]).read())
-    print("wrote " + ", ".join(str(p) for p in paths.values()))
+    print(f"wrote to {args.out}/: " + ", ".join(str(p) for p in paths.values()))
     return 0
