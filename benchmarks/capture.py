@@ -50,7 +50,7 @@ def plain_detections(video: Path, cache: Path, max_frames: int | None) -> np.nda
 
     hands = mp.solutions.hands.Hands(static_image_mode=False, max_num_hands=2, model_complexity=1,
                                      min_detection_confidence=0.3)
-    out, scores = [], []
+    out = []
     for _, frame in tqdm(read_frames(video, max_frames=max_frames, strict=False), desc=f"plain {video.name}",
                          unit="frame"):
         h, w = frame.shape[:2]
