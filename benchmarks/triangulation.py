@@ -17,7 +17,7 @@ The default size is the H2O test split: 23,391 frames x 21 joints x 4 views. Row
 
 Accuracy on exact data: max |X - X_true| / max |X_true| (relative). On noisy data (2 px): mean
 3D error, and the largest difference to the plain SVD relative to that mean error.
-Set OMP_NUM_THREADS=1 on a shared machine; timings are the best of --repeat runs.
+Set OMP_NUM_THREADS=1 on a shared machine; timings are the best of --repeat interleaved rounds.
 """
 from __future__ import annotations
 
@@ -40,15 +40,6 @@ def plain_svd(points: np.ndarray, P: np.ndarray, w: np.ndarray) -> np.ndarray:
                         (x[..., 1:2] * P[None, :, 2] - P[None, :, 1]) * ww], axis=1)     # (B, 2V, 4)
     Xh = np.linalg.svd(A)[2][:, -1]
     return (Xh[:, :3] / Xh[:, 3:]).reshape(F, J, 3)
-
-
-def best_of(fn, repeat: int):
-    best, out = np.inf, None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return out, best
 
 
 def main() -> None:
@@ -85,11 +76,16 @@ def main() -> None:
                              for c in rig])
         methods["aniposelib (unweighted)"] = lambda p: group.triangulate(
             np.moveaxis(p, 1, 0).reshape(V, -1, 2), undistort=True).reshape(F, J, 3)
-    rows = {}
-    for name, fn in methods.items():
-        out_exact, t_exact = best_of(lambda: fn(exact), args.repeat)
-        out_noisy, _ = best_of(lambda: fn(noisy), 1)
-        rows[name] = (t_exact, out_exact, out_noisy)
+    # interleaved (every method once per round, best of the rounds) so that a change of the
+    # machine's load during the run hits every method alike
+    best = {name: np.inf for name in methods}
+    outs = {}
+    for _ in range(args.repeat):
+        for name, fn in methods.items():
+            t0 = time.perf_counter()
+            outs[name] = fn(exact)
+            best[name] = min(best[name], time.perf_counter() - t0)
+    rows = {name: (best[name], outs[name], fn(noisy)) for name, fn in methods.items()}
     ref_noisy = rows["plain SVD"][2]
     t_plain = rows["plain SVD"][0]
     err_plain = np.nanmean(np.linalg.norm(ref_noisy - X, axis=-1))
