@@ -6,7 +6,7 @@
 The default size is the H2O test split: 23,391 frames x 21 joints x 4 views. Rows:
 
 * handvis fast: ``handvis.triangulate(points, P, weights)`` with its defaults (method "fast": the
-  4x4 normal matrices from one matrix product, closed-form 3x3 solves and two Newton steps for
+  4x4 normal matrices from one matrix product, closed-form 3x3 solves and two inverse-iteration steps for
   the smallest eigenvector), including every flag it returns (views, depth, ray angles,
   degeneracy);
 * handvis svd: the same call with ``method="svd"``;

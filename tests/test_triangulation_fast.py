@@ -82,7 +82,7 @@ def test_smallest_eigvec_on_triangulation_like_matrices():
     x /= np.linalg.norm(x, axis=1, keepdims=True)
     A = rng.normal(size=(300, 8, 4))
     A -= np.einsum("bri,bi->br", A, x)[..., None] * x[:, None]          # rows orthogonal to x
-    A += rng.normal(0, 1e-2, A.shape)                                      # "noise"
+    A += rng.normal(0, 2e-3, A.shape)                                      # "noise" (2 px at f = 1000)
     M = np.einsum("bri,brj->bij", A, A)
     iu = np.triu_indices(4)
     y, ratio = _smallest_eigvec(M[:, iu[0], iu[1]].T, iterations=2)

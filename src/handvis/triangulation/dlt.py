@@ -209,53 +209,47 @@ def _fast_gram(Q: np.ndarray) -> np.ndarray:
 def _smallest_eigvec(m: np.ndarray, iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Smallest eigenvector of symmetric PSD 4x4 matrices given by their upper triangles m (10, b).
 
-    Writes M = [[A, b], [b', c]] and the eigenvector as [y, 1]: then (A - l I) y = -b and
-    l = c + b'y. Start at l = 0 (y = -A^-1 b, the least-squares point with X4 = 1, exact on
-    noise-free data) and take Newton steps on g(l) = c + b'y(l) - l, whose derivative is
-    -(1 + |y|^2). The first step is the Rayleigh quotient of [y0, 1]; convergence is quadratic.
-    Measured with 2 px noise on a 4-camera ring: 1 step differs from the SVD's null vector by
-    ~1e-5 of the noise-induced error, 2 steps by ~1e-11 (on noisier matrices 1 step can stay
-    ~1e-4 off, hence 2). Every 3x3
-    solve is a closed-form (adjugate) solve over the whole batch. Returns y (3, b) (Euclidean coordinates) and
-    sqrt(l / mu) (b,) where mu <= mu_min(A) <= lambda_2(M) (Cauchy interlacing), so the
-    ratio is an upper bound on sigma4/sigma3 of the DLT matrix.
+    Writes M = [[A, b], [b', c]] and the eigenvector as [y, 1]. The start y0 = -A^-1 b is the
+    least-squares point with X4 = 1 (exact on noise-free data). Then inverse iteration with M,
+    whose inverse follows from A^-1 and the Schur complement s = c + b'y0 (block inverse):
+    ``y <- y0 + s A^-1 y / (1 + y0'y)``. Each step shrinks the error by lambda_1/lambda_2 of M,
+    ~1e-5 or less for triangulation, so two steps agree with the SVD's null vector to ~1e-12.
+    Every solve is a closed-form (adjugate) 3x3 solve over the whole batch. Returns y (3, b)
+    (Euclidean coordinates) and sqrt(l / mu) (b,), with l = s / (1 + |y0|^2) >= lambda_1 (the
+    Rayleigh quotient of [y0, 1]) and mu <= mu_min(A) <= lambda_2(M) (Cauchy interlacing): an
+    upper bound on sigma4/sigma3 of the DLT matrix.
     """
     a00, a01, a02, b0, a11, a12, b1, a22, b2, c = m
-    # cofactors of A (unshifted)
+    # cofactors (adjugate) of A
     k00, k11, k22 = a11 * a22 - a12 * a12, a00 * a22 - a02 * a02, a00 * a11 - a01 * a01
     k01, k02, k12 = a02 * a12 - a01 * a22, a01 * a12 - a02 * a11, a01 * a02 - a00 * a12
-    det_a = a00 * k00 + a01 * k01 + a02 * k02
-
-    def solve(lam: np.ndarray | None) -> np.ndarray:
-        if lam is None:  # no shift: the cofactors above
-            c00, c11, c22, c01, c02, c12, det = k00, k11, k22, k01, k02, k12, det_a
-        else:
-            d0, d1, d2 = a00 - lam, a11 - lam, a22 - lam
-            c01, c02, c12 = k01 + lam * a01, k02 + lam * a02, k12 + lam * a12
-            c00, c11, c22 = d1 * d2 - a12 * a12, d0 * d2 - a02 * a02, d0 * d1 - a01 * a01
-            det = d0 * c00 + a01 * c01 + a02 * c02
-        inv = -1.0 / det
-        return np.stack([(c00 * b0 + c01 * b1 + c02 * b2) * inv, (c01 * b0 + c11 * b1 + c12 * b2) * inv,
-                         (c02 * b0 + c12 * b1 + c22 * b2) * inv])
-
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        y = solve(None)
-        lam = 0.0
+        det_a = a00 * k00 + a01 * k01 + a02 * k02
+        inv = 1.0 / det_a
+
+        def solve(p0, p1, p2):  # A^-1 p
+            return ((k00 * p0 + k01 * p1 + k02 * p2) * inv, (k01 * p0 + k11 * p1 + k12 * p2) * inv,
+                    (k02 * p0 + k12 * p1 + k22 * p2) * inv)
+
+        y00, y01, y02 = solve(-b0, -b1, -b2)
+        schur = c + b0 * y00 + b1 * y01 + b2 * y02
+        n0 = 1.0 + y00 * y00 + y01 * y01 + y02 * y02
+        y0, y1, y2 = y00, y01, y02
         for _ in range(int(iterations)):
-            g = c + b0 * y[0] + b1 * y[1] + b2 * y[2] - lam
-            lam = lam + g / (1.0 + y[0] * y[0] + y[1] * y[1] + y[2] * y[2])
-            y = solve(lam)
-        lam = np.maximum(lam, 0.0)
+            z0, z1, z2 = solve(y0, y1, y2)
+            f = schur / (1.0 + y00 * y0 + y01 * y1 + y02 * y2)
+            y0, y1, y2 = y00 + f * z0, y01 + f * z1, y02 + f * z2
+        lam = np.maximum(schur, 0.0) / n0
         # mu_min(A): Newton on the characteristic cubic from mu = det / s2 (<= mu_min, harmonic
         # bound). The cubic is concave and increasing left of its first root, so every step stays
         # below mu_min: the ratio stays an upper bound.
         tr, s2 = a00 + a11 + a22, k00 + k11 + k22
         mu = det_a / s2
         for _ in range(2):
-            f = ((mu - tr) * mu + s2) * mu - det_a
-            mu = mu - f / ((3.0 * mu - 2.0 * tr) * mu + s2)
+            fm = ((mu - tr) * mu + s2) * mu - det_a
+            mu = mu - fm / ((3.0 * mu - 2.0 * tr) * mu + s2)
         ratio = np.sqrt(lam / mu)
-    return y, np.where(np.isfinite(ratio), np.minimum(ratio, 1.0), 1.0)
+    return np.stack([y0, y1, y2]), np.where(np.isfinite(ratio), np.minimum(ratio, 1.0), 1.0)
 
 
 def _similarity(m: np.ndarray, c: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -461,7 +455,7 @@ def triangulate(points_2d: Any, cameras_or_projections: Any, weights: Any = None
     weights (..., V, J) per view and joint, or (..., V) per view; None = all ones.
     min_views: fewer usable views -> NaN and ``too_few_views``. method: "fast" (default: the
     4x4 normal matrices of all points from one matrix product, then the smallest eigenvector
-    by closed-form 3x3 solves and two Newton steps, see :func:`_smallest_eigvec`; the world is
+    by closed-form 3x3 solves and two inverse-iteration steps, see :func:`_smallest_eigvec`; the world is
     conditioned once for the whole rig; per-frame projections use "eigh"), "svd" (SVD of the
     (2V, 4) matrix, world conditioned per point) or "eigh" (numpy eigh of the 4x4 normal
     matrix). All three give the same point to ~1e-12 relative on exact data and the same
