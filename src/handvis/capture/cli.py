@@ -43,6 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overlay-scale", type=float, default=0.5, help="size of the overlay videos (default 0.5)")
     parser.add_argument("--no-plot", action="store_true", help="skip errors.png")
     parser.add_argument("--max-frames", type=int, help="only the first N frames of each video")
+    parser.add_argument("--workers", type=int, help="processes detecting views in parallel (default 2 on >= 2 CPUs)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -62,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
     result = run_capture(args.videos, args.calibration, out, offsets=offsets, max_offset=args.max_offset,
                          filter=args.filter, cutoff_hz=args.cutoff, ransac_px=args.ransac_px,
                          max_frames=args.max_frames, progress=not args.quiet, overlays=not args.no_overlays,
-                         plot=not args.no_plot, overlay_scale=args.overlay_scale, units=args.units)
+                         plot=not args.no_plot, overlay_scale=args.overlay_scale, units=args.units,
+                         workers=args.workers)
     print(summary_table(result))
     print(f"wrote {out}/hands3d.npz, hands3d.trc, summary.md/json"
           + ("" if args.no_plot else ", errors.png")

@@ -88,8 +88,11 @@ def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRi
                 cutoff_hz: float = 8.0, ransac_px: float = 15.0, pair_px: float = 20.0, add_px: float = 25.0,
                 max_frames: int | None = None, progress: bool = True, pipeline: Any = None,
                 write: bool = True, overlays: bool = True, plot: bool = True, overlay_scale: float = 0.5,
-                units: str | None = None, log=print) -> CaptureResult:
+                units: str | None = None, workers: int | None = None, log=print) -> CaptureResult:
     """3D hands from synchronised videos. ``offsets`` None = estimate them (see :mod:`.sync`).
+
+    workers: processes detecting views in parallel (default: 2 where there are >= 2 CPUs; each
+    view is independent until synchronisation). A given ``pipeline`` runs in this process.
 
     out_dir: where the outputs (and the per-view detection cache, ``cache/``) go; None with
     ``write=False`` runs in memory. The remaining options are those of ``handvis capture``.
@@ -107,15 +110,11 @@ def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRi
     rig_all = calibration if isinstance(calibration, CameraRig) else load_calibration(calibration)
     order = match_cameras(videos, rig_all)
     rig = rig_all.subset(order)
-    V = len(videos)
     out = Path(out_dir) if out_dir is not None else None
     cache = out / "cache" if (out is not None and write) else None
 
     t0 = time.perf_counter()
-    dets: list[ViewDetections] = []
-    for v, video in enumerate(videos):
-        dets.append(detect_view(video, cache_dir=cache, max_frames=max_frames, pipeline=pipeline, progress=progress,
-                                desc=f"detect {rig[v].name} ({v + 1}/{V})"))
+    dets = _detect_all(videos, [c.name for c in rig], cache, max_frames, pipeline, progress, workers)
     timings["detection"] = time.perf_counter() - t0
     result = reconstruct(dets, rig, offsets=offsets, max_offset=max_offset, filter=filter, cutoff_hz=cutoff_hz,
                          ransac_px=ransac_px, pair_px=pair_px, add_px=add_px, units=units, log=log)
@@ -128,6 +127,43 @@ def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRi
         result.timings["outputs"] = time.perf_counter() - t0
     result.timings["total"] = time.perf_counter() - t_start
     return result
+
+
+def _detect_one(video: Path, cache: Path | None, max_frames: int | None) -> ViewDetections:
+    import os
+
+    os.environ.setdefault("GLOG_minloglevel", "2")
+    import torch
+
+    torch.set_num_threads(1)
+    return detect_view(video, cache_dir=cache, max_frames=max_frames, progress=False)
+
+
+def _detect_all(videos: list[Path], names: list[str], cache: Path | None, max_frames: int | None, pipeline: Any,
+                progress: bool, workers: int | None) -> list[ViewDetections]:
+    """Detections of every view, in parallel processes when ``workers`` > 1 (views are independent)."""
+    import os
+
+    V = len(videos)
+    if workers is None:
+        workers = min(2, os.cpu_count() or 1, V)
+    if workers <= 1 or pipeline is not None:
+        return [detect_view(video, cache_dir=cache, max_frames=max_frames, pipeline=pipeline, progress=progress,
+                            desc=f"detect {names[v]} ({v + 1}/{V})") for v, video in enumerate(videos)]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tqdm import tqdm
+
+    out: list[ViewDetections | None] = [None] * V
+    ctx = multiprocessing.get_context("spawn")  # fresh interpreters: MediaPipe and torch do not like fork
+    with ProcessPoolExecutor(max_workers=int(workers), mp_context=ctx) as pool:
+        futures = {pool.submit(_detect_one, video, cache, max_frames): v for v, video in enumerate(videos)}
+        from concurrent.futures import as_completed
+        for fut in tqdm(as_completed(futures), total=V, desc=f"detect {V} views ({workers} processes)", unit="view",
+                        disable=None if progress else True):
+            out[futures[fut]] = fut.result()
+    return out  # type: ignore[return-value]
 
 
 def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequence[int] | None = None,

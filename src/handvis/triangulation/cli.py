@@ -24,7 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--auc", type=float, nargs="+", default=[0.67, 0.8, 0.94, 1.0],
                         help="visibility AUCs of the synthetic settings")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--method", choices=("svd", "eigh"), default="svd")
+    parser.add_argument("--method", choices=("svd", "eigh", "fast"), default="svd",
+                        help="DLT solver (default svd; fast = closed-form normal equations, same points)")
     parser.add_argument("--depth-reweight", action="store_true", help="second DLT pass with rows / depth")
     parser.add_argument("--min-views", type=int, default=2)
     parser.add_argument("--occluded-weight", type=float, default=0.02, help="oracle weight of occluded joints")
