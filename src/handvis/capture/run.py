@@ -116,6 +116,7 @@ def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRi
     t0 = time.perf_counter()
     dets = _detect_all(videos, [c.name for c in rig], cache, max_frames, pipeline, progress, workers)
     timings["detection"] = time.perf_counter() - t0
+    rig = _fit_to_videos(rig, dets, log)  # the overlays below need the same cameras as reconstruct
     result = reconstruct(dets, rig, offsets=offsets, max_offset=max_offset, filter=filter, cutoff_hz=cutoff_hz,
                          ransac_px=ransac_px, pair_px=pair_px, add_px=add_px, units=units, log=log)
     result.timings = {**timings, **result.timings}
@@ -127,6 +128,35 @@ def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRi
         result.timings["outputs"] = time.perf_counter() - t0
     result.timings["total"] = time.perf_counter() - t_start
     return result
+
+
+def _fit_to_videos(rig: CameraRig, dets: Sequence[ViewDetections], log) -> CameraRig:
+    """Cameras whose video is a few pixels smaller than the calibrated image: a centred crop.
+
+    pose2sim-demo's cam01/cam02 videos are 1080 wide for a 1088-wide calibration; shifting their
+    principal points by the half difference (4 px) lowers the leave-one-view-out error of the
+    hands (13.1 -> 12.7 px median), so that is what a small difference is taken to mean. A
+    difference of more than 16 px is an error.
+    """
+    from handvis.triangulation.cameras import Camera
+
+    cams = []
+    for cam, d in zip(rig, dets):
+        if cam.width is None or (cam.width, cam.height) == (d.width, d.height):
+            cams.append(cam)
+            continue
+        dw, dh = cam.width - d.width, cam.height - d.height
+        if abs(dw) > 16 or abs(dh) > 16:
+            raise CalibrationError(f"camera '{cam.name}' is calibrated for {cam.width}x{cam.height} but "
+                                   f"its video is {d.width}x{d.height}", field="size")
+        K = cam.K.copy()
+        K[0, 2] -= dw / 2.0
+        K[1, 2] -= dh / 2.0
+        log(f"camera {cam.name}: video {d.width}x{d.height}, calibrated {cam.width}x{cam.height}: taken as a "
+            f"centred crop (principal point moved by {-dw / 2:+g}, {-dh / 2:+g} px)")
+        cams.append(Camera(K, cam.R, cam.t, cam.dist, width=d.width, height=d.height, name=cam.name,
+                           source=cam.source))
+    return CameraRig(cams)
 
 
 def _detect_one(video: Path, cache: Path | None, max_frames: int | None) -> ViewDetections:
@@ -178,11 +208,7 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
     V = len(dets)
     if V != len(rig):
         raise ConfigError(f"{V} views of detections for {len(rig)} cameras", field="cameras")
-    for v, d in enumerate(dets):
-        cam = rig[v]
-        if cam.width is not None and (abs(cam.width - d.width) > 16 or abs(cam.height - d.height) > 16):
-            raise CalibrationError(f"camera '{cam.name}' is calibrated for {cam.width}x{cam.height} but "
-                                   f"its video is {d.width}x{d.height}", field="size")
+    rig = _fit_to_videos(rig, dets, log)
 
     t0 = time.perf_counter()
     P = rig.projections()
