@@ -147,6 +147,20 @@ def _dedupe(cands: list[tuple[np.ndarray, float, bool]]) -> list[tuple[np.ndarra
     return keep[:MAX_CANDIDATES]
 
 
+def _settings(crop_size: int = 256, min_crop: float = 96.0, pose_scale: float = 0.5, max_frames: int | None = None,
+              min_detection: float = 0.2, min_tracking: float = 0.3) -> dict:
+    """What the cached detections depend on (besides the video)."""
+    return {"crop": crop_size, "min_crop": min_crop, "pose_scale": pose_scale, "max_frames": max_frames,
+            "min_detection": min_detection, "min_tracking": min_tracking, "version": 2}
+
+
+def load_cached(video: str | Path, cache_dir: str | Path, max_frames: int | None = None) -> "ViewDetections | None":
+    """The cached detections of ``video`` made with detect_view's default settings, or None."""
+    video = Path(video)
+    path = Path(cache_dir) / f"{video.stem}.npz"
+    return ViewDetections.load(path, _cache_key(video, _settings(max_frames=max_frames))) if path.is_file() else None
+
+
 class _TrackingHands:
     """MediaPipe Hands (tracking mode, one hand) -> [Detection] through the pipeline detector's own
     conversion (``detection_from_landmarks``), with MediaPipe's tracking threshold exposed."""
@@ -193,8 +207,7 @@ def detect_view(video: str | Path, *, cache_dir: str | Path | None = None, crop_
 
     video = Path(video)
     info = video_info(video)
-    settings = {"crop": crop_size, "min_crop": min_crop, "pose_scale": pose_scale, "max_frames": max_frames,
-                "min_detection": min_detection, "min_tracking": min_tracking, "version": 2}
+    settings = _settings(crop_size, min_crop, pose_scale, max_frames, min_detection, min_tracking)
     cache_path = None
     if cache_dir is not None:
         cache_path = Path(cache_dir) / f"{video.stem}.npz"

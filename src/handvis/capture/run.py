@@ -185,12 +185,19 @@ def _detect_all(videos: list[Path], names: list[str], cache: Path | None, max_fr
 
     from tqdm import tqdm
 
-    out: list[ViewDetections | None] = [None] * V
+    from .detect import load_cached
+
+    out: list[ViewDetections | None] = [load_cached(v, cache, max_frames) if cache is not None else None
+                                        for v in videos]
+    todo = [v for v in range(V) if out[v] is None]
+    if not todo:
+        return out  # type: ignore[return-value]
     ctx = multiprocessing.get_context("spawn")  # fresh interpreters: MediaPipe and torch do not like fork
-    with ProcessPoolExecutor(max_workers=int(workers), mp_context=ctx) as pool:
-        futures = {pool.submit(_detect_one, video, cache, max_frames): v for v, video in enumerate(videos)}
+    with ProcessPoolExecutor(max_workers=min(int(workers), len(todo)), mp_context=ctx) as pool:
+        futures = {pool.submit(_detect_one, videos[v], cache, max_frames): v for v in todo}
         from concurrent.futures import as_completed
-        for fut in tqdm(as_completed(futures), total=V, desc=f"detect {V} views ({workers} processes)", unit="view",
+        for fut in tqdm(as_completed(futures), total=len(todo), desc=f"detect {len(todo)} views ({workers} processes)",
+                        unit="view",
                         disable=None if progress else True):
             out[futures[fut]] = fut.result()
     return out  # type: ignore[return-value]
