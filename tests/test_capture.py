@@ -257,3 +257,20 @@ def test_cli_help_and_bad_arguments(tmp_path, capsys):
     assert "--offsets" in capsys.readouterr().err
     assert main(["capture", str(vid), str(tmp_path / "missing.mp4"), "--calibration", "x.toml"]) == 2
     assert "missing.mp4" in capsys.readouterr().err
+
+
+def test_body_sides_fixed_by_geometry_and_anatomy(world):
+    from handvis.capture.body import SWAP, triangulate_body
+
+    rig, body, hands = world
+    dets, _ = detections(rig, body, hands, seed=6)
+    b2d = np.stack([d.body for d in dets], 1)                       # (F, V, 33, 2)
+    bv = np.stack([d.body_vis for d in dets], 1)
+    b2d[:, 2] = b2d[:, 2][:, SWAP]                                   # view 2 mixes up left and right
+    res = triangulate_body(b2d, bv, rig.projections())
+    assert res.swapped[:, 2].all() and not res.swapped[:, [0, 1, 3]].any()
+    np.testing.assert_allclose(res.wrist("left"), body[:, 15], atol=0.01)
+    # every view swapped: geometry alone cannot tell, the nose in front of up x right does
+    res = triangulate_body(np.stack([d.body for d in dets], 1)[:, :, SWAP], bv, rig.projections())
+    assert res.swapped.all()
+    np.testing.assert_allclose(res.wrist("right"), body[:, 16], atol=0.01)
