@@ -277,7 +277,10 @@ class CameraRig:
         Cameras come in aniposelib's order (table names sorted as strings); ``[c.name for c in rig]``
         lists them.
         """
-        import tomllib
+        try:
+            import tomllib
+        except ImportError:  # Python 3.10
+            import tomli as tomllib  # type: ignore[no-redef]
 
         path = Path(path)
         try:
