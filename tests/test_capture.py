@@ -274,3 +274,16 @@ def test_body_sides_fixed_by_geometry_and_anatomy(world):
     res = triangulate_body(np.stack([d.body for d in dets], 1)[:, :, SWAP], bv, rig.projections())
     assert res.swapped.all()
     np.testing.assert_allclose(res.wrist("right"), body[:, 16], atol=0.01)
+
+
+def test_unclear_sync_refined_by_leave_one_out(world):
+    from handvis.capture.run import _refine_unclear
+    from handvis.capture.sync import SyncResult
+
+    rig, body, hands = world
+    dets, _ = detections(rig, body, hands, offsets=(0, 2, 0, 0), seed=7, false=0.0)
+    unclear = SyncResult(offsets=np.array([0, 0, 0, 0]), shifts=np.arange(-3, 4), costs=np.ones((4, 7)),
+                         clarity=np.array([np.inf, 1.0, 3.0, 3.0]), reference=0)
+    logs = []
+    off = _refine_unclear(dets, rig, unclear, unclear.offsets, log=logs.append)
+    assert off.tolist() == [0, 2, 0, 0] and logs and "cam02" in logs[0]     # only the unclear view moved

@@ -203,6 +203,35 @@ def _detect_all(videos: list[Path], names: list[str], cache: Path | None, max_fr
     return out  # type: ignore[return-value]
 
 
+def _refine_unclear(dets, rig, sync: SyncResult, off: np.ndarray, *, radius: int = 3, min_clarity: float = 1.5,
+                    log=print, **kw) -> np.ndarray:
+    """For views whose sync minimum is unclear, the offset (within ``radius``) that minimises the
+    leave-one-view-out median of the whole reconstruction (association, robust triangulation):
+    how well the other views predict each view is what goes wrong when a view is out of step."""
+    off = np.asarray(off, int).copy()
+    for v in range(len(off)):
+        if v == sync.reference or not sync.clarity[v] < min_clarity:
+            continue
+        scores = {}
+        for d in range(-radius, radius + 1):
+            trial = off.copy()
+            trial[v] += d
+            trial -= trial.min()
+            try:
+                r = reconstruct(dets, rig, offsets=trial, filter="none", log=lambda *_: None, **kw)
+            except ConfigError:  # no common frame left
+                continue
+            scores[d] = r.figures["leave_one_out_median_px"]
+        finite = {d: e for d, e in scores.items() if np.isfinite(e)}
+        if finite:
+            best = min(finite, key=finite.get)
+            off[v] += best
+            off -= off.min()
+            log(f"{rig[v].name}: unclear minimum, offset {off[v]} gives the lowest leave-one-view-out median "
+                f"({finite[best]:.2f} px; " + ", ".join(f"{d:+d}: {e:.2f}" for d, e in sorted(finite.items())) + ")")
+    return off
+
+
 def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequence[int] | None = None,
                 max_offset: int = 10, filter: str = "butterworth", cutoff_hz: float = 8.0, ransac_px: float = 15.0,
                 pair_px: float = 20.0, add_px: float = 25.0, units: str | None = None, log=print) -> CaptureResult:
@@ -230,6 +259,8 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
                                     max_offset=max_offset)
         off = sync.offsets
         log(sync.describe(rig.names))
+        off = _refine_unclear(dets, rig, sync, off, pair_px=pair_px, add_px=add_px, ransac_px=ransac_px, log=log)
+        sync.offsets = off
     else:
         off = np.asarray(offsets, int)
         if len(off) != V:

@@ -10,7 +10,10 @@ right shift the views see the same instant, so the error drops sharply.
 ``estimate_offsets_hands`` does the same with hand candidates, whose identity across views is
 not known yet: per frame, the pair of candidates (one per view) that triangulates best is
 taken. Hands move faster and their keypoints are sharper than the body's, so their minimum
-is much clearer (body landmarks of pose2sim-demo: 15 px at every shift within 1-2 frames). ``clarity`` is the
+is much clearer (body landmarks of pose2sim-demo: 15 px at every shift within 1-2 frames).
+Where a view's minimum is still unclear (clarity < 1.5), ``handvis.capture.run`` tries the
+offsets around it with the whole reconstruction and keeps the one with the lowest
+leave-one-view-out error (on pose2sim-demo: cam03, 2 -> 4). ``clarity`` is the
 second-lowest cost away from the best (more than one frame off) divided by the best: 1 means
 no preference, the demo's views give 2-5.
 """
