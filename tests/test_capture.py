@@ -285,5 +285,5 @@ def test_unclear_sync_refined_by_leave_one_out(world):
     unclear = SyncResult(offsets=np.array([0, 0, 0, 0]), shifts=np.arange(-3, 4), costs=np.ones((4, 7)),
                          clarity=np.array([np.inf, 1.0, 3.0, 3.0]), reference=0)
     logs = []
-    off = _refine_unclear(dets, rig, unclear, unclear.offsets, log=logs.append)
+    off = _refine_unclear(dets, rig, unclear, unclear.offsets, radius=2, log=logs.append)
     assert off.tolist() == [0, 2, 0, 0] and logs and "cam02" in logs[0]     # only the unclear view moved
