@@ -249,7 +249,7 @@ def test_cli_help_and_bad_arguments(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["capture", "--help"])
     text = capsys.readouterr().out
-    assert "example:" in text and "--offsets" in text and "--calibration" in text
+    assert "examples:" in text and "--offsets" in text and "--calibration" in text
     vid = tmp_path / "a.mp4"
     vid.write_bytes(b"")
     assert main(["capture", str(vid), str(vid), "--calibration", str(tmp_path / "none.toml"),

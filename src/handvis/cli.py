@@ -40,7 +40,7 @@ EXAMPLES: dict[str, str] = {
   handvis predict hand.jpg --detector whole      # the image is one hand crop
   handvis predict clip.mp4 --smoothing 0.5 --resume
   handvis predict imgs/ --boxes boxes.json --model wilor --device cuda --dtype bf16""",
-    "train": """  handvis train configs/synth.yaml
+    "train": """  handvis train lite data.root=synth_data        # the embedded default model
   handvis train table1/ours data.root=/data/HInt
   handvis train defaults data.root=/data/HInt train.epochs=10 --seeds 0""",
     "evaluate": """  handvis evaluate runs/ours/seed0 runs/ours/seed1 --root /data/HInt --out runs/ours/eval
@@ -57,9 +57,12 @@ EXAMPLES: dict[str, str] = {
   handvis convert best.pt --out models/hvd-wilor-full --include-backbone""",
     "serve": """  handvis serve                                 # then open http://127.0.0.1:7860/
   handvis serve --port 8000 --max-frames 300""",
-    "export": """  handvis export synth --format pt2 --out synth.pt2
+    "export": """  handvis export lite --format pt2 --out lite.pt2
   handvis export synth --format torchscript
   handvis export synth --format onnx            # needs the onnx extra (README)""",
+    "capture": """  handvis capture cam01.mp4 cam02.mp4 cam03.mp4 cam04.mp4 --calibration Calib.qca.txt --out capture
+  handvis capture videos/*.mp4 --calibration calib.toml --offsets 0,0,4,0 --filter none
+  handvis capture videos/*.mp4 --calibration cams.yml --out capture --no-overlays --max-frames 200""",
 }
 
 

@@ -8,10 +8,6 @@ from handvis.errors import ConfigError
 
 HELP = "3D hands from N synchronised videos and their calibration (hands3d.npz, TRC, overlays)"
 
-EXAMPLE = """example:
-  handvis capture cam01.mp4 cam02.mp4 cam03.mp4 cam04.mp4 --calibration Calib.qca.txt --out capture/
-  handvis capture cam*.mp4 --calibration calib.toml --offsets 0,0,4,0 --filter none
-"""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -21,8 +17,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "robustly with visibility as the RANSAC prior, filter over time and write DIR/hands3d.npz, "
         "DIR/hands3d.trc, one overlay video per view, DIR/errors.png and a summary. Detections are cached in "
         "DIR/cache, so a second run (or one after a crash) skips them.")
-    parser.epilog = EXAMPLE
-    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    # examples: handvis.cli.EXAMPLES["capture"] (the epilog every verb gets)
     parser.add_argument("videos", nargs="+", help="one video per camera (matched to cameras by name, e.g. "
                         "cam01.mp4 -> camera cam01, else in order)")
     parser.add_argument("--calibration", required=True,
