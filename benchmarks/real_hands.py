@@ -36,7 +36,6 @@ import json
 import os
 import sys
 import time
-import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import cv2
@@ -101,29 +100,6 @@ def real_hands_table(shared: Path, scorers: dict) -> list[dict]:
 
 
 # ---------------------------------------------------------------------- pose2sim-demo
-
-def read_qca(path: Path):
-    """Qualisys .qca.txt -> handvis CameraRig (OpenCV convention, pixels, mm)."""
-    from handvis.triangulation import CameraRig
-
-    K, R, t, dist, names = [], [], [], [], []
-    for cam in ET.parse(path).getroot().iter("camera"):
-        fov, tr, ins = cam.find("fov_video"), cam.find("transform"), cam.find("intrinsic")
-        f = {k: float(v) for k, v in ins.attrib.items()}
-        left, top = float(fov.get("left")), float(fov.get("top"))
-        K.append([[f["focalLengthU"] / 64, 0, f["centerPointU"] / 64 - left],
-                  [0, f["focalLengthV"] / 64, f["centerPointV"] / 64 - top], [0, 0, 1]])
-        # r_ij is stored by column: the matrix whose columns are the camera axes in the world
-        r_cw = np.array([[float(tr.get(f"r{i}{j}")) for j in (1, 2, 3)] for i in (1, 2, 3)]).T
-        r_cw = r_cw @ np.diag([1.0, -1.0, -1.0])  # Qualisys looks along -z; OpenCV along +z
-        centre = np.array([float(tr.get(a)) for a in "xyz"])
-        R.append(r_cw.T)
-        t.append(-r_cw.T @ centre)
-        dist.append([f["radialDistortion1"], f["radialDistortion2"], f["tangentalDistortion1"],
-                     f["tangentalDistortion2"], f["radialDistortion3"]])
-        names.append(cam.get("serial"))
-    return CameraRig.from_matrices(np.array(K), np.array(R), np.array(t), np.array(dist), names=names)
-
 
 def read_frames(video: Path, start: int, count: int) -> list[np.ndarray]:
     cap = cv2.VideoCapture(str(video))
@@ -263,7 +239,9 @@ def associate(rig, kp: np.ndarray, gate: float = 0.35) -> list[np.ndarray]:
 
 def pose2sim_instances(shared: Path, n_frames: int, cache: Path):
     """Hands seen by >= 3 views: list of (frame, member (V,)) plus the detections and the rig."""
-    rig = read_qca(shared / "pose2sim-demo" / "Calib.qca.txt")
+    from handvis.triangulation.calibration import read_qualisys
+
+    rig = read_qualisys(shared / "pose2sim-demo" / "Calib.qca.txt")
     det = detect_all(shared, n_frames, cache)
     f = cache / f"pose2sim_groups_{n_frames}.json"
     if f.is_file():
