@@ -213,6 +213,36 @@ def test_outputs_files(world, tmp_path):
     assert summary["figures"]["frames"] == F and (tmp_path / "errors.png").stat().st_size > 1000
 
 
+def test_overlay_videos_are_h264_and_show_every_frame(world, tmp_path):
+    av = pytest.importorskip("av")
+    import cv2
+
+    from handvis.capture.outputs import write_overlays
+    from handvis.video import VideoWriter
+
+    rig, body, hands = world
+    dets, _ = detections(rig, body, hands, seed=5)
+    res = reconstruct(dets, rig, offsets=[0, 0, 0, 0])
+    F = res.points_3d.shape[0]
+    videos = []
+    for v in range(4):                     # grey frames the size of the cameras, one per capture frame
+        path = tmp_path / f"in{v}.mp4"
+        w = VideoWriter(path, FPS, (320, 240))
+        for _ in range(F):
+            w.write(np.full((240, 320, 3), 90, np.uint8))
+        w.close()
+        videos.append(path)
+    paths = write_overlays(res, videos, rig, tmp_path / "out", scale=1.0, progress=False)
+    assert len(paths) == 4
+    with av.open(str(paths[0])) as c:
+        stream = c.streams.video[0]
+        assert stream.codec_context.name == "h264"
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(stream)]
+    assert len(frames) == F
+    assert any((np.abs(f.astype(int) - 90) > 60).any() for f in frames)   # something was drawn
+    assert cv2.VideoCapture(str(paths[1])).isOpened()
+
+
 def test_trc_marks_missing_values_empty(tmp_path):
     pts = np.zeros((2, 2, 21, 3))
     pts[1, 0, 0] = np.nan

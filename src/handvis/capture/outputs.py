@@ -126,7 +126,7 @@ def write_overlays(result, videos: Sequence[Path], rig, out_dir: Path, *, scale:
     import cv2
     from tqdm import tqdm
 
-    from handvis.video import read_frames
+    from handvis.video import VideoWriter, read_frames
 
     F, V, H = result.points_2d.shape[:3]
     proj = np.moveaxis(rig.project(result.points_3d), -3, 1)                     # (F, V, H, 21, 2)
@@ -146,9 +146,8 @@ def write_overlays(result, videos: Sequence[Path], rig, out_dir: Path, *, scale:
                     break
                 img = cv2.resize(frame, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale != 1 else frame
                 img = np.ascontiguousarray(img)
-                if writer is None:
-                    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), result.fps,
-                                             (img.shape[1], img.shape[0]))
+                if writer is None:  # H.264 through PyAV when installed (browsers play it), else mp4v
+                    writer = VideoWriter(tmp, result.fps, (img.shape[1], img.shape[0]))
                 r = max(2, int(round(3 * scale * 2)))
                 for h in range(H):
                     col = colours[h % 2]
@@ -166,10 +165,10 @@ def write_overlays(result, videos: Sequence[Path], rig, out_dir: Path, *, scale:
                 label = f"{name} frame {f}  orange=left blue=right  dots=detections used, rings=3D reprojected"
                 cv2.putText(img, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
                 cv2.putText(img, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
-                writer.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+                writer.write(img)
                 bar.update(1)
             if writer is not None:
-                writer.release()
+                writer.close()
         paths.append(path)
     bar.close()
     return paths
