@@ -251,15 +251,22 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
     body_u = [_undistort(rig, v, d.body) for v, d in enumerate(dets)]
     sync = None
     if offsets is None:
-        # hands first (sharp keypoints, fast motion); the body where hands are too rare
-        hands_u = [_undistort(rig, v, d.hands) for v, d in enumerate(dets)]
-        sync = estimate_offsets_hands(hands_u, P, max_offset=max_offset)
-        if sync is None:
-            sync = estimate_offsets(body_u, [np.where(d.body_vis >= 0.5, d.body_vis, 0.0) for d in dets], P,
-                                    max_offset=max_offset)
-        off = sync.offsets
-        log(sync.describe(rig.names))
-        off = _refine_unclear(dets, rig, sync, off, pair_px=pair_px, add_px=add_px, ransac_px=ransac_px, log=log)
+        # The body first: 33 landmarks in nearly every frame of every view give a smooth cost whose
+        # minimum does not depend on the hand detector (on pose2sim-demo it finds the offsets that the
+        # body's reprojection error defines, where the hands' minimum for cam03 is 2 frames off).
+        # Hands where there is no body; their minimum is refined where it is unclear.
+        sync = estimate_offsets(body_u, [np.where(d.body_vis >= 0.5, d.body_vis, 0.0) for d in dets], P,
+                                max_offset=max_offset)
+        if np.isfinite(sync.costs[np.arange(V) != sync.reference]).any(axis=1).all():
+            off = sync.offsets
+            log(sync.describe(rig.names) + " (from the body)")
+        else:
+            hands_u = [_undistort(rig, v, d.hands) for v, d in enumerate(dets)]
+            sync = estimate_offsets_hands(hands_u, P, max_offset=max_offset) or sync
+            off = sync.offsets
+            log(sync.describe(rig.names))
+            off = _refine_unclear(dets, rig, sync, off, pair_px=pair_px, add_px=add_px, ransac_px=ransac_px,
+                                  log=log)
         sync.offsets = off
     else:
         off = np.asarray(offsets, int)
