@@ -1,7 +1,7 @@
 """handvis: which of a hand's 21 joints are visible in an image.
 
     >>> import handvis
-    >>> net = handvis.load_model("synth")                      # the embedded offline model
+    >>> net = handvis.load_model()                             # the embedded offline default, "lite"
     >>> probs = net.predict(image_rgb, boxes, is_right)         # (N, 21) visibility probabilities
     >>> hands = handvis.HandVisibilityPipeline(detector=...)(image_rgb)   # [HandResult]
     >>> result = handvis.triangulate(points_2d, projections, weights)     # weighted DLT
