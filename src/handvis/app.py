@@ -41,7 +41,7 @@ import numpy as np
 
 from .detectors.base import Detection, WholeImageDetector
 from .errors import HandvisError
-from .imagesize import DEFAULT_MAX_PIXELS, image_size
+from .imagesize import DEFAULT_MAX_PIXELS, image_kind, image_size
 from .joints import JOINT_NAMES
 from .pipeline import HandVisibilityPipeline
 
@@ -59,20 +59,12 @@ class UploadError(Exception):
 
 
 def sniff(data: bytes) -> str | None:
-    """The container type from the first bytes: png, jpeg, webp, bmp, mp4, avi, or None."""
-    if data.startswith(b"\x89PNG\r\n\x1a\n"):
-        return "png"
-    if data.startswith(b"\xff\xd8\xff"):
-        return "jpeg"
-    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
-        return "webp"
+    """The container type from the first bytes: an image kind of ``imagesize.image_kind``, mp4, avi, or None."""
     if data[:4] == b"RIFF" and data[8:12] == b"AVI ":
         return "avi"
-    if data.startswith(b"BM"):
-        return "bmp"
     if data[4:8] == b"ftyp":
         return "mp4"
-    return None
+    return image_kind(data)
 
 
 def _data_url(image_rgb: np.ndarray, fmt: str = ".png", quality: int = 85) -> str:
