@@ -82,15 +82,15 @@ def test_partially_outside_box_is_fine():
     assert crop.shape == (256, 256, 3) and crop.sum() > 0
 
 
-def test_to_tensor_normalisation_and_inverse():
+def test_crops_stay_uint8_and_to_tensor_only_changes_the_layout():
     img = _coords_image()
     crops, wins = crop_hands(img, [[20, 10, 84, 74], [0, 0, 50, 60]], [True, False])
-    x = to_tensor(crops)
-    assert x.shape == (2, 3, 256, 256) and x.dtype == torch.float32
-    ref = (crops.astype(np.float32) / 255.0 - np.array([0.485, 0.456, 0.406], np.float32)) / np.array(
-        [0.229, 0.224, 0.225], np.float32)
-    np.testing.assert_allclose(x.permute(0, 2, 3, 1).numpy(), ref, atol=1e-6)
-    assert np.array_equal(to_uint8(x), crops)
+    assert crops.dtype == np.uint8 and crops.shape == (2, 256, 256, 3)
+    x = to_tensor(crops)   # no normalisation here: the network applies its backbone's own mean/std
+    assert x.shape == (2, 3, 256, 256) and x.dtype == torch.uint8
+    assert np.array_equal(x.permute(0, 2, 3, 1).numpy(), crops)
+    assert to_tensor(crops[0]).shape == (1, 3, 256, 256)
+    assert np.array_equal(to_uint8(x), crops) and np.array_equal(to_uint8(x.float()), crops)
     assert vit_slice(x).shape == (2, 3, 256, 192)
     assert torch.equal(vit_slice(x), x[..., 32:224])
 

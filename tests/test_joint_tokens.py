@@ -5,6 +5,7 @@ import torch
 
 from handvis import crop as C
 from handvis.models import joint_tokens as JT
+from handvis.models.backbones.mediapipe import build_mediapipe_joints
 from handvis.models.heads import JointTokenHead
 from handvis.models.net import build_model
 
@@ -15,7 +16,7 @@ X_COL, OUTSIDE_COL, PAD_COL = CTX + 6, CTX + 8, CTX + 9
 
 @pytest.fixture(scope="module")
 def backbone():
-    return JT.build_mediapipe_joints().eval()
+    return build_mediapipe_joints().eval()
 
 
 def test_tokens_have_one_column_per_joint(backbone):
@@ -53,7 +54,7 @@ def test_tokens_carry_the_padding_of_their_joint(backbone):
 
 
 def test_without_local_features_only_the_context_is_left():
-    bb = JT.build_mediapipe_joints(local=False).eval()
+    bb = build_mediapipe_joints(local=False).eval()
     with torch.no_grad():
         t = bb(C.to_tensor(np.zeros((1, 256, 256, 3), np.uint8)))
     assert t.shape == (1, JT.token_channels(local=False), 21, 1)

@@ -204,9 +204,10 @@ def test_registry_names_and_shapes():
 
 def test_hand_vits_take_the_centre_columns():
     bb = build_backbone("hamer", pretrained=False, **TINY).eval()
-    x = torch.randn(1, 3, 256, 256)
-    with torch.no_grad():
-        torch.testing.assert_close(bb(x), bb.encoder(x[..., 32:-32]))
+    x = torch.randint(0, 256, (1, 3, 256, 256), dtype=torch.uint8)
+    mean, std = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1), torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    with torch.no_grad():   # the backbone normalises the crop itself (ImageNet mean/std), then takes the centre
+        torch.testing.assert_close(bb(x), bb.encoder((x[..., 32:-32].float() / 255 - mean) / std))
     assert list(bb.state_dict())[0].startswith("vit.")
     assert list(build_backbone("wilor", pretrained=False, **TINY).state_dict())[0].startswith("backbone.")
 
@@ -245,6 +246,12 @@ def test_optional_backbones_fail_clearly(monkeypatch):
     except Exception:
         with pytest.raises(ImportError, match="torchvision"):
             build_backbone("vit_b_16", pretrained=False)
+        return
+    with torch.device("meta"):   # torchvision is here: the ViT builds, and its keyword arguments reach torchvision
+        bb = build_backbone("vit_b_16", pretrained=False, image_size=64)
+    assert bb.feat_dim == 768 and bb.grid == 4
+    with pytest.raises(ConfigError, match="backbone_kwargs"):
+        build_backbone("vit_b_16", pretrained=False, no_such_argument=1)
 
 
 def test_mediapipe_wrapper_feeds_unit_range_224():
@@ -276,13 +283,15 @@ def test_net_freezing_modes_and_paths():
     net = _tiny_net(dropout=0.5).train()
     assert not net.backbone.training and net.head.training
     assert all(not p.requires_grad for p in net.backbone.parameters())
-    x = torch.randn(2, 3, 256, 256)
+    x = torch.rand(2, 3, 256, 256) * 255
     f1, f2 = net.features(x), net.features(x)
     assert not f1.requires_grad and torch.equal(f1, f2)          # no drop-path in the frozen backbone
     assert not torch.equal(net.head_logits(f1), net.head_logits(f1))   # feature dropout in train mode
     net.eval()
     torch.testing.assert_close(net(x), net.head_logits(f1))
-    torch.testing.assert_close(net.forward_outputs(x)["visible"], net.forward_outputs(f1)["visible"])
+    torch.testing.assert_close(net.forward_outputs(x)["visible"], net.head_outputs(f1)["visible"])
+    with pytest.raises(ShapeError, match="crops"):   # features are not crops: no guessing by channel count
+        net.forward_outputs(f1)
     p = net.predict_proba(x)
     assert p.dtype == torch.float32 and ((p > 0) & (p < 1)).all()
     logits = net.head_logits(f1.requires_grad_(False))

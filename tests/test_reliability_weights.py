@@ -137,7 +137,7 @@ def test_wrong_types_in_a_checkpoint_config_name_the_field(tmp_path, key, value)
 def test_an_unreachable_network_fails_fast_without_the_hub_client(tmp_path, monkeypatch):
     import socket
 
-    from handvis import hub
+    from handvis import cache, hub
     from handvis.errors import WeightsNotFoundError
 
     monkeypatch.setenv("HANDVIS_CACHE", str(tmp_path))
@@ -150,7 +150,7 @@ def test_an_unreachable_network_fails_fast_without_the_hub_client(tmp_path, monk
         tried.append((address, timeout))
         raise socket.gaierror(-3, "Temporary failure in name resolution")
     monkeypatch.setattr(socket, "create_connection", no_network)
-    monkeypatch.setattr(hub, "_fetch", lambda *a, **k: pytest.fail("the client must not be tried (it retries)"))
+    monkeypatch.setattr(cache, "_fetch", lambda *a, **k: pytest.fail("the client must not be tried (it retries)"))
     with pytest.raises(WeightsNotFoundError) as exc:
         hub.download("detector.pt")
     msg = str(exc.value)

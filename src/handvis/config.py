@@ -15,9 +15,10 @@ import yaml
 
 from .atomic import write_text
 from .errors import ConfigError
+from .models.config import ModelConfig
 
-# HInt subsets (reference section 3). Selection uses the VAL_* subsets; the published
-# code selected on TEST_* with VAL_* merged into training -- we do not copy that.
+# HInt subsets. Selection uses the VAL_* subsets; the published code selected on
+# TEST_* with VAL_* merged into training -- we do not copy that.
 HINT_TRAIN = ["TRAIN_ego4d_img", "TRAIN_epick_img", "TRAIN_newdays_img"]
 HINT_VAL = ["VAL_ego4d_img", "VAL_epick_img", "VAL_newdays_img"]
 HINT_TEST = ["TEST_ego4d_img", "TEST_epick_img", "TEST_newdays_img"]
@@ -36,17 +37,9 @@ class DataConfig:
     num_workers: int = 2
 
 
-@dataclass
-class ModelSection:
-    backbone: str = "wilor"
-    backbone_weights: str | None = None   # a file or a registered name; None = the backbone's default
-    pretrained: bool = True             # false: a randomly initialised backbone (stored with the head)
-    head: str = "gau"                   # gau | no_gau | kim | joint
-    hidden_dim: int = 256
-    dropout: float = 0.1
-    presence: bool = False              # second 21-logit output: "inside the image"
-    freeze_backbone: bool = True
-    backbone_kwargs: dict = field(default_factory=dict)
+# The ``model`` section is the network's own ModelConfig (handvis.models.config); its
+# backbone_weights / pretrained say how training initialises the backbone.
+ModelSection = ModelConfig  # the old name of this section
 
 
 @dataclass
@@ -72,7 +65,7 @@ class TrainSection:
 class ExperimentConfig:
     name: str = "experiment"
     out: str = "runs/experiment"
-    model: ModelSection = field(default_factory=ModelSection)
+    model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainSection = field(default_factory=TrainSection)
     seeds: list[int] = field(default_factory=lambda: [0])
@@ -95,7 +88,13 @@ def from_dict(cls, data: dict[str, Any], *, source: str = "<config>", prefix: st
             kwargs[key] = from_dict(hint, value or {}, source=source, prefix=f"{prefix}{key}.")
         else:
             kwargs[key] = _coerce(value, hint, source, prefix + key)
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ConfigError as e:  # a section that checks itself (ModelConfig): name the file and the full field
+        if e.path is not None or e.field is None:
+            raise
+        msg = str(e).removeprefix(f"field '{e.field}': ")
+        raise ConfigError(msg, path=source, field=prefix + e.field) from None
 
 
 def _coerce(value: Any, hint: Any, source: str, name: str) -> Any:

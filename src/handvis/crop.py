@@ -1,4 +1,4 @@
-"""Box -> square hand crop -> normalised tensor, and the inverse map back to image pixels.
+"""Box -> square hand crop (uint8), and the inverse map back to image pixels.
 
 One crop function serves inference, training and evaluation, so that a model
 sees at test time exactly what it saw in training. It follows the published
@@ -10,9 +10,11 @@ Hand Visibility Detector preprocessing on its integer grid:
 3. the canvas is resized to ``size x size`` (bilinear, no anti-alias blur);
 4. left hands are mirrored so that the model always sees a right hand
    (labels keep their joint order; only the picture is flipped);
-5. ``to_tensor`` scales to [0, 1] and applies the ImageNet mean/std (RGB).
+5. ``to_tensor`` only changes the layout to the (N, 3, S, S) uint8 batch the network takes.
 
-ViT backbones then keep the central 192 columns (``vit_slice``), as WiLoR does.
+The network normalises the crop itself (each backbone applies its own mean/std, see
+``handvis.models.backbones``); ViT backbones keep the central 192 columns
+(``vit_slice``), as WiLoR does.
 """
 from __future__ import annotations
 
@@ -27,8 +29,6 @@ from .errors import BoxError
 
 CROP_SIZE = 256
 EXPAND = 1.25
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 VIT_MARGIN = 32  # 256 -> 192 columns: x[..., 32:-32]
 
 
@@ -126,27 +126,24 @@ def crop_hands(image_rgb: np.ndarray, boxes, is_right, *, size: int = CROP_SIZE,
 
 
 def to_tensor(crops_rgb: np.ndarray | torch.Tensor) -> torch.Tensor:
-    """(N, S, S, 3) uint8 RGB crops -> (N, 3, S, S) float32, ImageNet-normalised.
+    """(N, S, S, 3) or (S, S, 3) uint8 RGB crops -> (N, 3, S, S) uint8 tensor, the network's input.
 
-    Computed in numpy float32 as (x / 255 - mean) / std, the published order of operations.
+    No normalisation here: the model applies its backbone's mean/std (see VisibilityNet.forward).
     """
-    x = crops_rgb.numpy() if isinstance(crops_rgb, torch.Tensor) else np.asarray(crops_rgb)
+    x = torch.as_tensor(np.asarray(crops_rgb) if not isinstance(crops_rgb, torch.Tensor) else crops_rgb)
     if x.ndim == 3:
         x = x[None]
-    x = (x.astype(np.float32) / np.float32(255.0) - _MEAN32) / _STD32
-    return torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
-
-
-_MEAN32 = np.array(IMAGENET_MEAN, dtype=np.float32)
-_STD32 = np.array(IMAGENET_STD, dtype=np.float32)
+    if x.ndim != 4 or x.shape[-1] != 3:
+        raise BoxError(f"expected (N, S, S, 3) RGB crops, got shape {tuple(x.shape)}", field="crops")
+    return x.permute(0, 3, 1, 2).contiguous()
 
 
 def to_uint8(x: torch.Tensor) -> np.ndarray:
-    """Inverse of ``to_tensor`` (for drawing): (N, 3, S, S) normalised -> (N, S, S, 3) uint8."""
-    mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
-    img = (x.detach().float().cpu() * std + mean).clamp(0, 1) * 255.0
-    return img.round().to(torch.uint8).permute(0, 2, 3, 1).numpy()
+    """Inverse of ``to_tensor`` (for drawing): (N, 3, S, S) crops in 0..255 -> (N, S, S, 3) uint8."""
+    img = x.detach().cpu()
+    if img.dtype != torch.uint8:
+        img = img.float().clamp(0, 255).round().to(torch.uint8)
+    return img.permute(0, 2, 3, 1).numpy()
 
 
 def vit_slice(x: torch.Tensor) -> torch.Tensor:

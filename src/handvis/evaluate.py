@@ -25,7 +25,7 @@ import torch
 from tqdm.auto import tqdm
 
 from .atomic import atomic_path, write_json, write_text
-from .data.base import SkipUnreadable, split_unreadable, warn_unreadable
+from .data.base import SkipUnreadable, collate, warn_unreadable
 from .errors import HandvisError
 from .features import module_fingerprint
 from .metrics import METRIC_KEYS as SCALAR_KEYS  # one list of headline metrics
@@ -42,21 +42,10 @@ class SubsetPredictions:
     skipped: list[str] = field(default_factory=list)  # samples that could not be read ("file: reason")
 
 
-def _collate(items):
-    items, unreadable = split_unreadable(items)
-    if not items:
-        return {"ids": [], "unreadable": unreadable}
-    return {"image": torch.stack([torch.as_tensor(i["image"]) for i in items]),
-            "target": np.stack([np.asarray(i["target"]) for i in items]),
-            "mask": np.stack([np.asarray(i["mask"]) for i in items]),
-            "presence": np.stack([np.asarray(i.get("presence", i["mask"])) for i in items]),
-            "ids": [str(i["meta"]["id"]) for i in items], "unreadable": unreadable}
-
-
 def _loader(dataset, batch_size: int, num_workers: int):
     # Unreadable samples (an undecodable image) are skipped and named instead of aborting the pass.
     return torch.utils.data.DataLoader(SkipUnreadable(dataset), batch_size=batch_size, num_workers=num_workers,
-                                       collate_fn=_collate)
+                                       collate_fn=collate)
 
 
 @torch.no_grad()
@@ -227,4 +216,4 @@ def _as_uint8_crop(image) -> np.ndarray:
     from .crop import to_uint8
 
     t = torch.as_tensor(image)
-    return to_uint8(t[None])[0] if t.dtype != torch.uint8 else t.numpy()
+    return to_uint8(t[None])[0] if t.ndim == 3 and t.shape[0] == 3 else t.numpy()  # (3, S, S) or (S, S, 3)

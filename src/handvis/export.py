@@ -7,8 +7,8 @@ Formats:
 - ``onnx``: for ONNX Runtime, TensorRT, OpenVINO (needs ``onnx``, ``onnxscript``; ``onnxruntime``
   checks the file when installed: the ``onnx`` extra, see ONNX_INSTALL).
 
-Every format takes the (B, 3, 256, 256) ImageNet-normalised RGB crop of ``handvis.crop``
-(left hands mirrored) and returns visibility logits (B, 21), plus presence logits (B, 21) when the
+Every format takes the (B, 3, 256, 256) RGB crop of ``handvis.crop`` as float32 in 0..255 (left hands
+mirrored; the model normalises it itself) and returns visibility logits (B, 21), plus presence logits (B, 21) when the
 model has that output. The export is checked against the eager model before it is written.
 """
 from __future__ import annotations
@@ -94,7 +94,8 @@ def export_model(net, path: str | Path, fmt: str = "pt2", *, batch: int = 2, ato
     if fmt not in FORMATS:
         raise ConfigError(f"unknown format {fmt!r}; choose one of {FORMATS}", field="format")
     module = _Exportable(net.eval()).eval()
-    example = torch.randn(batch, 3, 256, 256, generator=torch.Generator().manual_seed(0))
+    # crops as float in 0..255 (what the exported model takes; uint8 crops .float() first)
+    example = torch.rand(batch, 3, 256, 256, generator=torch.Generator().manual_seed(0)) * 255
     with torch.inference_mode():
         expected = module(example)
     path = Path(path)
@@ -161,6 +162,6 @@ def run(args: argparse.Namespace) -> int:
     ext = {"torchscript": ".torchscript.pt", "pt2": ".pt2", "onnx": ".onnx"}[args.format]
     out = Path(args.out) if args.out else Path(Path(args.model).name + ext)
     export_model(net, out, args.format)
-    print(f"wrote {out} ({args.format}; input (B, 3, 256, 256) normalised crops -> logits (B, 21)"
+    print(f"wrote {out} ({args.format}; input (B, 3, 256, 256) float crops in 0..255 -> logits (B, 21)"
           f"{' and presence logits (B, 21)' if net.config.presence else ''})")
     return 0

@@ -29,7 +29,7 @@ import torch
 from tqdm.auto import tqdm
 
 from .atomic import atomic_path, write_json
-from .data.base import SkipUnreadable, split_unreadable, warn_unreadable
+from .data.base import SkipUnreadable, collate, warn_unreadable
 from .errors import CacheMismatchError, HandvisError
 
 MANIFEST = "manifest.json"
@@ -124,7 +124,7 @@ def extract_features(
     """Compute and store features for ``1 + settings.copies`` passes over a dataset; resumable.
 
     Args:
-        backbone_fn: (B, 3, 256, 256) normalised crops -> (B, C, h, w) features (no grad).
+        backbone_fn: (B, 3, 256, 256) crops in 0..255 -> (B, C, h, w) features (no grad).
         dataset_for_copy: copy index -> dataset; copy 0 is un-augmented, copy k > 0 is augmented
             with a seed derived from (settings.seed, k) so a resumed run reproduces the same copies.
         sample_ids: the stable ids of the dataset's samples, in order.
@@ -150,7 +150,7 @@ def extract_features(
             # Unreadable samples (an undecodable image) are skipped and named, not fatal.
             subset = torch.utils.data.Subset(SkipUnreadable(dataset_for_copy(copy)), range(lo, hi))
             loader = torch.utils.data.DataLoader(subset, batch_size=batch_size, num_workers=num_workers,
-                                                 collate_fn=_collate)
+                                                 collate_fn=collate)
             for batch in loader:
                 if copy == 0:
                     skipped.extend(batch["unreadable"])
@@ -186,18 +186,6 @@ def extract_features(
 
 def _shard_len(s: int, total: int, shard_size: int) -> int:
     return min((s + 1) * shard_size, total) - s * shard_size
-
-
-def _collate(items: list[dict]) -> dict[str, Any]:
-    items, unreadable = split_unreadable(items)
-    if not items:
-        return {"ids": [], "unreadable": unreadable}
-    out: dict[str, Any] = {key: torch.stack([torch.as_tensor(it[key]) for it in items])
-                           for key in ("image", "target", "mask")}
-    out["presence"] = torch.stack([torch.as_tensor(it.get("presence", it["mask"])) for it in items])
-    out["ids"] = [str(it["meta"]["id"]) for it in items]
-    out["unreadable"] = unreadable
-    return out
 
 
 class FeatureCache:

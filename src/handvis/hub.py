@@ -1,287 +1,51 @@
-"""Where named weight files live: the Hub ids, the local cache, and downloading.
+"""Where named weight files live: the catalogue of published files, derived from the backbone specs.
 
 Each published file has a short name (``best.pt``, ``wilor_final.ckpt``, ...)
-mapped to where it is published. A name resolves, in order, to
+mapped to where it is published, its licence and its checksum when known. The
+entries come from the backbone specs (``handvis.models.backbones``: each spec
+names its default weights, its published head and the files they need) plus the
+files that belong to no backbone (WiLoR's hand detector). A name resolves, in order, to
 
 1. an existing local path (if the name is a path),
 2. ``$HANDVIS_CACHE/<name>`` (default ``~/.cache/handvis/<name>``),
 3. a download into that cache (unless offline: ``HF_HUB_OFFLINE=1`` or
    ``HANDVIS_OFFLINE=1``, or the network is unreachable).
 
-Checksums: an entry may carry its ``sha256`` (or the 8-hex prefix that
-torchvision / OpenMMLab put in their file names). When known, a file is
-verified on download and on first use. When unknown (we could not read the
-real files when writing this), the sha256 of what was downloaded is recorded
-in ``<file>.sha256`` and later uses are checked against that record; a
-warning says so once per file.
+Checksums, the cache and downloading are in :mod:`handvis.cache` (re-exported here).
 """
 from __future__ import annotations
 
-import hashlib
-import os
-import shutil
-import warnings
-from dataclasses import dataclass
-from pathlib import Path
+from handvis import cache
+from handvis.cache import (REGISTRY, HubFile, Source, cache_dir, download, is_offline, local_path, not_found,
+                           resolve, sha256_file, verify)
+from handvis.models.backbones import BACKBONES, canonical_name
+from handvis.models.backbones.hand_vit import DETECTOR_PT
 
-from handvis.atomic import write_text
-from handvis.errors import CheckpointError, WeightsNotFoundError
-
-
-@dataclass(frozen=True)
-class Source:
-    """One place a file is published."""
-
-    repo_id: str = ""             # Hugging Face repo id
-    filename: str = ""            # path inside the repo
-    repo_type: str = "model"      # "model" or "space"
-    url: str = ""                 # plain URL instead of the Hub
-
-    def describe(self) -> str:
-        if self.url:
-            return self.url
-        kind = "" if self.repo_type == "model" else f"{self.repo_type} "
-        return f"Hugging Face {kind}{self.repo_id} file {self.filename}"
+# Files that belong to no backbone.
+OTHER_FILES = (cache.register_file(DETECTOR_PT),)
 
 
-@dataclass(frozen=True)
-class HubFile:
-    name: str
-    sources: tuple[Source, ...]
-    sha256: str | None = None          # full hex digest, when known
-    sha256_prefix: str | None = None   # leading hex digits, when only those are known
-    what: str = ""
-    licence: str = ""
+def bundles() -> dict[str, list[str]]:
+    """Backbone name -> the files ``handvis download <name>`` fetches (its head, weights and their needs)."""
+    return {name: spec.download_bundle for name, spec in BACKBONES.items() if spec.files}
 
 
-_HVD = "ryhara/hand-visibility-detector"
-_WM = "warmshao/WiLoR-mini"
-_WL_SPACE = "rolpotamias/WiLoR"
-_TV = "https://download.pytorch.org/models/"
-_MM = "https://download.openmmlab.com/mmdetection/v3.0/rtmdet/cspnext_rsb_pretrain/"
-
-
-def _tv(name: str, file: str) -> HubFile:
-    return HubFile(name, (Source(url=_TV + file),), sha256_prefix=file.rsplit("-", 1)[1].split(".")[0],
-                   what=f"torchvision ImageNet weights ({file})", licence="BSD-3-Clause")
-
-
-def _mm(name: str, file: str) -> HubFile:
-    return HubFile(name, (Source(url=_MM + file),), sha256_prefix=file.rsplit("-", 1)[1].split(".")[0],
-                   what=f"OpenMMLab CSPNeXt ImageNet weights ({file})", licence="Apache-2.0")
-
-
-REGISTRY: dict[str, HubFile] = {f.name: f for f in [
-    HubFile("best.pt", (Source(_HVD, "best.pt"),),
-            what="Hand Visibility Detector head for the WiLoR backbone", licence="non-commercial (HVD)"),
-    HubFile("best_hamer.pt", (Source(_HVD, "best_hamer.pt"),),
-            what="Hand Visibility Detector head for the HaMeR backbone", licence="non-commercial (HVD)"),
-    HubFile("wilor_final.ckpt", (Source(_WM, "pretrained_models/wilor_final.ckpt"),
-                                 Source(_WL_SPACE, "pretrained_models/wilor_final.ckpt", "space")),
-            what="WiLoR checkpoint (ViT-H backbone + refinement)", licence="CC-BY-NC-ND 4.0"),
-    HubFile("mano_mean_params.npz", (Source(_WM, "pretrained_models/mano_mean_params.npz"),),
-            what="MANO mean pose/shape/camera (WiLoR's init_* tokens)", licence="see WiLoR"),
-    HubFile("detector.pt", (Source(_WM, "pretrained_models/detector.pt"),
-                            Source(_WL_SPACE, "pretrained_models/detector.pt", "space")),
-            what="WiLoR hand detector (Ultralytics YOLO)", licence="CC-BY-NC-ND 4.0"),
-    HubFile("hamer.ckpt", (Source("geopavlakos/HaMeR", "_DATA/hamer_ckpts/checkpoints/hamer.ckpt", "space"),),
-            what="HaMeR checkpoint (ViT-H backbone + MANO head), about 2.5 GB", licence="see HaMeR"),
-    _tv("resnet18.pth", "resnet18-f37072fd.pth"),
-    _tv("resnet34.pth", "resnet34-b627a593.pth"),
-    _tv("resnet50.pth", "resnet50-11ad3fa6.pth"),
-    _tv("resnet101.pth", "resnet101-cd907fc2.pth"),
-    _tv("resnet152.pth", "resnet152-f82ba261.pth"),
-    _mm("cspnext_tiny.pth", "cspnext-tiny_imagenet_600e-3a2dd350.pth"),
-    _mm("cspnext_s.pth", "cspnext-s_imagenet_600e-ea671761.pth"),
-    _mm("cspnext_m.pth", "cspnext-m_8xb256-rsb-a1-600e_in1k-ecb3bbd9.pth"),
-    _mm("cspnext_l.pth", "cspnext-l_8xb256-rsb-a1-600e_in1k-6a760974.pth"),
-    _mm("cspnext_x.pth", "cspnext-x_8xb256-rsb-a1-600e_in1k-b3f78edd.pth"),
-]}
-
-_warned_unknown: set[str] = set()
-
-
-def cache_dir() -> Path:
-    """``$HANDVIS_CACHE`` or ``~/.cache/handvis``."""
-    return Path(os.environ.get("HANDVIS_CACHE") or Path.home() / ".cache" / "handvis").expanduser()
-
-
-def is_offline() -> bool:
-    """True when HF_HUB_OFFLINE or HANDVIS_OFFLINE is set to a true value."""
-    truthy = {"1", "true", "yes", "on"}
-    return any(os.environ.get(v, "").strip().lower() in truthy for v in ("HF_HUB_OFFLINE", "HANDVIS_OFFLINE"))
-
-
-def local_path(name: str) -> Path:
-    """Where the named file lives (or should be put) in the cache."""
-    return cache_dir() / name
-
-
-def sha256_file(path: str | Path, chunk: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _sidecar(path: Path) -> Path:
-    return path.with_name(path.name + ".sha256")
-
-
-def _read_sidecar(side: Path) -> tuple[str, int, int]:
-    """(digest, size, mtime_ns) recorded next to a file; size/mtime -1 when absent."""
-    parts = side.read_text().split()
-    digest = parts[0].lower() if parts else ""
-    try:
-        return digest, int(parts[2]), int(parts[3])
-    except (IndexError, ValueError):
-        return digest, -1, -1
-
-
-def verify(path: str | Path, entry: HubFile | None) -> str:
-    """Check ``path`` against the known (or recorded) sha256; return its digest.
-
-    The digest is recorded with the file's size and mtime in ``<file>.sha256``,
-    so an unchanged multi-GB file is not hashed again on every use; a truncated
-    or replaced file changes size/mtime and is hashed and compared.
-    Raises CheckpointError when it does not match: a corrupt or replaced file.
-    """
-    path = Path(path)
-    side = _sidecar(path)
-    st = path.stat()
-    recorded, size, mtime = _read_sidecar(side) if side.exists() else ("", -1, -1)
-    if recorded and size == st.st_size and mtime == st.st_mtime_ns:
-        digest = recorded  # verified when recorded; the file has not changed since
-    else:
-        digest = sha256_file(path)
-    expected = entry.sha256 if entry else None
-    if expected and digest != expected.lower():
-        raise CheckpointError(f"sha256 {digest} does not match the published {expected}; the file is corrupt "
-                              "or not the one expected; delete it and download again", path=path)
-    prefix = entry.sha256_prefix if entry else None
-    if prefix and not digest.startswith(prefix.lower()):
-        raise CheckpointError(f"sha256 {digest} does not start with the published prefix {prefix}; "
-                              "delete it and download again", path=path)
-    if recorded and recorded != digest:
-        raise CheckpointError(f"sha256 {digest} differs from the one recorded at download ({recorded}, "
-                              f"in {side.name}); the file changed or is truncated; delete both and "
-                              "download again", path=path)
-    if not recorded or size != st.st_size or mtime != st.st_mtime_ns:
-        write_text(side, f"{digest}  {path.name}  {st.st_size}  {st.st_mtime_ns}\n")
-    if entry and not (expected or prefix) and entry.name not in _warned_unknown:
-        _warned_unknown.add(entry.name)
-        warnings.warn(f"{entry.name}: no published sha256 is known; recorded {digest[:16]}... in {side}",
-                      stacklevel=2)
-    return digest
-
-
-def not_found(name: str, why: str = "") -> WeightsNotFoundError:
-    entry = REGISTRY.get(name)
-    where = " or ".join(s.describe() for s in entry.sources) if entry else "(no known source)"
-    msg = (f"weight file '{name}' is not available locally{(' (' + why + ')') if why else ''}. "
-           f"Source: {where}. Put it at {local_path(name)} (or set HANDVIS_CACHE), "
-           f"or run `handvis download {name}` with network access.")
-    return WeightsNotFoundError(msg, path=local_path(name))
-
-
-def download(name: str, *, force: bool = False) -> Path:
-    """Fetch the named file into the cache (verified) and return its path."""
-    if name not in REGISTRY:
-        raise WeightsNotFoundError(f"unknown weight name {name!r}; known: {', '.join(sorted(REGISTRY))}")
-    entry = REGISTRY[name]
-    dest = local_path(name)
-    if dest.exists() and not force:
-        verify(dest, entry)
-        return dest
-    if is_offline():
-        raise not_found(name, "offline mode: HF_HUB_OFFLINE or HANDVIS_OFFLINE is set")
-    errors = []
-    for src in entry.sources:
-        unreachable = _unreachable(src)
-        if unreachable:  # fail in seconds, not after a minute of the client's retries
-            errors.append(f"{src.describe()}: {unreachable}")
-            continue
+def expand_names(names: list[str]) -> list[str]:
+    """Weight names, with a backbone name standing for all its files (its bundle)."""
+    out = []
+    for n in names:
         try:
-            tmp = _fetch(src, dest)
-        except Exception as e:  # network errors come in many types; try the next source
-            errors.append(f"{src.describe()}: {type(e).__name__}: {e}")
-            continue
-        try:
-            _sidecar(dest).unlink(missing_ok=True)
-            os.replace(tmp, dest)
-        finally:
-            if Path(tmp).exists():
-                Path(tmp).unlink()
-        verify(dest, entry)
-        return dest
-    raise not_found(name, "download failed: " + "; ".join(errors) + ". Offline? Set HANDVIS_OFFLINE=1 to skip "
-                    "downloads")
-
-
-def _host(src: Source) -> tuple[str, int]:
-    """(host, port) a source downloads from: its URL, or the Hub endpoint ($HF_ENDPOINT)."""
-    from urllib.parse import urlparse
-
-    u = urlparse(src.url or os.environ.get("HF_ENDPOINT", "https://huggingface.co"))
-    return u.hostname or "huggingface.co", u.port or (443 if u.scheme == "https" else 80)
-
-
-def _unreachable(src: Source, timeout: float = 5.0) -> str:
-    """'' when the source's host accepts a connection within ``timeout`` seconds, else why not.
-
-    Without a network, Hub clients retry for about a minute ("Retrying in 8s ...") before
-    failing; one plain connection attempt tells the same in at most ``timeout`` seconds.
-    """
-    import socket
-
-    if any(os.environ.get(v) for v in ("HTTPS_PROXY", "https_proxy", "HTTP_PROXY", "http_proxy", "ALL_PROXY",
-                                        "all_proxy")):
-        return ""  # behind a proxy a direct connection proves nothing: let the client try
-    host, port = _host(src)
-    try:
-        with socket.create_connection((host, port), timeout=timeout):
-            return ""
-    except OSError as e:
-        return f"cannot reach {host}:{port} ({type(e).__name__}: {e})"
-
-
-def _fetch(src: Source, dest: Path) -> Path:
-    """Download one source next to ``dest`` (same filesystem) and return the temp file."""
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    staging = dest.parent / ".staging" / dest.name
-    if src.url:
-        import torch.hub
-
-        staging.parent.mkdir(parents=True, exist_ok=True)
-        torch.hub.download_url_to_file(src.url, str(staging), progress=True)
-        return staging
-    from huggingface_hub import hf_hub_download
-
-    got = Path(hf_hub_download(repo_id=src.repo_id, filename=src.filename, repo_type=src.repo_type,
-                               local_dir=dest.parent / ".staging" / src.repo_id.replace("/", "--")))
-    out = staging.with_name(staging.name + ".part")
-    shutil.move(str(got), out)
+            spec = BACKBONES[canonical_name(n)] if n not in REGISTRY else None
+        except ValueError:
+            spec = None
+        out.extend(spec.download_bundle if spec is not None and spec.files else [n])
     return out
 
 
-def resolve(name_or_path: str | os.PathLike, *, download_missing: bool = True) -> Path:
-    """A local path for a path or registry name (see module docstring)."""
-    p = Path(name_or_path).expanduser()
-    if p.exists():
-        return p
-    name = str(name_or_path)
-    cached = local_path(name)
-    if name in REGISTRY:
-        if cached.exists():
-            verify(cached, REGISTRY[name])
-            return cached
-        if not download_missing:
-            raise not_found(name)
-        return download(name)
-    if cached.exists():
-        return cached
-    if os.sep in name or name.endswith((".pt", ".pth", ".ckpt", ".safetensors", ".npz")):
-        raise WeightsNotFoundError(f"no such file; known names: {', '.join(sorted(REGISTRY))}", path=p)
-    raise WeightsNotFoundError(f"{name!r} is neither a file nor a known weight name; known: "
-                               f"{', '.join(sorted(REGISTRY))}")
+def licence_of(name: str) -> str:
+    entry = REGISTRY.get(name)
+    return entry.licence if entry else ""
+
+
+__all__ = ["REGISTRY", "HubFile", "Source", "OTHER_FILES", "bundles", "cache_dir", "download", "expand_names",
+           "is_offline", "licence_of", "local_path", "not_found", "resolve", "sha256_file", "verify"]

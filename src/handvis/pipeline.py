@@ -95,7 +95,7 @@ class HandVisibilityPipeline:
     Args:
         model: "lite" (the embedded offline default), a model name or folder for
             ``handvis.models.net.load_model``, or a ready ``nn.Module`` whose
-            ``forward_outputs(x)`` (or ``forward``) maps (B, 3, 256, 256) normalised crops to
+            ``forward_outputs(x)`` (or ``forward``) maps (B, 3, 256, 256) crops in 0..255 to
             {"visible": (B, 21) logits, "presence": (B, 21) logits (optional)}.
         detector: callable ``detector(image_rgb, name=None) -> [Detection]`` (handvis.detectors).
         keypoints: "detector" keeps the detector's keypoints, "none" drops them, or a

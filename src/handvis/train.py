@@ -1,6 +1,6 @@
 """Trainer: the paper's recipe by default, on cached backbone features or on the fly; resumable.
 
-Recipe (reference section 3): AdamW lr 1e-3, weight decay 0.05 on every
+Recipe (the published one): AdamW lr 1e-3, weight decay 0.05 on every
 parameter, 3 linear warm-up epochs (factor 1e-3 -> 1) then cosine to 0, stepped
 per epoch; 100 epochs of batch 256; masked BCE; Dropout2d 0.1 on the feature
 map; gradient clipping at global norm 1.0; fp16 autocast + GradScaler on GPU.
@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -31,7 +31,7 @@ from tqdm.auto import tqdm
 from .atomic import (atomic_path, ensure_writable_dir, exclusive, recover_dir, remove_stale_temps, replace_dir,
                      staging_dir, write_text)
 from .config import ExperimentConfig, save_config, to_dict
-from .data.base import SkipUnreadable
+from .data.base import SkipUnreadable, collate
 from .errors import CheckpointError, ConfigError, HandvisError
 
 TRAINER_STATE = "trainer_state.pt"
@@ -270,22 +270,12 @@ class Trainer:
                                "same command to resume", path=path) from None
 
 
-def _model_config(cfg: ExperimentConfig):
-    from .models.net import ModelConfig
-
-    m = cfg.model
-    return ModelConfig(backbone=m.backbone, head=m.head, hidden_dim=m.hidden_dim, dropout=m.dropout,
-                       presence=m.presence, freeze_backbone=m.freeze_backbone,
-                       backbone_kwargs=dict(m.backbone_kwargs))
-
-
 def build_net(cfg: ExperimentConfig):
     """The network of an experiment: pretrained backbone (from ``model.backbone_weights``) + a fresh head."""
     from .models.net import build_model
 
     try:
-        return build_model(_model_config(cfg), pretrained=cfg.model.pretrained,
-                           backbone_weights=cfg.model.backbone_weights)
+        return build_model(replace(cfg.model, backbone_kwargs=dict(cfg.model.backbone_kwargs)))  # the net owns a copy
     except ValueError as exc:  # e.g. a backbone that cannot be built without its weights
         raise ConfigError(str(exc), field="model.backbone") from None
 
@@ -438,15 +428,10 @@ def _nbytes(cache) -> float:
 
 def _collate(items):
     """(images, target, mask, presence) of the readable items, or None, and the unreadable ones' messages."""
-    from .data.base import split_unreadable
-
-    items, unreadable = split_unreadable(items)
-    if not items:
-        return None, unreadable
-    return (torch.stack([torch.as_tensor(it["image"]) for it in items]),
-            torch.stack([torch.as_tensor(it["target"]) for it in items]),
-            torch.stack([torch.as_tensor(it["mask"]) for it in items]),
-            torch.stack([torch.as_tensor(it.get("presence", it["mask"])) for it in items])), unreadable
+    b = collate(items)
+    if not b["ids"]:
+        return None, b["unreadable"]
+    return (b["image"], b["target"], b["mask"], b["presence"]), b["unreadable"]
 
 
 def _readable(loader, seen: set[str]) -> Iterator[Batch]:

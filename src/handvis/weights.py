@@ -1,17 +1,14 @@
-"""Reading and writing weights: published checkpoints and our own format.
+"""Reading and writing weights: safe unpickling, strict loading, the HVD ``best.pt`` layout and our format.
 
-Published layouts understood here (details in shared/reference, section 2):
+Downloading and the local cache are in :mod:`handvis.cache`; each backbone's own
+checkpoint key filter sits with its family in ``handvis.models.backbones``.
+Layouts understood here:
 
 * HVD ``best.pt`` / ``best_hamer.pt``: a dict with ``model`` (the head's state
   dict when ``head_only``, else the whole net: ``backbone.backbone.*`` for
   WiLoR, ``backbone.vit.*`` for HaMeR, plus ``head.*``), ``config`` (a plain
   dict; ``config["model"]["backbone"]`` and ``["hidden_dim"]``) and
   ``head_only``.
-* WiLoR ``wilor_final.ckpt``: Lightning, ``state_dict`` with ``backbone.*``
-  (the ViT, maybe with its ``init_*`` buffers) next to ``refine_net.*``,
-  ``mano.*`` and others that we ignore (and report as ignored).
-* HaMeR ``hamer.ckpt``: Lightning, ``state_dict``; the 389 ``backbone.*``
-  tensors are the ViT.
 * Ours: a folder with ``model.safetensors`` and ``config.json``.
 
 Every load is strict. A mismatch raises CheckpointError listing missing,
@@ -28,15 +25,14 @@ import pickle
 import shutil
 import tempfile
 import zipfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from handvis.atomic import _nan_to_none
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
-import numpy as np
 import torch
 import torch.nn as nn
 
+from handvis.atomic import _nan_to_none
 from handvis.errors import CheckpointError, UnsafeCheckpointError
 
 log = logging.getLogger("handvis.weights")
@@ -141,7 +137,7 @@ def read_safetensors(path: str | Path) -> StateDict:
                               path=path) from None
 
 
-def _as_state_dict(obj: Any, path: Path, field_name: str | None = None) -> StateDict:
+def as_state_dict(obj: Any, path: Path, field_name: str | None = None) -> StateDict:
     if isinstance(obj, Mapping) and obj and all(isinstance(k, str) for k in obj) \
             and all(isinstance(v, torch.Tensor) for v in obj.values()):
         return dict(obj)
@@ -150,11 +146,14 @@ def _as_state_dict(obj: Any, path: Path, field_name: str | None = None) -> State
 
 # --------------------------------------------------------------------------- what a file looks like
 
-_C_TO_BACKBONES = {
-    384: "cspnext_tiny", 512: "resnet18/resnet34/cspnext_s", 768: "cspnext_m/vit_b_16",
-    1024: "cspnext_l/vit_l_16", 1152: "mediapipe_hand", 1280: "wilor/hamer/cspnext_x/vit_h_14",
-    2048: "resnet50/resnet101/resnet152",
-}
+# C -> "name/name" of the backbones with that feature width; the backbone registry sets it
+# (handvis.models.backbones), so the widths are written once, in the specs.
+_width_hint: Callable[[int], str] = lambda c: "unknown"
+
+
+def set_width_hint(fn: Callable[[int], str]) -> None:
+    global _width_hint
+    _width_hint = fn
 
 
 def describe_state_dict(sd: Mapping[str, Any]) -> str:
@@ -188,11 +187,11 @@ def describe_state_dict(sd: Mapping[str, Any]) -> str:
         if isinstance(w, torch.Tensor) and w.ndim == 4:
             c = w.shape[1]
             kind = "visibility head" if f"{pre}gau.gamma" in keys else "visibility head without GAU"
-            return f"a {kind} for a C={c} backbone (e.g. {_C_TO_BACKBONES.get(c, 'unknown')})"
+            return f"a {kind} for a C={c} backbone (e.g. {_width_hint(c)})"
         w = sd.get(f"{pre}fc1.weight")
         if isinstance(w, torch.Tensor) and w.ndim == 2 and f"{pre}fc2.weight" in keys:
             c = w.shape[1]
-            return f"a Kim et al. head for a C={c} backbone (e.g. {_C_TO_BACKBONES.get(c, 'unknown')})"
+            return f"a Kim et al. head for a C={c} backbone (e.g. {_width_hint(c)})"
     return "an unrecognised model"
 
 
@@ -225,28 +224,8 @@ def load_strict(module: nn.Module, state: Mapping[str, torch.Tensor], *, path: s
     module.load_state_dict(state, strict=True, assign=assign)
 
 
-# --------------------------------------------------------------------------- WiLoR / HaMeR backbones
-
-@dataclass
-class LoadReport:
-    """What a loader took from a file, and what it left out on purpose."""
-
-    path: str
-    loaded: int
-    ignored: dict[str, int] = field(default_factory=dict)   # top-level prefix -> key count
-    notes: list[str] = field(default_factory=list)
-
-
-def _lightning_state(obj: Any, path: Path) -> StateDict:
-    if isinstance(obj, Mapping) and "state_dict" in obj:
-        return _as_state_dict(obj["state_dict"], path, "state_dict")
-    if isinstance(obj, Mapping) and "model" in obj and "config" in obj:
-        raise CheckpointError("this is a Hand Visibility Detector checkpoint (best.pt layout), not a "
-                              "backbone checkpoint; pass it as head=", path=path)
-    return _as_state_dict(obj, path)
-
-
-def _split_prefix(sd: StateDict, prefix: str) -> tuple[StateDict, dict[str, int]]:
+def split_prefix(sd: StateDict, prefix: str) -> tuple[StateDict, dict[str, int]]:
+    """(keys under ``prefix`` with it removed, {other top-level prefix: key count})."""
     kept = {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}
     ignored: dict[str, int] = {}
     for k in sd:
@@ -254,72 +233,6 @@ def _split_prefix(sd: StateDict, prefix: str) -> tuple[StateDict, dict[str, int]
             top = k.split(".", 1)[0]
             ignored[top] = ignored.get(top, 0) + 1
     return kept, ignored
-
-
-def mano_mean_params(path: str | Path) -> dict[str, torch.Tensor]:
-    """``init_hand_pose (1,96)``, ``init_betas (1,10)``, ``init_cam (1,3)`` from mano_mean_params.npz."""
-    path = Path(path)
-    try:
-        with np.load(path) as z:
-            raw = {k: np.asarray(z[k], dtype=np.float32) for k in ("pose", "shape", "cam")}
-    except KeyError as e:
-        raise CheckpointError(f"missing array {e} (needs pose, shape, cam)", path=path) from None
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
-        raise CheckpointError(f"cannot read the npz ({e})", path=path) from None
-    out = {"init_hand_pose": raw["pose"], "init_betas": raw["shape"], "init_cam": raw["cam"]}
-    return {k: torch.from_numpy(v.reshape(1, -1).copy()) for k, v in out.items()}
-
-
-def load_wilor_vit(vit: nn.Module, path: str | Path, *, mano_mean: str | Path | None = None,
-                   trust_checkpoint: bool = False, assign: bool = False) -> LoadReport:
-    """Load WiLoR's ``backbone.*`` weights (and init_* buffers) into ``vit``.
-
-    The ``init_*`` buffers come from the checkpoint or, when absent, from
-    ``mano_mean`` (default: the ``mano_mean_params.npz`` weight name).
-    """
-    path = Path(path)
-    sd = _lightning_state(read_checkpoint(path, trust_checkpoint=trust_checkpoint), path)
-    if "pose_emb.weight" in sd:  # already a bare ViT state dict
-        state, ignored = dict(sd), {}
-    else:
-        state, ignored = _split_prefix(sd, "backbone.")
-    if not state:
-        raise CheckpointError(f"no 'backbone.' weights; the file looks like {describe_state_dict(sd)}", path=path)
-    if "pose_emb.weight" not in state:
-        raise CheckpointError(f"not WiLoR weights (no pose_emb / MANO tokens); the file looks like "
-                              f"{describe_state_dict(sd)}", path=path)
-    notes = []
-    init_keys = ("init_hand_pose", "init_betas", "init_cam")
-    if not all(k in state for k in init_keys):
-        from handvis import hub
-
-        npz = hub.resolve(mano_mean if mano_mean is not None else "mano_mean_params.npz")
-        for k, v in mano_mean_params(npz).items():
-            state.setdefault(k, v)
-        notes.append(f"init_* buffers from {npz}")
-    load_strict(vit, state, path=path, what="the WiLoR ViT", assign=assign)
-    report = LoadReport(str(path), len(state), ignored, notes)
-    if ignored:
-        log.info("%s: ignored %s", path, ", ".join(f"{k}.* ({n})" for k, n in sorted(ignored.items())))
-    return report
-
-
-def load_hamer_vit(vit: nn.Module, path: str | Path, *, trust_checkpoint: bool = False,
-                   assign: bool = False) -> LoadReport:
-    """Load HaMeR's 389 ``backbone.*`` tensors into the plain ViT ``vit``."""
-    path = Path(path)
-    sd = _lightning_state(read_checkpoint(path, trust_checkpoint=trust_checkpoint), path)
-    if "blocks.0.attn.qkv.weight" in sd:
-        state, ignored = dict(sd), {}
-    else:
-        state, ignored = _split_prefix(sd, "backbone.")
-    if "pose_emb.weight" in state:
-        raise CheckpointError("these are WiLoR weights (the ViT has MANO tokens), not HaMeR's; "
-                              "use the backbone 'wilor' for them", path=path)
-    if not state:
-        raise CheckpointError(f"no 'backbone.' weights; the file looks like {describe_state_dict(sd)}", path=path)
-    load_strict(vit, state, path=path, what="the HaMeR ViT", assign=assign)
-    return LoadReport(str(path), len(state), ignored)
 
 
 # --------------------------------------------------------------------------- HVD best.pt
@@ -344,7 +257,7 @@ def read_hvd_checkpoint(path: str | Path, *, trust_checkpoint: bool = False) -> 
         looks = describe_state_dict(obj) if isinstance(obj, Mapping) else type(obj).__name__
         raise CheckpointError(f"not a Hand Visibility Detector checkpoint (no 'model' entry); it looks like "
                               f"{looks}", path=path, field="model")
-    sd = _as_state_dict(obj["model"], path, "model")
+    sd = as_state_dict(obj["model"], path, "model")
     cfg = obj.get("config") or {}
     if not isinstance(cfg, Mapping):
         raise CheckpointError("'config' is not a plain dict", path=path, field="config")
@@ -370,8 +283,8 @@ def read_hvd_checkpoint(path: str | Path, *, trust_checkpoint: bool = False) -> 
     if head_only:
         head_state, bb_state = sd, None
     else:
-        head_state, _ = _split_prefix(sd, "head.")
-        bb_state, rest = _split_prefix(sd, "backbone.")
+        head_state, _ = split_prefix(sd, "head.")
+        bb_state, rest = split_prefix(sd, "backbone.")
         if set(rest) - {"head"}:
             raise CheckpointError(f"unexpected top-level keys {sorted(set(rest) - {'head'})}", path=path,
                                   field="model")
@@ -388,8 +301,6 @@ def save_pretrained(net: nn.Module, folder: str | Path, *, include_backbone: boo
     stored, and config.json names the backbone weights (name + sha256) the
     head was trained on, so loading resolves the same file.
     """
-    from dataclasses import asdict
-
     from safetensors.torch import save_file
 
     folder = Path(folder)
@@ -397,7 +308,7 @@ def save_pretrained(net: nn.Module, folder: str | Path, *, include_backbone: boo
     if include_backbone:
         state.update({f"backbone.{k}": v for k, v in net.backbone.state_dict().items()})
     state = {k: v.detach().to("cpu").contiguous().clone() for k, v in state.items()}
-    cfg = asdict(net.config)
+    cfg = net.config.to_dict()   # the architecture; not how a fresh backbone was initialised
     config = {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
@@ -407,8 +318,9 @@ def save_pretrained(net: nn.Module, folder: str | Path, *, include_backbone: boo
         "feat_dim": int(net.feat_dim),
         "outputs": ["visible"] + (["presence"] if net.config.presence else []),
         "joint_order": "openpose",
+        # what the crop is; the network normalises it itself (the backbone's mean/std, on pixel / 255)
         "crop": {"size": 256, "box_expand": 1.25, "mirror_left": True, "vit_columns": [32, -32],
-                 "normalize": {"mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225]}, "channels": "RGB"},
+                 "normalize": _normalisation(net.backbone), "channels": "RGB", "dtype": "uint8"},
         "provenance": provenance or getattr(net, "provenance", None) or {},
     }
     if folder.exists() and not folder.is_dir():
@@ -431,6 +343,13 @@ def save_pretrained(net: nn.Module, folder: str | Path, *, include_backbone: boo
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return folder
+
+
+def _normalisation(backbone: nn.Module) -> dict:
+    mean, std = getattr(backbone, "pixel_mean", None), getattr(backbone, "pixel_std", None)
+    if mean is None or std is None:
+        return {}
+    return {"mean": [round(float(v), 6) for v in mean.flatten()], "std": [round(float(v), 6) for v in std.flatten()]}
 
 
 _MODEL_TYPES = {"backbone": (str,), "head": (str,), "hidden_dim": (int,), "dropout": (int, float),

@@ -20,8 +20,8 @@ class download:
         from handvis import hub
 
         parser.add_argument("names", nargs="*", metavar="NAME",
-                            help=f"weight names ({', '.join(sorted(hub.REGISTRY))}); 'wilor' and 'hamer' fetch "
-                                 "everything that model needs")
+                            help=f"weight names ({', '.join(sorted(hub.REGISTRY))}); a backbone name "
+                                 f"({', '.join(sorted(hub.bundles()))}) fetches everything that model needs")
         parser.add_argument("--force", action="store_true", help="download again even if cached")
         parser.add_argument("--list", action="store_true", help="list known names, their sources and cache state")
 
@@ -29,15 +29,13 @@ class download:
     def run(args: argparse.Namespace) -> int:
         from handvis import hub
 
-        bundles = {"wilor": ["best.pt", "wilor_final.ckpt", "mano_mean_params.npz"],
-                   "hamer": ["best_hamer.pt", "hamer.ckpt"]}
         if args.list or not args.names:
             print(f"cache: {hub.cache_dir()}")
             for name, e in sorted(hub.REGISTRY.items()):
                 state = "cached" if hub.local_path(name).exists() else "missing"
                 print(f"  {name:22s} {state:8s} {e.sources[0].describe()}  [{e.licence}]")
             return 0
-        names = [n for a in args.names for n in bundles.get(a, [a])]
+        names = hub.expand_names(args.names)
         for name in names:
             path = hub.download(name, force=args.force)
             print(f"{name}: {path}")
@@ -70,9 +68,11 @@ class convert:
         if args.backbone_kwargs:
             try:
                 kwargs = json.loads(args.backbone_kwargs)
-                assert isinstance(kwargs, dict)
-            except (json.JSONDecodeError, AssertionError):
-                raise ConfigError("must be a JSON object", field="--backbone-kwargs") from None
+            except json.JSONDecodeError as e:
+                raise ConfigError(f"must be a JSON object ({e})", field="--backbone-kwargs") from None
+            if not isinstance(kwargs, dict):
+                raise ConfigError(f"must be a JSON object, got {type(kwargs).__name__} {args.backbone_kwargs!r}",
+                                  field="--backbone-kwargs")
         from handvis.evaluate_cli import with_flag_hint
 
         net = with_flag_hint(load_model, args.src, backbone=args.backbone, trust_checkpoint=args.trust_checkpoint,

@@ -5,7 +5,7 @@ Every dataset parses its annotations once, at construction, into a list of
 the image lazily, crops it with ``handvis.crop.crop_hand`` (optionally after
 box jitter and followed by image augmentation) and returns a sample dict:
 
-- ``image``: (3, 256, 256) float32 ImageNet-normalised crop, or (256, 256, 3) uint8 with ``normalize=False``;
+- ``image``: (3, 256, 256) uint8 crop (the network normalises it), or (256, 256, 3) uint8 with ``normalize=False``;
 - ``target``: (21,) float32, 1 visible, 0 occluded or outside the image;
 - ``mask``: (21,) float32, 1 = the label is valid;
 - ``presence``: (21,) float32, 1 = inside the image (where unknown: the mask);
@@ -175,7 +175,8 @@ class HandCropDataset(Dataset):
         augment: an AugmentConfig or a preset name ('hint', 'coco', 'none'; None = 'none').
         seed: augmentation seed; combined with the epoch (``set_epoch``), the sample index and ``copy``.
         copy: which augmented copy (feature caches store several draws per sample).
-        normalize: False returns the uint8 (S, S, 3) crop instead of the normalised tensor.
+        normalize: True (default) gives the (3, S, S) uint8 tensor the network takes; False the (S, S, 3) crop.
+            (The name is historical: the network normalises its input itself.)
     """
 
     def __init__(self, records: Sequence[HandRecord], report: DatasetReport | None = None, *,
@@ -299,13 +300,24 @@ def warn_unreadable(messages: Sequence[str], what: str) -> None:
 
 
 def collate(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Stack the tensors of a list of samples; ``meta`` becomes a list of the samples' meta dicts."""
-    if not samples:
-        raise ValueError("collate needs at least one sample")
-    out: dict[str, Any] = {}
-    for key in samples[0]:
-        values = [s[key] for s in samples]
-        out[key] = torch.stack(values) if isinstance(values[0], torch.Tensor) else list(values)
+    """One batch of samples (the ``collate_fn`` of every loader in handvis).
+
+    Tensors and arrays are stacked as tensors (``image`` (B, 3, S, S) uint8, ``target``,
+    ``mask``, ``presence`` (B, 21)); other values become lists (``meta``: the samples'
+    dicts). ``presence`` defaults to ``mask``. Samples marked unreadable (SkipUnreadable)
+    are left out: ``unreadable`` lists their messages and ``ids`` the ids of the others,
+    so a batch with nothing readable is just ``{"ids": [], "unreadable": [...]}``.
+    """
+    good, unreadable = split_unreadable(samples)
+    out: dict[str, Any] = {"ids": [str((s.get("meta") or {}).get("id")) for s in good], "unreadable": unreadable}
+    if not good:
+        return out
+    for key in good[0]:
+        values = [s[key] for s in good]
+        stack = isinstance(values[0], (torch.Tensor, np.ndarray))
+        out[key] = torch.stack([torch.as_tensor(v) for v in values]) if stack else list(values)
+    if "presence" not in out and "mask" in out:
+        out["presence"] = out["mask"]
     return out
 
 

@@ -1,8 +1,29 @@
-"""Network components: backbones, heads and the visibility network."""
-from handvis.models.backbones import BACKBONES, build_backbone
-from handvis.models.heads import HEADS, GAU, KimHead, NoGAUHead, VisibilityHead, build_head
-from handvis.models.net import ModelConfig, VisibilityNet, build_model, load_model
-from handvis.models.vit import ViT, ViTConfig, hamer_vit, wilor_vit
+"""Network components: backbones, heads and the visibility network.
 
-__all__ = ["BACKBONES", "build_backbone", "HEADS", "GAU", "KimHead", "NoGAUHead", "VisibilityHead", "build_head",
-           "ModelConfig", "VisibilityNet", "build_model", "load_model", "ViT", "ViTConfig", "hamer_vit", "wilor_vit"]
+Names are imported lazily so that ``handvis.models.config`` (used by handvis.config) needs no torch.
+"""
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "BACKBONES": "handvis.models.backbones", "build_backbone": "handvis.models.backbones",
+    "HEADS": "handvis.models.heads", "GAU": "handvis.models.heads", "KimHead": "handvis.models.heads",
+    "NoGAUHead": "handvis.models.heads", "VisibilityHead": "handvis.models.heads", "build_head": "handvis.models.heads",
+    "ModelConfig": "handvis.models.config", "VisibilityNet": "handvis.models.net", "build_model": "handvis.models.net",
+    "load_model": "handvis.models.net", "ViT": "handvis.models.vit", "ViTConfig": "handvis.models.vit",
+    "hamer_vit": "handvis.models.vit", "wilor_vit": "handvis.models.vit",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'handvis.models' has no attribute {name!r}")
+
+
+def __dir__():
+    return __all__

@@ -22,7 +22,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-NUM_JOINTS = 21
+from handvis.joints import NUM_JOINTS
 
 
 class GAU(nn.Module):

@@ -15,18 +15,18 @@ each joint, a token from
 * how much to trust the landmarks: MediaPipe's own hand flag and handedness score;
 * which joint it is (one-hot), so that one shared head serves all 21.
 
-Input: (B, 3, 256, 256) ImageNet-normalised RGB crops (handvis's crop); output (B, C, 21, 1),
-a "feature map" whose height runs over the joints, so the feature cache, training and
-evaluation treat it like any other backbone.  The network is frozen: there is nothing here
-to train.
+The backbone module (``mediapipe_joints``, in :mod:`handvis.models.backbones.mediapipe`) takes
+(B, 3, 256, 256) crops in 0..255 and gives (B, C, 21, 1), a "feature map" whose height runs
+over the joints, so the feature cache, training and evaluation treat it like any other
+backbone; this module builds the tokens from one pass of the network.  The network is
+frozen: there is nothing here to train.
 """
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from torch import nn
 
-from handvis.crop import IMAGENET_MEAN, IMAGENET_STD
+from handvis.joints import NUM_JOINTS
 from handvis.models import occlusion_geometry as geo
 
 # Block outputs of graph.json: 28x28x40, 14x14x112, 7x7x192 (linear bottlenecks, before expansion).
@@ -38,7 +38,6 @@ INPUT = 224
 Z_SCALE = 1.5
 # geometry (5) + palm facing, x, y, outside, padding, hand flag, handedness, hand size (8)
 CONTEXT_CHANNELS = geo.NUM_FEATURES + 8
-NUM_JOINTS = 21
 
 
 def token_channels(local: bool = True) -> int:
@@ -46,56 +45,41 @@ def token_channels(local: bool = True) -> int:
     return (TAP_CHANNELS if local else 0) + CONTEXT_CHANNELS + NUM_JOINTS
 
 
-class MediaPipeJointTokens(nn.Module):
-    """(B, 3, 256, 256) normalised crop -> (B, C, 21, 1) per-joint tokens (see module doc)."""
+def joint_tokens(img: torch.Tensor, heads: dict[str, torch.Tensor], maps: dict[str, torch.Tensor],
+                 local: bool = True) -> torch.Tensor:
+    """Per-joint tokens from one pass of MediaPipe's network (see module doc).
 
-    def __init__(self, model: nn.Module, local: bool = True):
-        super().__init__()
-        self.model = model
-        self.local = bool(local)
-        self.feat_dim = token_channels(self.local)
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
-
-    def network_input(self, x: torch.Tensor) -> torch.Tensor:
-        """Normalised (B, 3, S, S) crop -> MediaPipe's (B, 3, 224, 224) RGB in [0, 1]."""
-        x = (x * self.std.to(x.dtype) + self.mean.to(x.dtype)).clamp(0, 1)
-        return F.interpolate(x, size=(INPUT, INPUT), mode="bilinear", align_corners=False)
-
-    def landmarks(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        """MediaPipe's heads for a normalised crop batch; landmarks (B, 21, 3) in 224-px units."""
-        return self.model(self.network_input(x), return_landmarks=True)[1]
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.features_and_landmarks(x)[0]
-
-    def features_and_landmarks(self, x: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Normalised crops -> (tokens (B, C, 21, 1), MediaPipe's heads) from one network pass."""
-        img = self.network_input(x)
-        heads, maps = self.model.forward_taps(img, TAPS if self.local else ())
-        lm = heads["landmarks"].float()                                   # (B, 21, 3), 224-px units
-        b = lm.shape[0]
-        uv = lm[..., :2] / INPUT * 2 - 1                                  # [-1, 1] over the crop
-        grid = uv[:, :, None, :].to(img.dtype)                            # (B, 21, 1, 2)
-        parts = []
-        if self.local:
-            for t in TAPS:
-                parts.append(F.grid_sample(maps[t], grid.to(maps[t].dtype), mode="bilinear",
-                                           padding_mode="border", align_corners=False).float())
-        points = torch.cat([lm[..., :2], lm[..., 2:] * Z_SCALE], -1)
-        g = geo.occlusion_features(points)                                # (B, 21, 5)
-        facing = geo.palm_facing(points)[:, None].expand(b, NUM_JOINTS)
-        outside = (uv.abs() > 1).any(-1).float()
-        pad = border_padding(img, uv)
-        size = (geo.hand_scale(lm) / INPUT)[:, None].expand(b, NUM_JOINTS)
-        flag = heads["hand_flag"].float()[:, None].expand(b, NUM_JOINTS)
-        hand = heads["handedness"].float()[:, None].expand(b, NUM_JOINTS)
-        context = torch.cat([g, torch.stack([facing, uv[..., 0].clamp(-2, 2), uv[..., 1].clamp(-2, 2), outside,
-                                             pad, flag, hand, size], -1)], -1)       # (B, 21, 13)
-        parts.append(context.transpose(1, 2)[..., None])
-        onehot = torch.eye(NUM_JOINTS, device=lm.device, dtype=torch.float32)
-        parts.append(onehot[None, :, :, None].expand(b, NUM_JOINTS, NUM_JOINTS, 1))
-        return torch.cat(parts, 1), heads                                  # (B, C, 21, 1)
+    Args:
+        img: the network input (B, 3, 224, 224) RGB in [0, 1].
+        heads: MediaPipe's heads for it (``landmarks`` (B, 21, 3) in 224-px units, ``hand_flag``,
+            ``handedness`` (B,)).
+        maps: the block outputs named in :data:`TAPS`, (B, C_t, h, w) each (unused when not ``local``).
+    Returns:
+        (B, C, 21, 1) with C = ``token_channels(local)``.
+    """
+    lm = heads["landmarks"].float()                                   # (B, 21, 3), 224-px units
+    b = lm.shape[0]
+    uv = lm[..., :2] / INPUT * 2 - 1                                  # [-1, 1] over the crop
+    grid = uv[:, :, None, :].to(img.dtype)                            # (B, 21, 1, 2)
+    parts = []
+    if local:
+        for t in TAPS:
+            parts.append(F.grid_sample(maps[t], grid.to(maps[t].dtype), mode="bilinear",
+                                       padding_mode="border", align_corners=False).float())
+    points = torch.cat([lm[..., :2], lm[..., 2:] * Z_SCALE], -1)
+    g = geo.occlusion_features(points)                                # (B, 21, 5)
+    facing = geo.palm_facing(points)[:, None].expand(b, NUM_JOINTS)
+    outside = (uv.abs() > 1).any(-1).float()
+    pad = border_padding(img, uv)
+    size = (geo.hand_scale(lm) / INPUT)[:, None].expand(b, NUM_JOINTS)
+    flag = heads["hand_flag"].float()[:, None].expand(b, NUM_JOINTS)
+    hand = heads["handedness"].float()[:, None].expand(b, NUM_JOINTS)
+    context = torch.cat([g, torch.stack([facing, uv[..., 0].clamp(-2, 2), uv[..., 1].clamp(-2, 2), outside,
+                                         pad, flag, hand, size], -1)], -1)       # (B, 21, 13)
+    parts.append(context.transpose(1, 2)[..., None])
+    onehot = torch.eye(NUM_JOINTS, device=lm.device, dtype=torch.float32)
+    parts.append(onehot[None, :, :, None].expand(b, NUM_JOINTS, NUM_JOINTS, 1))
+    return torch.cat(parts, 1)                                         # (B, C, 21, 1)
 
 
 def border_padding(img: torch.Tensor, uv: torch.Tensor, radius: int = 7) -> torch.Tensor:
@@ -134,14 +118,4 @@ def border_padding(img: torch.Tensor, uv: torch.Tensor, radius: int = 7) -> torc
     return torch.where((uv.abs() > 1).any(-1), torch.ones_like(out), out)
 
 
-def build_mediapipe_joints(*, pretrained: bool = True, weights=None, local: bool = True,
-                           **_) -> MediaPipeJointTokens:
-    """The joint-token backbone on the shipped MediaPipe network (``weights`` = another assets folder)."""
-    from handvis.models.mediapipe_hand import load_mediapipe_hand_backbone
-
-    if not pretrained:
-        raise ValueError("mediapipe_joints is built from the shipped MediaPipe network; pretrained=False is not offered")
-    return MediaPipeJointTokens(load_mediapipe_hand_backbone(assets=weights), local=local)
-
-
-__all__ = ["MediaPipeJointTokens", "build_mediapipe_joints", "border_padding", "token_channels", "TAPS"]
+__all__ = ["joint_tokens", "border_padding", "token_channels", "TAPS"]

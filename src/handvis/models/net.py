@@ -1,14 +1,16 @@
 """VisibilityNet: a frozen backbone, feature dropout, and a visibility head.
 
-``forward(x (B,3,256,256) normalised crop) -> logits (B,21)``; sigmoid gives
-the probability that each joint is visible. ``load_model`` builds one from the
-published checkpoints, from our own folders, or from the shipped ``synth``
-model; ``build_model`` builds one from a :class:`ModelConfig`.
+``forward(crops) -> logits (B, 21)``, where ``crops`` is the (B, 3, 256, 256)
+RGB batch of ``handvis.crop.to_tensor``, uint8 (or float) in 0..255: the
+backbone applies its own normalisation. Sigmoid gives the probability that
+each joint is visible; ``head_outputs(features)`` runs the head alone (training
+on cached features). ``load_model`` dispatches to the loaders of the shipped
+models, of our own folders and of the published checkpoints; ``build_model``
+builds one from a :class:`ModelConfig`.
 """
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -17,8 +19,10 @@ import torch
 import torch.nn as nn
 
 from handvis.errors import CheckpointError, ConfigError
+from handvis.errors import ShapeError
 from handvis.models.backbones import BACKBONES, build_backbone, canonical_name
-from handvis.models.heads import HEADS, build_head
+from handvis.models.config import ModelConfig
+from handvis.models.heads import build_head
 
 log = logging.getLogger("handvis.models")
 
@@ -28,37 +32,6 @@ _ASSETS = Path(__file__).resolve().parent.parent / "assets"
 # model (a GAU head on MediaPipe's pooled 7x7 map), kept for comparison and old scripts.
 SHIPPED = {"lite": _ASSETS / "lite", "synth": _ASSETS / "synth"}
 DEFAULT_MODEL = "lite"
-
-
-@dataclass
-class ModelConfig:
-    """Everything needed to rebuild the network (weights come separately)."""
-
-    backbone: str
-    head: str = "gau"            # "gau" (published), "no_gau", "kim"
-    hidden_dim: int = 256
-    dropout: float = 0.1         # Dropout2d on the feature map, training only
-    presence: bool = False       # second output: is the joint inside the image?
-    freeze_backbone: bool = True
-    backbone_kwargs: dict = field(default_factory=dict)
-
-    def __post_init__(self):
-        try:
-            self.backbone = canonical_name(self.backbone)
-        except ValueError as e:
-            raise ConfigError(str(e), field="backbone") from None
-        if self.head not in HEADS:
-            raise ConfigError(f"unknown head {self.head!r}; choose one of {sorted(HEADS)}", field="head")
-        if not 0.0 <= float(self.dropout) < 1.0:
-            raise ConfigError(f"dropout must be in [0, 1), got {self.dropout}", field="dropout")
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
-        known = {f for f in cls.__dataclass_fields__}
-        unknown = set(d) - known
-        if unknown:
-            raise ConfigError(f"unknown model config keys {sorted(unknown)}", field="model")
-        return cls(**d)
 
 
 class VisibilityNet(nn.Module):
@@ -103,40 +76,43 @@ class VisibilityNet(nn.Module):
 
     # ---- forward paths
 
-    def features(self, x: torch.Tensor) -> torch.Tensor:
-        """(B,3,256,256) crop -> backbone feature map (B, C, h, w) (no_grad when frozen)."""
-        x = x.to(device=self.device, dtype=self.backbone_dtype)
+    def features(self, crops: torch.Tensor) -> torch.Tensor:
+        """Crops (B, 3, 256, 256) in 0..255 (uint8 or float) -> feature map (B, C, h, w).
+
+        The backbone normalises the crops itself; no_grad when it is frozen.
+        """
+        if crops.ndim != 4 or crops.shape[1] != 3:
+            raise ShapeError(f"the network needs crops (B, 3, H, W) in 0..255 (handvis.crop.to_tensor), got "
+                             f"{tuple(crops.shape)}")
+        crops = crops.to(device=self.device)
         if self.config.freeze_backbone:
             with torch.no_grad():
-                return self.backbone(x)
-        return self.backbone(x)
+                return self.backbone(crops)
+        return self.backbone(crops)
 
-    def head_outputs(self, feat: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Feature map (B,C,h,w) -> {"visible": (B,21)[, "presence": (B,21)]}; dropout in train mode."""
-        if feat.ndim != 4 or feat.shape[1] != self.feat_dim:
-            from handvis.errors import ShapeError
+    def head_outputs(self, features: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Feature map (B, C, h, w) -> {"visible": (B, 21)[, "presence": (B, 21)]}; dropout in train mode."""
+        if features.ndim != 4 or features.shape[1] != self.feat_dim:
+            raise ShapeError(f"the head needs features (B, {self.feat_dim}, h, w), got {tuple(features.shape)}")
+        features = features.to(dtype=next(self.head.parameters()).dtype)
+        return self.head.forward_outputs(self.dropout(features))
 
-            raise ShapeError(f"the head needs features (B, {self.feat_dim}, h, w), got {tuple(feat.shape)}")
-        feat = feat.to(dtype=next(self.head.parameters()).dtype)
-        return self.head.forward_outputs(self.dropout(feat))
-
-    def head_logits(self, feat: torch.Tensor) -> torch.Tensor:
+    def head_logits(self, features: torch.Tensor) -> torch.Tensor:
         """Feature map -> visibility logits (B, 21); for training on cached features."""
-        return self.head_outputs(feat)["visible"]
+        return self.head_outputs(features)["visible"]
 
-    def forward_outputs(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        """A crop batch (B,3,256,256) or a feature map (B,C,h,w) -> dict of logits."""
-        is_feat = x.ndim == 4 and x.shape[1] == self.feat_dim and x.shape[1] != 3
-        return self.head_outputs(x if is_feat else self.features(x))
+    def forward_outputs(self, crops: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Crops (B, 3, 256, 256) in 0..255 -> {"visible": (B, 21)[, "presence": (B, 21)]} logits."""
+        return self.head_outputs(self.features(crops))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(B,3,256,256) ImageNet-normalised RGB crop -> logits (B,21)."""
-        return self.head_outputs(self.features(x))["visible"]
+    def forward(self, crops: torch.Tensor) -> torch.Tensor:
+        """Crops (B, 3, 256, 256) RGB in 0..255 (uint8 or float) -> visibility logits (B, 21)."""
+        return self.forward_outputs(crops)["visible"]
 
     @torch.no_grad()
-    def predict_proba(self, x: torch.Tensor) -> torch.Tensor:
-        """Probabilities (B, 21) that each joint is visible (float32)."""
-        return torch.sigmoid(self.forward(x).float())
+    def predict_proba(self, crops: torch.Tensor) -> torch.Tensor:
+        """Probabilities (B, 21) that each joint is visible (float32), for crops as in ``forward``."""
+        return torch.sigmoid(self.forward(crops).float())
 
     @torch.no_grad()
     def predict(self, image_rgb: np.ndarray, boxes, is_right, *, batch_size: int = 32) -> np.ndarray:
@@ -169,19 +145,25 @@ class VisibilityNet(nn.Module):
 
 # --------------------------------------------------------------------------- building
 
-def build_model(config: ModelConfig | dict, *, pretrained: bool = True, backbone_weights: str | Path | None = None,
-                trust_checkpoint: bool = False) -> VisibilityNet:
+def build_model(config: ModelConfig | dict, *, pretrained: bool | None = None,
+                backbone_weights: str | Path | None = None, trust_checkpoint: bool = False,
+                backbone_extra: dict | None = None) -> VisibilityNet:
     """A VisibilityNet with a freshly initialised head.
 
-    The backbone gets its pretrained weights (``backbone_weights`` or its
-    default file) unless ``pretrained=False`` is given explicitly.
+    The backbone gets its pretrained weights (``backbone_weights``, else
+    ``config.backbone_weights``, else its default file) unless ``pretrained``
+    (default ``config.pretrained``) is False. ``backbone_extra`` are builder
+    arguments that are not part of the architecture (e.g. WiLoR's ``mano_mean``
+    file) and are not stored in the config.
     """
     if isinstance(config, dict):
         config = ModelConfig.from_dict(config)
-    kwargs: dict[str, Any] = dict(config.backbone_kwargs)
+    pretrained = config.pretrained if pretrained is None else pretrained
+    weights = backbone_weights if backbone_weights is not None else config.backbone_weights
+    kwargs: dict[str, Any] = {**config.backbone_kwargs, **(backbone_extra or {})}
     if trust_checkpoint:
         kwargs["trust_checkpoint"] = True
-    bb = build_backbone(config.backbone, pretrained=pretrained, weights=backbone_weights, **kwargs)
+    bb = build_backbone(config.backbone, pretrained=pretrained, weights=weights, **kwargs)
     head = build_head(config.head, in_channels=bb.feat_dim, hidden_dim=config.hidden_dim, presence=config.presence)
     return VisibilityNet(bb, head, config)
 
@@ -192,9 +174,9 @@ def _finish(net: VisibilityNet, device, dtype) -> VisibilityNet:
     return net.eval()
 
 
-def load_model(name_or_path: str | Path = DEFAULT_MODEL, *, head: str | Path | None = None, backbone: str | Path | None = None,
-               device: str | torch.device = "cpu", dtype: torch.dtype | None = None,
-               trust_checkpoint: bool = False, backbone_kwargs: dict | None = None,
+def load_model(name_or_path: str | Path = DEFAULT_MODEL, *, head: str | Path | None = None,
+               backbone: str | Path | None = None, device: str | torch.device = "cpu",
+               dtype: torch.dtype | None = None, trust_checkpoint: bool = False, backbone_kwargs: dict | None = None,
                mano_mean: str | Path | None = None) -> VisibilityNet:
     """Load a ready-to-use VisibilityNet (eval mode).
 
@@ -215,71 +197,84 @@ def load_model(name_or_path: str | Path = DEFAULT_MODEL, *, head: str | Path | N
     ``backbone_kwargs`` sets the encoder's size (tiny test models).
     ``dtype`` casts the backbone (e.g. torch.bfloat16); the head stays float32.
     """
-    from handvis import hub
     from handvis import weights as W
 
     name = str(name_or_path)
+    opts = dict(backbone=backbone, trust_checkpoint=trust_checkpoint, backbone_kwargs=backbone_kwargs,
+                mano_mean=mano_mean)
     if name in SHIPPED or W.is_pretrained_folder(name):
         # A complete model already has its head: a head= that would be ignored is an error, not a no-op.
         if head is not None:
             raise ConfigError(f"'{name}' is a complete model with its own head; head={str(head)!r} cannot be "
                               "applied to it (pass the head file as the model instead)", field="head")
-    if name in SHIPPED:
-        folder = SHIPPED[name]
-        if not W.is_pretrained_folder(folder):
-            raise CheckpointError(f"the shipped model '{name}' is missing from this installation", path=folder)
-        return _finish(_from_folder(folder, backbone, trust_checkpoint, backbone_kwargs, mano_mean), device, dtype)
-    if W.is_pretrained_folder(name):
-        return _finish(_from_folder(Path(name), backbone, trust_checkpoint, backbone_kwargs, mano_mean), device, dtype)
+        net = load_shipped(name, **opts) if name in SHIPPED else load_folder(Path(name), **opts)
+        return _finish(net, device, dtype)
     for given in (name, head):
         if given is not None and Path(given).is_dir():
             _not_a_model_folder(Path(given))
-
     try:
         bb_name = canonical_name(name)
-    except ValueError:
-        bb_name = None
-    if bb_name is None:
-        head, bb_name = name, None
-    else:
-        spec = BACKBONES[bb_name]
+    except ValueError:  # not a backbone name: the model is a head file
+        return _finish(load_published(name, **opts), device, dtype)
+    if head is None:
+        head = BACKBONES[bb_name].published_head
         if head is None:
-            if spec.published_head is None:
-                raise CheckpointError(f"no published head exists for backbone '{bb_name}'; pass head=<file>")
-            head = spec.published_head
-    if head is not None and W.is_pretrained_folder(head):
-        net = _from_folder(Path(head), backbone, trust_checkpoint, backbone_kwargs, mano_mean)
-        if bb_name is not None and net.config.backbone != bb_name:
+            raise CheckpointError(f"no published head exists for backbone '{bb_name}'; pass head=<file>")
+    if W.is_pretrained_folder(head):
+        net = load_folder(Path(head), **opts)
+        if net.config.backbone != bb_name:
             raise CheckpointError(f"this head was trained on backbone '{net.config.backbone}', not '{bb_name}'",
                                   path=head)
         return _finish(net, device, dtype)
+    return _finish(load_published(head, expect_backbone=bb_name, **opts), device, dtype)
+
+
+def load_shipped(name: str, **opts) -> VisibilityNet:
+    """One of the models that ship inside handvis (:data:`SHIPPED`), on the CPU in float32."""
+    from handvis import weights as W
+
+    folder = SHIPPED[name]
+    if not W.is_pretrained_folder(folder):
+        raise CheckpointError(f"the shipped model '{name}' is missing from this installation", path=folder)
+    return load_folder(folder, **opts)
+
+
+def load_published(head: str | Path, *, expect_backbone: str | None = None, backbone: str | Path | None = None,
+                   trust_checkpoint: bool = False, backbone_kwargs: dict | None = None,
+                   mano_mean: str | Path | None = None) -> VisibilityNet:
+    """A published Hand Visibility Detector checkpoint (``best.pt`` layout; path or hub name).
+
+    A head-only file gets its backbone from ``backbone`` (path or hub name) or the
+    backbone's default file; a full one carries it. ``expect_backbone`` refuses a head
+    trained on another backbone.
+    """
+    from handvis import hub
+    from handvis import weights as W
+
     head_path = hub.resolve(head)
     ck = W.read_hvd_checkpoint(head_path, trust_checkpoint=trust_checkpoint)
     try:
         ck_bb = canonical_name(ck.backbone)
     except ValueError as e:
         raise CheckpointError(str(e), path=head_path, field="config.model.backbone") from None
-    if bb_name is not None and ck_bb != bb_name:
+    if expect_backbone is not None and ck_bb != expect_backbone:
         raise CheckpointError(f"this head was trained on backbone '{ck.backbone}' (config.model.backbone), "
-                              f"not '{bb_name}'", path=head_path, field="config.model.backbone")
+                              f"not '{expect_backbone}'", path=head_path, field="config.model.backbone")
     config = ModelConfig(backbone=ck_bb, head="gau", hidden_dim=ck.hidden_dim,
                          dropout=float((ck.config.get("model") or {}).get("dropout", 0.1) or 0.0),
                          backbone_kwargs=dict(backbone_kwargs or {}))
-    full = not ck.head_only
-    extra = {"mano_mean": mano_mean} if (config.backbone == "wilor" and not full) else {}
-    if full:
+    if not ck.head_only:
         net = build_model(config, pretrained=False)
         _load_head(net, ck.head_state, head_path)
         W.load_strict(net.backbone, ck.backbone_state, path=head_path, what=f"the {config.backbone} backbone")
         net.backbone_weights = {"name": head_path.name, "sha256": None, "embedded": True}
     else:
-        if extra:
-            config.backbone_kwargs = {**config.backbone_kwargs, **extra}
-        net = build_model(config, pretrained=True, backbone_weights=backbone, trust_checkpoint=trust_checkpoint)
-        config.backbone_kwargs = dict(backbone_kwargs or {})
+        extra = {"mano_mean": mano_mean} if config.backbone == "wilor" else {}
+        net = build_model(config, pretrained=True, backbone_weights=backbone, trust_checkpoint=trust_checkpoint,
+                          backbone_extra=extra)
         _load_head(net, ck.head_state, head_path)
     net.provenance = {"source": str(head_path), "format": "hvd", "head_only": ck.head_only}
-    return _finish(net, device, dtype)
+    return net
 
 
 def _load_head(net: VisibilityNet, state: dict, path: Path) -> None:
@@ -305,8 +300,13 @@ def _not_a_model_folder(folder: Path) -> None:
                           f"{W.WEIGHTS_FILE} and {W.CONFIG_FILE}, as written by save_pretrained)", path=folder)
 
 
-def _from_folder(folder: Path, backbone: str | Path | None, trust_checkpoint: bool,
-                 backbone_kwargs: dict | None, mano_mean) -> VisibilityNet:
+def load_folder(folder: Path, *, backbone: str | Path | None = None, trust_checkpoint: bool = False,
+                backbone_kwargs: dict | None = None, mano_mean: str | Path | None = None) -> VisibilityNet:
+    """A model folder in our format (``model.safetensors`` + ``config.json``, see save_pretrained).
+
+    Without stored backbone weights, the backbone comes from ``backbone`` or the file
+    config.json names (checked against its recorded sha256).
+    """
     from handvis import weights as W
 
     config, state = W.read_pretrained(folder)
@@ -339,10 +339,9 @@ def _from_folder(folder: Path, backbone: str | Path | None, trust_checkpoint: bo
         if weights is None and spec.default_weights is None and not spec.bundled:
             raise CheckpointError(f"the folder stores no backbone and '{mcfg.backbone}' has no default weights; "
                                   "pass backbone=<file>", path=folder)
-        if mcfg.backbone == "wilor" and mano_mean is not None:
-            mcfg.backbone_kwargs = {**mcfg.backbone_kwargs, "mano_mean": mano_mean}
-        net = build_model(mcfg, pretrained=True, backbone_weights=weights, trust_checkpoint=trust_checkpoint)
-        mcfg.backbone_kwargs.pop("mano_mean", None)
+        extra = {"mano_mean": mano_mean} if (mcfg.backbone == "wilor" and mano_mean is not None) else {}
+        net = build_model(mcfg, pretrained=True, backbone_weights=weights, trust_checkpoint=trust_checkpoint,
+                          backbone_extra=extra)
         want, got = ref.get("sha256"), (net.backbone_weights or {}).get("sha256")
         if want and got and want != got:
             raise CheckpointError(f"the head was trained on backbone weights {ref.get('name')} with sha256 "
@@ -353,4 +352,5 @@ def _from_folder(folder: Path, backbone: str | Path | None, trust_checkpoint: bo
     return net
 
 
-__all__ = ["ModelConfig", "VisibilityNet", "build_model", "load_model", "DEFAULT_MODEL", "SHIPPED"]
+__all__ = ["ModelConfig", "VisibilityNet", "build_model", "load_model", "load_shipped", "load_folder",
+           "load_published", "DEFAULT_MODEL", "SHIPPED"]

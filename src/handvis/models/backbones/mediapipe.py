@@ -1,0 +1,105 @@
+"""MediaPipe's hand-landmark network as backbones: its pooled 7x7 map, or one token per joint.
+
+The network (ported in :mod:`handvis.models.mediapipe_hand`; graph and weights ship inside
+handvis, Apache-2.0) takes RGB in [0, 1] at 224x224: its TFLite metadata gives mean 0,
+std 255. So the crops (B, 3, 256, 256) in 0..255 are resized to 224 (bilinear, half-pixel
+centres, as ``mediapipe_hand.crop_to_input``) and divided by 255, bit for bit the input
+``crop_to_input`` gives the network.
+"""
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from handvis.models.joint_tokens import TAPS, joint_tokens, token_channels
+from handvis.models.backbones.registry import UNIT_MEAN, UNIT_STD, Backbone, check_crop, register_backbone
+
+INPUT_SIZE = (224, 224)
+_LICENCE = "Apache-2.0 (Google's MediaPipe hand_landmark_full; NOTICE in handvis/assets/mediapipe_hand)"
+
+
+def _load_network(weights: str | Path | None, name: str) -> nn.Module:
+    try:
+        mod = importlib.import_module("handvis.models.mediapipe_hand")
+    except ImportError as e:
+        raise ImportError(f"the {name} backbone is not available ({e})") from None
+    return mod.load_mediapipe_hand_backbone(assets=weights)
+
+
+class _MediaPipeInput(Backbone):
+    """Crops in 0..255 -> MediaPipe's input."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__(UNIT_MEAN, UNIT_STD)
+        self.model = model
+
+    def network_input(self, x: torch.Tensor) -> torch.Tensor:
+        """Crops (B, 3, S, S) in 0..255 -> MediaPipe's (B, 3, 224, 224) RGB in [0, 1]."""
+        check_crop(x, type(self).__name__)
+        x = x.to(torch.float32)
+        if tuple(x.shape[-2:]) != INPUT_SIZE:
+            x = F.interpolate(x, size=INPUT_SIZE, mode="bilinear", align_corners=False, antialias=False)
+        return self.normalise(x).clamp(0.0, 1.0)
+
+
+class MediaPipeHandWrapper(_MediaPipeInput):
+    """Crops (B, 3, 256, 256) in 0..255 -> MediaPipe hand model -> (B, 1152, 7, 7)."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__(model)
+        self.feat_dim = int(getattr(model, "feat_dim", 1152))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.model(self.network_input(x))
+
+    def features_and_landmarks(self, x: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Crops -> (features (B, 1152, 7, 7), MediaPipe's heads) from one network pass."""
+        return self.model(self.network_input(x), return_landmarks=True)
+
+
+class MediaPipeJointTokens(_MediaPipeInput):
+    """Crops (B, 3, 256, 256) in 0..255 -> (B, C, 21, 1) per-joint tokens (handvis.models.joint_tokens)."""
+
+    def __init__(self, model: nn.Module, local: bool = True):
+        super().__init__(model)
+        self.local = bool(local)
+        self.feat_dim = token_channels(self.local)
+
+    def landmarks(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        """MediaPipe's heads for a crop batch; landmarks (B, 21, 3) in 224-px units."""
+        return self.model(self.network_input(x), return_landmarks=True)[1]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.features_and_landmarks(x)[0]
+
+    def features_and_landmarks(self, x: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Crops -> (tokens (B, C, 21, 1), MediaPipe's heads) from one network pass."""
+        img = self.network_input(x)
+        heads, maps = self.model.forward_taps(img, TAPS if self.local else ())
+        return joint_tokens(img, heads, maps, self.local), heads
+
+
+@register_backbone("mediapipe_hand", feat_dim=1152, mean=UNIT_MEAN, std=UNIT_STD, bundled=True, licence=_LICENCE,
+                   note="MediaPipe's landmark network, pooled 7x7 map (the 'synth' model)")
+def build_mediapipe_hand(*, pretrained: bool = True, weights: str | Path | None = None,
+                         **_) -> MediaPipeHandWrapper:
+    """MediaPipe's hand-landmark network; its weights ship with handvis (``weights`` = another assets folder)."""
+    if not pretrained:
+        raise ValueError("mediapipe_hand is built from its shipped graph and weights; pretrained=False is not offered")
+    return MediaPipeHandWrapper(_load_network(weights, "mediapipe_hand"))
+
+
+# per-joint tokens (B, C, 21, 1); C is 378, or 34 with local=False
+@register_backbone("mediapipe_joints", feat_dim=None, mean=UNIT_MEAN, std=UNIT_STD, bundled=True, licence=_LICENCE,
+                   note="one token per joint from MediaPipe's landmark network (the default 'lite' model)")
+def build_mediapipe_joints(*, pretrained: bool = True, weights: str | Path | None = None, local: bool = True,
+                           **_) -> MediaPipeJointTokens:
+    """The joint-token backbone on the shipped MediaPipe network (``weights`` = another assets folder)."""
+    if not pretrained:
+        raise ValueError("mediapipe_joints is built from the shipped MediaPipe network; pretrained=False is not "
+                         "offered")
+    return MediaPipeJointTokens(_load_network(weights, "mediapipe_joints"), local=local)
