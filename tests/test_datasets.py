@@ -97,7 +97,7 @@ def test_hint_counts_labels_and_report(hint_root):
     assert "TRAIN_synth_img: kept=4" in ds.summary() and "malformed=4" in ds.summary()
 
     s = ds[0]
-    assert s["image"].shape == (3, 256, 256) and s["image"].dtype == torch.float32
+    assert s["image"].shape == (3, 256, 256) and s["image"].dtype == torch.uint8  # the network normalises it
     expected = np.ones(21, np.float32)
     expected[[4, 8, 20]] = 0  # occluded 4, 8; outside 8, 20
     np.testing.assert_array_equal(s["target"].numpy(), expected)
