@@ -24,7 +24,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default="lite",
                    help="'lite' (the embedded offline default), 'synth' (the older embedded model), a model name "
                         "(wilor, hamer, ...) or a model folder")
-    p.add_argument("--detector", choices=("boxes", "yolo", "mediapipe", "whole"), default=None,
+    from .detectors import DETECTORS  # noqa: PLC0415  (the one list of detector kinds)
+
+    p.add_argument("--detector", choices=DETECTORS, default=None,
                    help="hand detector (default: boxes if --boxes is given, else mediapipe if installed); "
                         "'whole' treats each image as one hand crop")
     p.add_argument("--boxes", default=None, help="JSON file of hand boxes per image (docs/json_schema.md)")
