@@ -12,7 +12,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from handvis import cache, hub
+from handvis import hub
 from handvis import weights as W
 from handvis.crop import crop_hands, to_tensor
 from handvis.errors import ConfigError

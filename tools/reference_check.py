@@ -65,7 +65,11 @@ def main(argv=None) -> int:
     torch.set_grad_enabled(False)
     kw = dict(depth=2, embed_dim=64, num_heads=4) if args.tiny else {}
     gen = torch.Generator().manual_seed(args.seed)
-    x = torch.randn(args.batch, 3, 256, 256, generator=gen)
+    # handvis's nets take the uint8 crop and normalise it themselves; the reference takes the normalised crop
+    crops = torch.randint(0, 256, (args.batch, 3, 256, 256), generator=gen, dtype=torch.uint8)
+    mean = torch.tensor((0.485, 0.456, 0.406)).view(1, 3, 1, 1)
+    std = torch.tensor((0.229, 0.224, 0.225)).view(1, 3, 1, 1)
+    x = (crops.float() / 255.0 - mean) / std
     worst = 0.0
     rows = []
     for name, ref_mod in (("wilor", ref_wilor), ("hamer", ref_hamer)):
@@ -90,11 +94,11 @@ def main(argv=None) -> int:
         gc.collect()
         for impl in ("sdpa", "math"):
             net.backbone.encoder.set_attention(impl)
-            feat = net.features(x)
-            logits = net(x)
+            feat = net.features(crops)
+            logits = net(crops)
             d = {"img_feat": _diff(feat, ref_feat), "logits": _diff(logits, ref_logits)}
             if name == "wilor":
-                mano = net.backbone.forward_mano(x)
+                mano = net.backbone.forward_mano(crops)
                 d["global_orient"] = _diff(mano["global_orient"], ref_out[0]["global_orient"])
                 d["hand_pose"] = _diff(mano["hand_pose"], ref_out[0]["hand_pose"])
                 d["betas"] = _diff(mano["betas"], ref_out[0]["betas"])

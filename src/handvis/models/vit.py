@@ -21,7 +21,7 @@ Parameter and buffer names follow the published state dicts exactly.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import torch

@@ -7,10 +7,8 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from handvis import cache
-from handvis import weights as W
 from handvis.cache import HubFile, Source
-from handvis.models.backbones.registry import Backbone, register_backbone, weights_ref
+from handvis.models.backbones.registry import Backbone, load_weight_file, register_backbone
 
 _MM = "https://download.openmmlab.com/mmdetection/v3.0/rtmdet/cspnext_rsb_pretrain/"
 
@@ -131,12 +129,8 @@ def build_cspnext(size: str, *, pretrained: bool = True, weights: str | Path | N
                   trust_checkpoint: bool = False) -> CSPNeXtBackbone:
     bb = CSPNeXtBackbone(size)
     if pretrained:
-        default = f"cspnext_{size}.pth"
-        path = cache.resolve(weights or default)
-        obj = W.read_checkpoint(path, trust_checkpoint=trust_checkpoint)
-        sd = obj.get("state_dict", obj) if isinstance(obj, dict) else obj
-        W.load_strict(bb, cspnext_state(sd, bb), path=path, what=f"the {bb.name} backbone")
-        bb.weights_ref = weights_ref(path, weights or default)
+        load_weight_file(bb, weights, f"cspnext_{size}.pth", trust_checkpoint=trust_checkpoint,
+                         to_state=lambda sd, path: cspnext_state(sd, bb))
     return bb
 
 

@@ -20,6 +20,7 @@ import torch
 import torch.nn as nn
 
 from handvis import cache
+from handvis import weights as W
 from handvis.cache import HubFile
 from handvis.errors import ShapeError
 
@@ -175,6 +176,20 @@ def check_crop(x: torch.Tensor, name: str, sizes: tuple[tuple[int, int], ...] | 
     if x.ndim != 4 or x.shape[1] != 3 or (sizes is not None and tuple(x.shape[2:]) not in sizes):
         want = " or ".join(f"(B, 3, {h}, {w})" for h, w in sizes) if sizes else "(B, 3, H, W)"
         raise ShapeError(f"backbone {name} needs crops {want}, got {tuple(x.shape)}")
+
+
+def load_weight_file(bb: nn.Module, weights: str | Path | None, default: str, *, trust_checkpoint: bool,
+                     to_state: Callable[[dict, Path], dict]) -> None:
+    """Load ``weights`` (path or hub name; else ``default``) into ``bb`` strictly, recording its name + sha256.
+
+    ``to_state(state_dict, path)`` is the family's checkpoint key filter (file keys -> ours);
+    a Lightning-style ``{"state_dict": ...}`` wrapper is taken off first.
+    """
+    path = cache.resolve(weights or default)
+    obj = W.read_checkpoint(path, trust_checkpoint=trust_checkpoint)
+    sd = obj.get("state_dict", obj) if isinstance(obj, dict) else obj
+    W.load_strict(bb, to_state(sd, path), path=path, what=f"the {getattr(bb, 'name', default)} backbone")
+    bb.weights_ref = weights_ref(path, weights or default)
 
 
 def weights_ref(path: Path, name: str | Path) -> dict:

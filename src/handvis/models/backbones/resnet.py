@@ -11,11 +11,10 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from handvis import cache
 from handvis import weights as W
 from handvis.cache import HubFile, Source
 from handvis.errors import CheckpointError
-from handvis.models.backbones.registry import Backbone, register_backbone, weights_ref
+from handvis.models.backbones.registry import Backbone, load_weight_file, register_backbone
 
 _TV = "https://download.pytorch.org/models/"
 
@@ -121,18 +120,17 @@ def build_resnet(name: str, *, pretrained: bool = True, weights: str | Path | No
                  trust_checkpoint: bool = False) -> ResNetBackbone:
     bb = ResNetBackbone(name)
     if pretrained:
-        default = f"{name}.pth"
-        path = cache.resolve(weights or default)
-        sd = W.read_checkpoint(path, trust_checkpoint=trust_checkpoint)
-        sd = sd.get("state_dict", sd) if isinstance(sd, dict) else sd
-        try:
-            state = sd if any(k.startswith("body.") for k in sd) else torchvision_resnet_to_body(sd)
-        except (KeyError, ValueError, AttributeError):
-            raise CheckpointError(f"not torchvision ResNet weights; looks like {W.describe_state_dict(sd)}",
-                                  path=path) from None
-        W.load_strict(bb, state, path=path, what=f"the {name} backbone")
-        bb.weights_ref = weights_ref(path, weights or default)
+        load_weight_file(bb, weights, f"{name}.pth", trust_checkpoint=trust_checkpoint, to_state=resnet_state)
     return bb
+
+
+def resnet_state(sd: dict, path: Path) -> dict:
+    """A ResNet file's state dict -> ours: ``body.*`` kept, torchvision's names mapped."""
+    try:
+        return sd if any(k.startswith("body.") for k in sd) else torchvision_resnet_to_body(sd)
+    except (KeyError, ValueError, AttributeError):
+        raise CheckpointError(f"not torchvision ResNet weights; looks like {W.describe_state_dict(sd)}",
+                              path=path) from None
 
 
 # name -> torchvision's published file
