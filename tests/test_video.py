@@ -32,8 +32,8 @@ class BrightnessNet(torch.nn.Module):
         super().__init__()
         self.offset = torch.nn.Parameter(torch.linspace(-2, 2, 21))
 
-    def forward(self, x):
-        return 4 * x.mean(dim=(1, 2, 3))[:, None] + self.offset
+    def forward(self, x):  # x: crops in 0..255, as a VisibilityNet takes them
+        return 4 * (x / 255 - 0.45).div(0.225).mean(dim=(1, 2, 3))[:, None] + self.offset
 
 
 def _hand_box(k: int, i: int) -> np.ndarray:

@@ -13,10 +13,10 @@ Not run by the tests. It needs the reference code on disk, outside this repo
 Procedure: build the reference encoder and head with random weights (also
 randomising LayerNorm affines, GAU beta and the init_* buffers so nothing is
 left at a symmetric value), load the *same* state dicts strictly into
-handvis's modules, run one random ImageNet-normalised 256x256 batch through
-both in fp32 on the CPU, and print max |difference| of the feature maps, the
-MANO decoder outputs and the 21 logits, for handvis's SDPA and explicit-softmax
-attention paths.
+handvis's modules, run one random 256x256 uint8 crop batch through both in fp32 on
+the CPU (handvis normalises it itself; the reference gets it ImageNet-normalised in
+float32), and print max |difference| of the feature maps, the MANO decoder outputs
+and the 21 logits, for handvis's SDPA and explicit-softmax attention paths.
 
     python tools/reference_check.py /tmp/hvd_ref            # full ViT-H (~5 GB RAM)
     python tools/reference_check.py /tmp/hvd_ref --tiny     # depth 2, width 64

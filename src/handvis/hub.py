@@ -42,10 +42,5 @@ def expand_names(names: list[str]) -> list[str]:
     return out
 
 
-def licence_of(name: str) -> str:
-    entry = REGISTRY.get(name)
-    return entry.licence if entry else ""
-
-
 __all__ = ["REGISTRY", "HubFile", "Source", "OTHER_FILES", "bundles", "cache_dir", "download", "expand_names",
-           "is_offline", "licence_of", "local_path", "not_found", "resolve", "sha256_file", "verify"]
+           "is_offline", "local_path", "not_found", "resolve", "sha256_file", "verify"]
