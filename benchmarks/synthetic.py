@@ -28,7 +28,7 @@ def _scenes(n: int, size: int):
         skel = hm.forward_kinematics(pose, bool(i % 2))
         f = size * 1.3
         cam = syn.Camera(np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1.0]]),
-                         np.eye(3), np.zeros(3), size, size)
+                         np.eye(3), np.zeros(3), width=size, height=size)
         R, T = syn._place_hand(rng, skel, f, size, size, 0.6, np.array([size / 2, size / 2]))
         out.append((syn.hand_scene(skel, R, T, syn.random_skin(rng), 0, True), cam))
     return out

@@ -21,7 +21,7 @@ EDGE = np.array([[0.0, 0.0, -1.0], [0.0, -1.0, 0.0], [-1.0, 0.0, 0.0]])
 
 def _camera(f: float = 190.0, size: int = SIZE) -> syn.Camera:
     K = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1.0]])
-    return syn.Camera(K, np.eye(3), np.zeros(3), size, size)
+    return syn.Camera(K, np.eye(3), np.zeros(3), width=size, height=size)
 
 
 def _place(pose: hm.HandPose, R: np.ndarray, centre=(0.0, 0.0, 0.45), is_right=True):

@@ -105,7 +105,7 @@ def multiview_record(mv: syn.MultiviewSample, image_names: list[str], frame_inde
         })
     return {
         "format": "handvis-multiview", "version": 1, "units": "m",
-        "cameras": [c.to_dict(f"cam{i}") for i, c in enumerate(mv.cameras)],
+        "cameras": [{**c.to_dict(), "name": f"cam{i}"} for i, c in enumerate(mv.cameras)],
         "frames": [{"index": frame_index, "hands": [
             {"is_right": bool(mv.is_right), "joints_3d": _round(mv.joints_3d, 6), "views": views}]}],
     }

@@ -20,7 +20,9 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from handvis.camera import Camera
 from handvis.data import hand_model as hm
+from handvis.geometry import look_at_rotation, random_rotation
 from handvis.joints import NUM_JOINTS
 
 LABELS: tuple[str, ...] = ("visible", "self_occluded", "object_occluded", "outside")
@@ -35,43 +37,12 @@ VIS_TOL = 0.003
 
 
 # ------------------------------------------------------------------------------ camera
-@dataclass(frozen=True)
-class Camera:
-    """Pinhole camera: K (3, 3), R (3, 3), t (3,) world-to-camera; image width x height."""
-
-    K: np.ndarray
-    R: np.ndarray
-    t: np.ndarray
-    width: int
-    height: int
-
-    def to_camera(self, X: np.ndarray) -> np.ndarray:
-        """World points (..., 3) -> camera frame (..., 3)."""
-        return np.asarray(X) @ self.R.T + self.t
-
-    def project(self, X: np.ndarray) -> np.ndarray:
-        """World points (..., 3) -> pixels (..., 2)."""
-        x = self.to_camera(X) @ self.K.T
-        return x[..., :2] / x[..., 2:3]
-
-    def to_dict(self, name: str) -> dict:
-        return {"name": name, "width": int(self.width), "height": int(self.height),
-                "K": self.K.tolist(), "R": self.R.tolist(), "t": self.t.tolist(), "dist": [0.0] * 5}
-
-
 def look_at(eye: np.ndarray, target: np.ndarray, f: float, width: int, height: int,
             up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> Camera:
     """A camera at ``eye`` looking at ``target`` with image y pointing away from ``up``."""
-    fwd = target - eye
-    fwd = fwd / np.linalg.norm(fwd)
-    x = np.cross(fwd, up)
-    if np.linalg.norm(x) < 1e-6:  # looking straight along up: any perpendicular will do
-        x = np.cross(fwd, np.array([1.0, 0.0, 0.0]))
-    x /= np.linalg.norm(x)
-    y = np.cross(fwd, x)
-    R = np.stack([x, y, fwd])
+    R = look_at_rotation(eye, target, up)
     K = np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
-    return Camera(K, R, -R @ eye, width, height)
+    return Camera(K, R, -R @ eye, width=width, height=height)
 
 
 # --------------------------------------------------------------------------- primitives
@@ -535,18 +506,6 @@ def hand_scene(skel: hm.HandSkeleton, R: np.ndarray, T: np.ndarray, skin: np.nda
     return Scene(prims).transformed(R, T)
 
 
-def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    """A uniformly random rotation matrix (3, 3)."""
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def _random_color(rng: np.random.Generator) -> np.ndarray:
     hsv = np.uint8([[[rng.integers(0, 180), rng.integers(30, 255), rng.integers(40, 255)]]])
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0].astype(float) / 255.0
@@ -712,7 +671,7 @@ def _forearm_fits(R: np.ndarray, T: np.ndarray, skel: hm.HandSkeleton, cameras: 
     """The forearm stays well in front of every camera (else leave it out)."""
     far = R @ (np.array([0.0, -0.34, 0.0]) * skel.scale) + T
     near = R @ (np.array([0.0, -0.05, 0.0]) * skel.scale) + T
-    return all(min(c.to_camera(far)[2], c.to_camera(near)[2]) > 0.12 for c in cameras)
+    return all(min(c.world_to_camera(far)[2], c.world_to_camera(near)[2]) > 0.12 for c in cameras)
 
 
 def _occluders(rng: np.random.Generator, targets_cam: np.ndarray, camera: Camera, start_part: int,
@@ -763,9 +722,9 @@ def _labelled(out: Render, skel: hm.HandSkeleton, R: np.ndarray, T: np.ndarray, 
     joints_w = skel.joints @ R.T + T
     kp = camera.project(joints_w)
     centres, radii = joint_spheres(skel)
-    codes = label_joints(kp, camera.to_camera(centres @ R.T + T), radii, camera.K, out.depth, out.part_ids)
+    codes = label_joints(kp, camera.world_to_camera(centres @ R.T + T), radii, camera.K, out.depth, out.part_ids)
     box = hand_box(kp, out.part_ids)
-    return Sample(out.image, out.depth, out.part_ids, kp, camera.to_camera(joints_w),
+    return Sample(out.image, out.depth, out.part_ids, kp, camera.world_to_camera(joints_w),
                   (codes == VISIBLE).astype(np.uint8), np.array([LABELS[c] for c in codes]),
                   box if box is not None else np.zeros(4), skel.is_right, camera.K, pose_name)
 
@@ -788,7 +747,7 @@ def render_hand_sample(rng: np.random.Generator, size: int = 256, is_right: bool
         skel = hm.forward_kinematics(p, is_right)
         f = size * rng.uniform(0.9, 1.7)
         cam = Camera(np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1.0]]),
-                     np.eye(3), np.zeros(3), size, size)
+                     np.eye(3), np.zeros(3), width=size, height=size)
         r = rng.random()
         frac = rng.uniform(0.35, 0.85) if r < 0.72 else (rng.uniform(0.15, 0.35) if r < 0.88 else rng.uniform(0.85, 1.3))
         spread = 0.25 if rng.random() < 0.8 else 0.45
@@ -880,7 +839,7 @@ def sample_multiview(rng: np.random.Generator, n_views: int = 4, width: int = 32
         light.direction = L
         out = render(scene, cam, light, random_background(rng, height, width), rng)
         kp = cam.project(joints_w)
-        codes = label_joints(kp, cam.to_camera(centres_w), radii, cam.K, out.depth, out.part_ids)
+        codes = label_joints(kp, cam.world_to_camera(centres_w), radii, cam.K, out.depth, out.part_ids)
         views.append({"image": out.image, "depth": out.depth, "part_ids": out.part_ids, "keypoints_2d": kp,
                       "visibility": (codes == VISIBLE).astype(np.uint8),
                       "labels": np.array([LABELS[c] for c in codes]), "box": hand_box(kp, out.part_ids)})

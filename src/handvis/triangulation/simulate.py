@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from handvis.geometry import random_rotations
 from handvis.joints import BONES, FINGERS, NUM_JOINTS
 
 __all__ = ["SyntheticBenchmark", "simulate", "random_hand", "ring_rig", "auc_score"]
@@ -32,16 +33,6 @@ _LENGTHS = {"thumb": (0.0, 0.038, 0.032, 0.027), "index": (0.0, 0.040, 0.025, 0.
             "pinky": (0.0, 0.033, 0.020, 0.019)}
 # Palm edges between neighbouring knuckles also occlude.
 _CAPSULES = tuple(BONES) + ((5, 9), (9, 13), (13, 17), (2, 5))
-
-
-def _random_rotation(rng: np.random.Generator, n: int) -> np.ndarray:
-    q = rng.normal(size=(n, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], axis=1)
 
 
 def random_hand(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -73,7 +64,7 @@ def random_hand(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarra
                     np.cos(a)[:, None] * d_n - np.sin(a)[:, None] * normal)
     palm = J[:, [0, 5, 9, 13, 17]].mean(1, keepdims=True)
     J -= palm
-    R = _random_rotation(rng, n)
+    R = random_rotations(rng, n)
     J = np.einsum("nij,nkj->nki", R, J)
     return J, np.zeros((n, 3)), R[:, :, 2]
 
