@@ -97,7 +97,7 @@ def timed_epochs(trainer: Trainer, make_batches, num_batches: int, epochs: int, 
 
 
 def bench_backbone(name: str, kwargs: dict, root: Path, work: Path, args) -> dict:
-    from handvis.data.base import build_dataset
+    from handvis.data import build_dataset
 
     cfg = experiment(root, work / name, name, args.batch, kwargs)
     torch.manual_seed(0)

@@ -11,7 +11,7 @@ from handvis import cli
 def _examples(verb: str) -> list[list[str]]:
     """The example command lines of a verb, as argument lists after `handvis VERB`."""
     out = []
-    for line in cli.EXAMPLES[verb].splitlines():
+    for line in cli.examples(verb).splitlines():
         words = shlex.split(line.split("  #")[0])
         assert words[:2] == ["handvis", verb], line
         out.append(words[2:])
@@ -20,7 +20,7 @@ def _examples(verb: str) -> list[list[str]]:
 
 @pytest.mark.parametrize("verb", list(cli.VERBS))
 def test_every_verb_has_examples_in_its_help(verb, capsys):
-    assert verb in cli.EXAMPLES, f"add an example for `handvis {verb}` to cli.EXAMPLES"
+    assert cli.examples(verb).strip(), f"add EXAMPLES for `handvis {verb}` to its module, {cli.VERBS[verb][0]}"
     with pytest.raises(SystemExit) as exc:
         cli.main([verb, "--help"])
     assert exc.value.code == 0
@@ -57,3 +57,23 @@ def test_top_level_help_points_at_the_verbs(capsys):
         cli.main(["--help"])
     out = capsys.readouterr().out
     assert "handvis VERB --help" in out and "handvis demo" in out
+
+
+def test_every_verb_lives_in_the_cli_package_and_library_modules_parse_no_arguments():
+    """One module per verb under handvis.cli; no library module defines add_arguments."""
+    import ast
+    from pathlib import Path
+
+    import handvis
+
+    root = Path(handvis.__file__).parent
+    for verb, (module, _) in cli.VERBS.items():
+        assert module.startswith("handvis.cli.") or module == "handvis.weights_cli", (verb, module)
+    offenders = []
+    for path in root.rglob("*.py"):
+        if path.parent.name == "cli" or path.name == "weights_cli.py":
+            continue
+        tree = ast.parse(path.read_text())
+        if any(isinstance(n, ast.FunctionDef) and n.name == "add_arguments" for n in ast.walk(tree)):
+            offenders.append(str(path.relative_to(root)))
+    assert not offenders, f"argument parsing outside handvis.cli: {offenders}"

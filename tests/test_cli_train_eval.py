@@ -18,10 +18,9 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from sklearn import metrics as sklearn_metrics  # a test requirement (requirements/test.txt): missing is a failure
 
-sklearn_metrics = pytest.importorskip("sklearn.metrics")
-
-from colour_task import write_task  # noqa: E402
+from tests.colour_task import write_task
 
 SIZES = {"TRAIN_gen_img": 128, "VAL_gen_img": 32, "TEST_gen_img": 32}
 COPIES = 1          # augmented feature copies of each training sample

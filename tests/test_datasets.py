@@ -12,7 +12,8 @@ import torch
 
 from handvis.augment import AugmentConfig
 from handvis.crop import crop_hand, to_tensor
-from handvis.data.base import DatasetWarning, build_dataset, collate, stable_id
+from handvis.data import build_dataset
+from handvis.data.base import DatasetWarning, collate, stable_id
 from handvis.data.coco_wholebody import CocoWholeBodyHands, flags_to_labels, hand_flag_kind
 from handvis.data.hint import HIntDataset
 from handvis.data.jsonl import JsonlHands

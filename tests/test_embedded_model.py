@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import handvis
-from handvis.data.base import build_dataset
+from handvis.data import build_dataset
 from handvis.data.synth_writer import sample_spec, write_hint_sample
 from handvis.metrics import visibility_metrics
 

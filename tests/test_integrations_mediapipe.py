@@ -13,6 +13,7 @@ from handvis.errors import ConfigError, ShapeError
 from handvis.integrations import mediapipe as mpi
 from handvis.models.net import ModelConfig, build_model
 from handvis.pipeline import HandVisibilityPipeline
+from tests.helpers import tiny_net
 
 pytestmark = pytest.mark.filterwarnings("ignore:SymbolDatabase.GetPrototype")  # protobuf 4.25 + mediapipe
 
@@ -20,14 +21,9 @@ W, H = 320, 240
 MARGIN = 0.12
 
 
-def tiny_net(presence: bool = True, seed: int = 0):
-    torch.manual_seed(seed)
-    return build_model(ModelConfig(backbone="tiny_cnn", presence=presence), pretrained=False).eval()
-
-
 @pytest.fixture(scope="module")
 def net():
-    return tiny_net()
+    return tiny_net(presence=True)
 
 
 @pytest.fixture(scope="module")
@@ -263,7 +259,8 @@ def cartoon_hand(width: int = 640, height: int = 480) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def mp_hands():
-    hands_mod = pytest.importorskip("handvis.detectors.mediapipe_hands")
+    from handvis.detectors import mediapipe_hands as hands_mod  # our own module: an ImportError is a failure
+
     if not hands_mod.mediapipe_available():
         pytest.skip("mediapipe.solutions is not installed")
     import mediapipe as mp

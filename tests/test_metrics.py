@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-sk = pytest.importorskip("sklearn.metrics")
+from sklearn import metrics as sk  # a test requirement (requirements/test.txt): missing is a failure
 
 from handvis import metrics as M  # noqa: E402
 

@@ -15,13 +15,8 @@ from handvis.detectors import (BoxesFileDetector, Detection, WholeImageDetector,
 from handvis.detectors.mediapipe_hands import detection_from_landmarks
 from handvis.errors import AnnotationError, ConfigError, WeightsNotFoundError
 from handvis.joints import JOINT_NAMES
-from handvis.models.net import ModelConfig, build_model
 from handvis.pipeline import HandResult, HandVisibilityPipeline
-
-
-def tiny_net(presence: bool = False, seed: int = 0):
-    torch.manual_seed(seed)
-    return build_model(ModelConfig(backbone="tiny_cnn", presence=presence), pretrained=False).eval()
+from tests.helpers import tiny_net
 
 
 def draw_hand(img: np.ndarray, cx: float, cy: float, scale: float = 1.0, right: bool = True) -> np.ndarray:
@@ -252,8 +247,9 @@ def test_yolo_detector_runs_on_a_random_yolo(tmp_path, monkeypatch):
 
     path = tmp_path / "detector.pt"
     YOLO("yolov8n.yaml").save(str(path))
-    out = YoloHandDetector(path, conf=0.01)(np.zeros((128, 128, 3), np.uint8))
-    assert all(isinstance(d, Detection) for d in out)
+    # conf 0: a random network's boxes all pass, so the list is not empty and each entry is checked
+    out = YoloHandDetector(path, conf=0.0)(np.zeros((128, 128, 3), np.uint8))
+    assert len(out) > 0 and all(isinstance(d, Detection) and np.asarray(d.box).shape == (4,) for d in out)
 
 
 def test_wilor_keypoints_name_the_licensed_mano_file(monkeypatch, tmp_path):
@@ -268,7 +264,7 @@ def test_wilor_keypoints_name_the_licensed_mano_file(monkeypatch, tmp_path):
 # --------------------------------------------------------------------------------- handvis predict
 
 def _predict_args(paths, out, **kw):
-    from handvis import predict_cli
+    from handvis.cli import predict as predict_cli
 
     p = argparse.ArgumentParser()
     predict_cli.add_arguments(p)
@@ -279,9 +275,7 @@ def _predict_args(paths, out, **kw):
     return predict_cli, p.parse_args(argv)
 
 
-def test_predict_cli_on_a_folder_with_a_bad_image(tmp_path, capsys):
-    model_dir = tmp_path / "model"
-    tiny_net().save_pretrained(model_dir, include_backbone=True)
+def test_predict_cli_on_a_folder_with_a_bad_image(tmp_path, model_dir, capsys):
     src = tmp_path / "imgs"
     src.mkdir()
     entries = {}
@@ -323,9 +317,7 @@ def test_predict_cli_missing_path_exits_nonzero(tmp_path, capsys):
     assert "no such file" in capsys.readouterr().err
 
 
-def test_degenerate_box_in_predict_cli_is_a_warning_not_a_crash(tmp_path, capsys):
-    model_dir = tmp_path / "model"
-    tiny_net().save_pretrained(model_dir, include_backbone=True)
+def test_degenerate_box_in_predict_cli_is_a_warning_not_a_crash(tmp_path, model_dir, capsys):
     img, boxes, sides = scene(0, n_hands=1)
     cv2.imwrite(str(tmp_path / "a.png"), img)
     entries = {"a.png": [{"box": [-50, -50, -10, -10], "is_right": True},
@@ -340,7 +332,7 @@ def test_degenerate_box_in_predict_cli_is_a_warning_not_a_crash(tmp_path, capsys
 
 
 def test_pipeline_on_rendered_hands_with_keypoints(tmp_path):
-    synthetic = pytest.importorskip("handvis.data.synthetic")
+    from handvis.data import synthetic
     from handvis.viz import draw_hands
 
     rng = np.random.default_rng(5)

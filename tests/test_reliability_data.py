@@ -8,15 +8,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
-from colour_task import write_task
+from tests.colour_task import write_task
 from handvis import cli
-from handvis.data.base import DatasetWarning, build_dataset
+from handvis.data import build_dataset
+from handvis.data.base import DatasetWarning
 from handvis.data.coco_wholebody import CocoWholeBodyHands
 from handvis.errors import AnnotationError
-from handvis.evaluate_cli import default_subsets
-from handvis.models.net import ModelConfig, build_model
+from handvis.cli.evaluate import default_subsets
 
 
 @pytest.fixture
@@ -28,13 +27,6 @@ def hint_root(tmp_path):
     for subset in ("TRAIN_x_img", "TEST_x_img"):
         (root / subset / "0003_l.jpg").write_bytes(b"\xff\xd8\xff\xe0 this is not really a jpeg")
     return root
-
-
-@pytest.fixture
-def model_dir(tmp_path):
-    torch.manual_seed(0)
-    return build_model(ModelConfig("tiny_cnn", hidden_dim=8, backbone_kwargs={"feat_dim": 8}),
-                       pretrained=False).save_pretrained(tmp_path / "model", include_backbone=True)
 
 
 def config(tmp_path, root, **train):

@@ -8,21 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from colour_task import write_task
+from tests.colour_task import write_task
 from handvis import cli
 from handvis.errors import CacheMismatchError, CheckpointError, ConfigError
 from handvis.models.net import ModelConfig, build_model, load_model
 
 
-@pytest.fixture
-def model_dir(tmp_path):
-    torch.manual_seed(0)
-    return build_model(ModelConfig("tiny_cnn", hidden_dim=8, backbone_kwargs={"feat_dim": 8}),
-                       pretrained=False).save_pretrained(tmp_path / "model", include_backbone=True)
-
-
 def test_a_second_train_on_the_same_run_folder_is_refused(tmp_path):
-    from test_reliability_data import config
+    from tests.test_reliability_data import config
     from handvis.config import load_config
     from handvis.train import run_training
 
@@ -49,7 +42,7 @@ def test_evaluate_checks_its_flags_and_output_first(tmp_path, model_dir, capsys)
 
 
 def test_predict_flags_are_checked(tmp_path):
-    from test_pipeline import _predict_args
+    from tests.test_pipeline import _predict_args
 
     for flag, value in (("threshold", 2), ("conf", -0.1), ("batch_size", 0), ("max_frames", 0)):
         cli_mod, args = _predict_args([tmp_path], tmp_path / "out", **{flag: value})
@@ -57,12 +50,11 @@ def test_predict_flags_are_checked(tmp_path):
             cli_mod.run(args)
 
 
-def test_the_same_input_twice_is_predicted_once(tmp_path, capsys):
+def test_the_same_input_twice_is_predicted_once(tmp_path, model_dir, capsys):
     import cv2
-    from test_pipeline import _predict_args, boxes_json, scene, tiny_net
+    from tests.test_pipeline import _predict_args, boxes_json, scene
 
-    model = tmp_path / "m"
-    tiny_net().save_pretrained(model, include_backbone=True)
+    model = model_dir
     img, boxes, sides = scene(0, n_hands=1)
     cv2.imwrite(str(tmp_path / "a.png"), img)
     entries = {"a.png": [{"box": [float(v) for v in boxes[0]], "is_right": True}]}
@@ -116,7 +108,7 @@ def test_a_full_disk_during_a_checkpoint_keeps_the_previous_one(tmp_path, monkey
     import errno
 
     import safetensors.torch
-    from test_reliability_data import config
+    from tests.test_reliability_data import config
     from handvis.config import load_config
     from handvis.train import run_training
 
@@ -143,7 +135,7 @@ def test_a_full_disk_during_a_checkpoint_keeps_the_previous_one(tmp_path, monkey
 
 
 def test_unwritable_outputs_of_extract_and_convert_are_one_line_errors(tmp_path, model_dir, capsys):
-    from test_reliability_data import config
+    from tests.test_reliability_data import config
 
     root = tmp_path / "data"
     write_task(root, "TRAIN_x_img", 4, seed=0)

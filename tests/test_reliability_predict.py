@@ -11,15 +11,8 @@ import numpy as np
 import pytest
 
 from handvis.errors import ConfigError
-from test_pipeline import _predict_args, boxes_json, scene, tiny_net
-from test_reliability_server import bomb_png
-
-
-@pytest.fixture
-def model_dir(tmp_path):
-    folder = tmp_path / "model"
-    tiny_net().save_pretrained(folder, include_backbone=True)
-    return folder
+from tests.test_pipeline import _predict_args, boxes_json, scene
+from tests.test_reliability_server import bomb_png
 
 
 def write(path, img):

@@ -21,7 +21,7 @@ from handvis.app import DemoApp, make_server, public_message
 from handvis.detectors import WholeImageDetector
 from handvis.imagesize import image_size, max_pixels_from
 from handvis.pipeline import HandVisibilityPipeline
-from test_web import fixed_net, png_bytes
+from tests.test_web import fixed_net, png_bytes
 
 MAX_PIXELS = 1_000_000
 

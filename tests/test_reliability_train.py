@@ -21,7 +21,7 @@ import torch
 import yaml
 from safetensors.torch import load_file
 
-from colour_task import write_task
+from tests.colour_task import write_task
 from handvis.config import load_config
 from handvis.errors import CheckpointError, ConfigError
 

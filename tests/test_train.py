@@ -11,7 +11,7 @@ from handvis.config import load_config
 from handvis.errors import CacheMismatchError
 from handvis.train import Trainer, lr_factor, run_training
 
-from colour_task import write_task
+from tests.colour_task import write_task
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +110,7 @@ def test_feature_cache_resumes_and_refuses_mismatch(task, tmp_path):
 
 
 def test_cached_features_equal_backbone_output(task, tmp_path):
-    from handvis.data.base import build_dataset
+    from handvis.data import build_dataset
     from handvis.train import build_net, prepare_cache
 
     torch.manual_seed(0)

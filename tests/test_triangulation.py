@@ -295,7 +295,7 @@ def test_robust_variants_beat_plain_dlt(bench):
 
 
 def test_cli_simulate_and_predictions(tmp_path, bench):
-    from handvis.triangulation import cli
+    from handvis.cli import triangulate as cli
 
     parser = argparse.ArgumentParser()
     cli.add_arguments(parser)

@@ -11,18 +11,13 @@ import torch
 
 from handvis.detectors import BoxesFileDetector, Detection
 from handvis.errors import ConfigError, ImageReadError
-from handvis.models.net import ModelConfig, build_model
 from handvis.pipeline import HandResult, HandVisibilityPipeline
 from handvis.tracking import HandTracker, box_iou, logit
 from handvis.video import VideoDecodeError, process_video, read_frames, read_jsonl
+from tests.helpers import tiny_net
 
 N_FRAMES = 16
 W, H = 320, 240
-
-
-def tiny_net():
-    torch.manual_seed(0)
-    return build_model(ModelConfig(backbone="tiny_cnn"), pretrained=False).eval()
 
 
 class BrightnessNet(torch.nn.Module):
@@ -183,12 +178,11 @@ def test_frames_without_hands_are_lines_with_no_hands(clip, tmp_path):
     assert [ln["hands"] for ln in _lines(tmp_path / "clip.jsonl")] == [[], [], []]
 
 
-def test_predict_cli_on_videos(clip, tmp_path, capsys):
-    from handvis import predict_cli
+def test_predict_cli_on_videos(clip, tmp_path, model_dir, capsys):
+    from handvis.cli import predict as predict_cli
 
     path, boxes = clip
-    model = tmp_path / "model"
-    tiny_net().save_pretrained(model, include_backbone=True)
+    model = model_dir
     cut = tmp_path / "cut.avi"
     cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     p = argparse.ArgumentParser()

@@ -21,7 +21,7 @@ import torch
 
 import handvis
 from handvis.atomic import write_json
-from handvis.data.base import build_dataset
+from handvis.data import build_dataset
 from handvis.metrics import visibility_metrics
 
 ASSETS = Path(handvis.__file__).parent / "assets"

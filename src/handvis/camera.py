@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from handvis.errors import CalibrationError
-from handvis.geometry import look_at_rotation, rq_decomposition
+from handvis.geometry import rq_decomposition
 
 __all__ = ["Camera"]
 

@@ -1,4 +1,4 @@
-"""`handvis demo`: the whole method end to end, offline, on rendered multi-view scenes.
+"""The demo behind `handvis demo`: the whole method end to end, offline, on rendered multi-view scenes.
 
 1. Render ``--scenes`` synthetic hands, each seen by a calibrated ring of ``--views`` cameras
    (exact per-joint visibility labels from the renderer's z-buffer).
@@ -16,29 +16,14 @@ point of the demo is the visibility weighting, which uses the real model's outpu
 """
 from __future__ import annotations
 
-import argparse
 import time
 from pathlib import Path
 
 import numpy as np
 
-HELP = "run handvis end to end offline: render scenes, predict visibility, overlays, weighted triangulation"
-
 # Simulated 2D detector noise (triangulation reference, section 7).
 VISIBLE_SIGMA, OCCLUDED_SIGMA = 2.0, 12.0
 VISIBLE_GROSS, OCCLUDED_GROSS, GROSS_RANGE = 0.02, 0.30, (25.0, 70.0)
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", default="handvis-demo", help="output folder (default: ./handvis-demo)")
-    p.add_argument("--scenes", type=int, default=24, help="number of rendered multi-view scenes (default 24)")
-    p.add_argument("--views", type=int, default=6, help="cameras per scene, 2-8 (default 6)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the rendered scenes and the simulated detector")
-    p.add_argument("--model", default="lite", help="model name or folder (default: the embedded 'lite')")
-    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
-    p.add_argument("--threshold", type=float, default=0.5, help="probability above which a joint is 'visible'")
-    p.add_argument("--image", default=None, help="run on this image instead of rendered scenes")
-    p.add_argument("--boxes", default=None, help="with --image: a boxes JSON (see docs/json_schema.md)")
 
 
 def simulate_detections(gt_2d: np.ndarray, gt_vis: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -53,29 +38,31 @@ def simulate_detections(gt_2d: np.ndarray, gt_vis: np.ndarray, rng: np.random.Ge
     return pts
 
 
-def run(args: argparse.Namespace) -> int:
-    if args.image:
-        return _run_image(args)
-    if not 2 <= args.views <= 8:
-        from .errors import ConfigError
-        raise ConfigError(f"--views must be 2-8, got {args.views}", field="views")
+def render_demo(out: str | Path = "handvis-demo", scenes: int = 24, views: int = 6, seed: int = 0,
+                model: str = "lite", device: str = "cpu", threshold: float = 0.5) -> dict:
+    """Render ``scenes`` multi-view scenes, predict, triangulate; write everything under ``out``.
+
+    Returns the visibility metrics and the triangulation rows (what ``results.json`` holds).
+    """
+    if not 2 <= views <= 8:
+        from handvis.errors import ConfigError
+        raise ConfigError(f"--views must be 2-8, got {views}", field="views")
     import cv2
 
-    from .atomic import atomic_path, write_json
-    from .data.synthetic import sample_multiview
-    from .joints import JOINT_NAMES
-    from .metrics import visibility_metrics
-    from .pipeline import HandVisibilityPipeline
-    from .triangulation import compare_schemes
-    from .triangulation.study import write_outputs
-    from .viz import draw_hands
+    from handvis.atomic import atomic_path, write_json
+    from handvis.data.synthetic import sample_multiview
+    from handvis.joints import JOINT_NAMES
+    from handvis.metrics import visibility_metrics
+    from handvis.pipeline import HandVisibilityPipeline
+    from handvis.triangulation import compare_schemes
+    from handvis.triangulation.study import write_outputs
+    from handvis.viz import draw_hands
 
     start = time.perf_counter()
-    out = Path(args.out)
+    out = Path(out)
     (out / "overlays").mkdir(parents=True, exist_ok=True)
-    pipe = HandVisibilityPipeline(model=args.model, detector=None, keypoints="none", device=args.device)
-    F, V, J = args.scenes, args.views, len(JOINT_NAMES)
-    rng = np.random.default_rng(args.seed)
+    pipe = HandVisibilityPipeline(model=model, detector=None, keypoints="none", device=device)
+    F, V, J = scenes, views, len(JOINT_NAMES)
     gt_2d = np.full((F, V, J, 2), np.nan)
     gt_vis = np.zeros((F, V, J))
     pred_vis = np.full((F, V, J), np.nan)
@@ -85,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     joints_3d = np.zeros((F, J, 3))
     records = []
     for f in range(F):
-        scene = sample_multiview(np.random.default_rng([args.seed, f]), n_views=V)
+        scene = sample_multiview(np.random.default_rng([seed, f]), n_views=V)
         joints_3d[f] = scene.joints_3d
         scene_rec = {"scene": f, "is_right": bool(scene.is_right), "pose": scene.pose_name, "views": []}
         for v, (cam, view) in enumerate(zip(scene.cameras, scene.views)):
@@ -103,28 +90,28 @@ def run(args: argparse.Namespace) -> int:
                 if hand.presence is not None:
                     pred_presence[f, v] = hand.presence
             name = f"scene{f:02d}_cam{v}.png"
-            overlay = draw_hands(view["image"], hands, threshold=args.threshold)
+            overlay = draw_hands(view["image"], hands, threshold=threshold)
             with atomic_path(out / "overlays" / name) as tmp:
                 cv2.imwrite(str(tmp), overlay[..., ::-1])
             scene_rec["views"].append({
                 "overlay": f"overlays/{name}", "box": None if view["box"] is None else np.asarray(view["box"]).tolist(),
-                "hands": [h.to_dict(args.threshold) for h in hands],
+                "hands": [h.to_dict(threshold) for h in hands],
                 "gt_visibility": np.asarray(view["visibility"]).astype(int).tolist(),
                 "gt_labels": list(view["labels"])})
         records.append(scene_rec)
 
     # 2D keypoints from the simulated detector; views without the hand are missing (NaN).
-    detections = simulate_detections(gt_2d, gt_vis, np.random.default_rng([args.seed, 10_000]))
+    detections = simulate_detections(gt_2d, gt_vis, np.random.default_rng([seed, 10_000]))
     detections[~in_view] = np.nan
     weights = np.where(in_view[..., None], pred_vis, 0.0)
     comparison = compare_schemes(detections, projections, visibility=weights, gt_visibility=gt_vis,
                                  gt_points_2d=gt_2d, gt_joints_3d=joints_3d, dataset="synthetic demo")
     mask = np.broadcast_to(in_view[..., None], gt_vis.shape)
     vm = visibility_metrics(np.nan_to_num(pred_vis[mask].reshape(-1, J)), gt_vis[mask].reshape(-1, J),
-                            threshold=args.threshold)
-    write_outputs([comparison], out, params={"scenes": F, "views": V, "seed": args.seed, "model": args.model})
+                            threshold=threshold)
+    write_outputs([comparison], out, params={"scenes": F, "views": V, "seed": seed, "model": model})
     write_json(out / "results.json", {
-        "model": args.model, "seed": args.seed, "threshold": args.threshold,
+        "model": model, "seed": seed, "threshold": threshold,
         "keypoints_2d_source": "simulated detector: ground truth + N(0, 2 px) visible / N(0, 12 px) and "
                                "30% gross errors occluded", "scenes": records,
         "visibility_metrics": {k: float(v) for k, v in vm.items() if np.isscalar(v)},
@@ -134,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
             np.savez(fh, points_2d=detections, visibility=weights, gt_points_2d=gt_2d, gt_visibility=gt_vis,
                      gt_joints_3d=joints_3d, P=projections)
     _print_summary(comparison, vm, F, V, in_view, out, time.perf_counter() - start)
-    return 0
+    return {"visibility_metrics": vm, "triangulation": comparison.rows}
 
 
 def _print_summary(comparison, vm, F, V, in_view, out: Path, seconds: float) -> None:
@@ -160,27 +147,29 @@ def _print_summary(comparison, vm, F, V, in_view, out: Path, seconds: float) -> 
           f"cameras: `handvis triangulate {out}/detections.npz --out ...`), {out}/triangulation.{{{tables}}}")
 
 
-def _run_image(args: argparse.Namespace) -> int:
-    from .data.base import read_image_rgb
-    from .pipeline import HandVisibilityPipeline
-    from .viz import draw_hands
-    from .atomic import atomic_path, write_json
-    from .detectors import make_detector, default_detector_kind
+def demo_image(image_path: str | Path, out: str | Path, boxes: str | Path | None = None, model: str = "lite",
+               device: str = "cpu", threshold: float = 0.5) -> list:
+    """Run the pipeline on one image file; write ``<stem>.png`` (overlay) and ``<stem>.json`` under ``out``."""
+    from handvis.data.base import read_image_rgb
+    from handvis.pipeline import HandVisibilityPipeline
+    from handvis.viz import draw_hands
+    from handvis.atomic import atomic_path, write_json
+    from handvis.detectors import make_detector, default_detector_kind
     import cv2
 
-    image = read_image_rgb(args.image)
-    kind = "boxes" if args.boxes else default_detector_kind()
-    detector = make_detector(kind, boxes=args.boxes)
-    pipe = HandVisibilityPipeline(model=args.model, detector=detector, device=args.device)
-    hands = pipe(image, name=Path(args.image).name)
-    out = Path(args.out)
-    stem = Path(args.image).stem
+    image = read_image_rgb(image_path)
+    kind = "boxes" if boxes else default_detector_kind()
+    detector = make_detector(kind, boxes=boxes)
+    pipe = HandVisibilityPipeline(model=model, detector=detector, device=device)
+    hands = pipe(image, name=Path(image_path).name)
+    out = Path(out)
+    stem = Path(image_path).stem
     with atomic_path(out / f"{stem}.png") as tmp:
-        cv2.imwrite(str(tmp), draw_hands(image, hands, threshold=args.threshold)[..., ::-1])
-    write_json(out / f"{stem}.json", {"file": str(args.image), "width": image.shape[1], "height": image.shape[0],
-                                      "detector": kind, "hands": [h.to_dict(args.threshold) for h in hands]})
-    print(f"{len(hands)} hand(s) in {args.image} (detector: {kind}); wrote {out / (stem + '.png')}")
+        cv2.imwrite(str(tmp), draw_hands(image, hands, threshold=threshold)[..., ::-1])
+    write_json(out / f"{stem}.json", {"file": str(image_path), "width": image.shape[1], "height": image.shape[0],
+                                      "detector": kind, "hands": [h.to_dict(threshold) for h in hands]})
+    print(f"{len(hands)} hand(s) in {image_path} (detector: {kind}); wrote {out / (stem + '.png')}")
     for i, h in enumerate(hands):
         print(f"  hand {i}: {'right' if h.is_right else 'left'}, visible joints "
-              f"{int((h.visibility >= args.threshold).sum())}/21")
-    return 0
+              f"{int((h.visibility >= threshold).sum())}/21")
+    return hands

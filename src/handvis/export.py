@@ -1,4 +1,4 @@
-"""`handvis export`: a model as a self-contained file for deployment without handvis.
+"""A model as a self-contained file (what `handvis export` writes) as a self-contained file for deployment without handvis.
 
 Formats:
 - ``torchscript``: ``torch.jit.trace`` of the whole network (crop tensor in, logits out); load it with
@@ -13,7 +13,6 @@ model has that output. The export is checked against the eager model before it i
 """
 from __future__ import annotations
 
-import argparse
 import warnings
 from contextlib import contextmanager
 from pathlib import Path
@@ -23,7 +22,6 @@ import torch
 from .atomic import atomic_path
 from .errors import ConfigError, HandvisError
 
-HELP = "export a model to TorchScript, torch.export (.pt2) or ONNX, checked against the eager model"
 FORMATS = ("torchscript", "pt2", "onnx")
 # onnx 1.23+ needs protobuf>=6, which breaks MediaPipe 0.10.14 (protobuf<5); 1.22 works with protobuf 4.25.
 ONNX_INSTALL = ('pip install "onnx>=1.17,<1.23" onnxscript onnxruntime '
@@ -145,22 +143,3 @@ def export_model(net, path: str | Path, fmt: str = "pt2", *, batch: int = 2, ato
                 raise HandvisError(f"the exported model differs from the eager one by {err:.2e} (> {atol})",
                                    path=path)
     return path
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("model", help="model name ('synth', 'wilor', ...) or folder")
-    p.add_argument("--format", default="pt2", choices=FORMATS, help="pt2 (torch.export; default), torchscript (deprecated by PyTorch), onnx")
-    p.add_argument("--out", default=None, help="output file (default: <model>.<ext> in the current folder)")
-    p.add_argument("--trust-checkpoint", action="store_true", help="allow full unpickling of .pt checkpoints")
-
-
-def run(args: argparse.Namespace) -> int:
-    from .models.net import load_model
-
-    net = load_model(args.model, trust_checkpoint=args.trust_checkpoint)
-    ext = {"torchscript": ".torchscript.pt", "pt2": ".pt2", "onnx": ".onnx"}[args.format]
-    out = Path(args.out) if args.out else Path(Path(args.model).name + ext)
-    export_model(net, out, args.format)
-    print(f"wrote {out} ({args.format}; input (B, 3, 256, 256) normalised crops -> logits (B, 21)"
-          f"{' and presence logits (B, 21)' if net.config.presence else ''})")
-    return 0

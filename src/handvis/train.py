@@ -315,7 +315,7 @@ def check_data_root(cfg: ExperimentConfig) -> None:
 
 def build_datasets(cfg: ExperimentConfig, split: str, *, augment: bool, copy: int = 0, seed: int = 0):
     """The dataset of ``split`` (train/val/test) per the data section."""
-    from .data.base import build_dataset
+    from .data import build_dataset
 
     d = cfg.data
     check_data_root(cfg)

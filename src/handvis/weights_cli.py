@@ -73,7 +73,7 @@ class convert:
                 assert isinstance(kwargs, dict)
             except (json.JSONDecodeError, AssertionError):
                 raise ConfigError("must be a JSON object", field="--backbone-kwargs") from None
-        from handvis.evaluate_cli import with_flag_hint
+        from handvis.cli.evaluate import with_flag_hint
 
         net = with_flag_hint(load_model, args.src, backbone=args.backbone, trust_checkpoint=args.trust_checkpoint,
                              backbone_kwargs=kwargs)

@@ -31,7 +31,7 @@ from torch.utils.data import Dataset
 
 from ..augment import AugmentConfig, augment_crop, jitter_box, resolve, rng_for
 from ..crop import CROP_SIZE, EXPAND, crop_hand, image_to_crop, to_tensor
-from ..errors import AnnotationError, BoxError, ConfigError, ImageReadError
+from ..errors import AnnotationError, BoxError, ImageReadError
 from ..joints import NUM_JOINTS
 
 MIN_BBOX_SIDE = 20.0
@@ -307,34 +307,6 @@ def collate(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
         values = [s[key] for s in samples]
         out[key] = torch.stack(values) if isinstance(values[0], torch.Tensor) else list(values)
     return out
-
-
-DATASET_KINDS = ("hint", "coco", "jsonl")
-
-
-def build_dataset(kind: str, root: str | Path, subsets: Sequence[str] | str | None = None,
-                  **kwargs) -> HandCropDataset:
-    """Build a dataset by kind.
-
-    - ``hint``: ``root`` holds ``<subset>/<base>.{json,jpg}`` (``HIntDataset``);
-    - ``coco``: ``root`` is a COCO folder (``annotations/*wholebody*<split>*.json`` and
-      ``<subset>/`` images, subsets like ``val2017``) or one annotation JSON (``CocoWholeBodyHands``);
-    - ``jsonl``: ``root`` is a ``.jsonl`` file or a folder of ``<subset>.jsonl`` files (``JsonlHands``).
-
-    Other keyword arguments (augment, seed, normalize, strict, ...) go to the dataset.
-    """
-    if isinstance(subsets, str):
-        subsets = [subsets]
-    if kind == "hint":
-        from .hint import HIntDataset
-        return HIntDataset(root, subsets, **kwargs)
-    if kind in ("coco", "coco_wholebody"):
-        from .coco_wholebody import CocoWholeBodyHands
-        return CocoWholeBodyHands.from_root(root, subsets, **kwargs)
-    if kind == "jsonl":
-        from .jsonl import JsonlHands
-        return JsonlHands.from_root(root, subsets, **kwargs)
-    raise ConfigError(f"unknown dataset kind {kind!r}; choose one of {list(DATASET_KINDS)}", field="kind")
 
 
 def float_array(value: Any, shape: tuple[int, ...] | None, *, path: str, field_name: str) -> np.ndarray:

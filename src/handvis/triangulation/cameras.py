@@ -6,7 +6,6 @@ re-exported here because ``handvis.triangulation.Camera`` is public API.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 

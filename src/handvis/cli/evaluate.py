@@ -4,11 +4,15 @@ from __future__ import annotations
 import argparse
 
 HELP = "evaluate models (e.g. the seeds of a run) per subset and overall; writes CSV/JSON/Markdown and plots"
+EXAMPLES = """  handvis evaluate runs/ours/seed0 runs/ours/seed1 --root /data/HInt --out runs/ours/eval
+  handvis evaluate synth --root synth_data --data hint"""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("models", nargs="+", help="model folders, run folders (<out>/seed<k> -> its best/), or names")
-    p.add_argument("--data", default="hint", choices=["hint", "coco", "jsonl"], help="dataset format")
+    from handvis.data import DATASET_KINDS  # noqa: PLC0415 (choices from the registry)
+
+    p.add_argument("--data", default="hint", choices=DATASET_KINDS, help="dataset format")
     p.add_argument("--root", required=True, help="dataset root (HInt folder, COCO json, or jsonl file)")
     p.add_argument("--subsets", default=None,
                    help="comma-separated subsets (HInt default: the TEST_* subsets in --root, e.g. "
@@ -25,7 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def with_flag_hint(fn, *args, **kwargs):
     """Call ``fn``; an UnsafeCheckpointError also names this command's --trust-checkpoint flag."""
-    from .errors import UnsafeCheckpointError
+    from handvis.errors import UnsafeCheckpointError
 
     try:
         return fn(*args, **kwargs)
@@ -40,8 +44,8 @@ def default_subsets(kind: str, root) -> list:
     exist in ``root`` (``handvis synth`` writes TEST_synth_img), else every subset there.
     Other formats: the whole file (``[None]``).
     """
-    from .config import HINT_TEST
-    from .data.hint import discover_subsets
+    from handvis.config import HINT_TEST
+    from handvis.data.hint import discover_subsets
 
     if kind != "hint":
         return [None]
@@ -68,12 +72,12 @@ def run(args: argparse.Namespace) -> int:
 
     import sys
 
-    from .data.base import build_dataset
-    from .evaluate import metrics_table, predict_subsets, save_predictions, write_plots, write_tables
-    from .models.net import load_model
+    from handvis.data import build_dataset
+    from handvis.evaluate import metrics_table, predict_subsets, save_predictions, write_plots, write_tables
+    from handvis.models.net import load_model
 
-    from .atomic import ensure_writable_dir
-    from .errors import ConfigError
+    from handvis.atomic import ensure_writable_dir
+    from handvis.errors import ConfigError
 
     if not 0.0 <= args.threshold <= 1.0:
         raise ConfigError(f"must be in [0, 1], got {args.threshold}", field="--threshold")

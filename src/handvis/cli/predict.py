@@ -10,10 +10,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .atomic import atomic_path, ensure_writable_dir, write_json
-from .errors import ConfigError, ImageReadError
+from handvis.atomic import atomic_path, ensure_writable_dir, write_json
+from handvis.errors import ConfigError, ImageReadError
 
 HELP = "predict per-joint visibility for images, folders and videos (overlays + JSON)"
+EXAMPLES = """  handvis predict photos/ --out results          # boxes from MediaPipe when installed
+  handvis predict hand.jpg --detector whole      # the image is one hand crop
+  handvis predict clip.mp4 --smoothing 0.5 --resume
+  handvis predict imgs/ --boxes boxes.json --model wilor --device cuda --dtype bf16"""
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
 
@@ -24,7 +28,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default="lite",
                    help="'lite' (the embedded offline default), 'synth' (the older embedded model), a model name "
                         "(wilor, hamer, ...) or a model folder")
-    p.add_argument("--detector", choices=("boxes", "yolo", "mediapipe", "whole"), default=None,
+    from handvis.detectors import DETECTORS  # noqa: PLC0415 (choices from the registry)
+
+    p.add_argument("--detector", choices=DETECTORS, default=None,
                    help="hand detector (default: boxes if --boxes is given, else mediapipe if installed); "
                         "'whole' treats each image as one hand crop")
     p.add_argument("--boxes", default=None, help="JSON file of hand boxes per image (docs/json_schema.md)")
@@ -54,7 +60,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def collect_inputs(paths: list[str]) -> tuple[list[Path], list[Path], list[str]]:
     """(images, videos, problems): folders are expanded (non-recursively, sorted)."""
-    from .video import is_video  # noqa: PLC0415
+    from handvis.video import is_video  # noqa: PLC0415
 
     images, videos, problems = [], [], []
     for raw in paths:
@@ -79,7 +85,7 @@ def read_image(path: str | Path, max_pixels: int | None = None) -> np.ndarray:
     The pixel count is read from the header first and refused above ``max_pixels``
     (default: $HANDVIS_MAX_PIXELS or 64e6), so a small file cannot decode to gigabytes.
     """
-    from .imagesize import check_pixels, max_pixels_from  # noqa: PLC0415
+    from handvis.imagesize import check_pixels, max_pixels_from  # noqa: PLC0415
 
     path = Path(path)
     try:
@@ -196,14 +202,14 @@ class SizeGuard:
 
 def build_pipeline(args: argparse.Namespace, *, video: bool = False):
     """The pipeline for these arguments (detector, keypoint source, model)."""
-    from .detectors import make_detector  # noqa: PLC0415
-    from .pipeline import HandVisibilityPipeline  # noqa: PLC0415
+    from handvis.detectors import make_detector  # noqa: PLC0415
+    from handvis.pipeline import HandVisibilityPipeline  # noqa: PLC0415
 
     detector = make_detector(args.detector, boxes=args.boxes, weights=args.detector_weights, device=args.device,
                              video=video)
     keypoints = {"none": "none", "detector": "detector"}.get(args.keypoints)
     if args.keypoints == "wilor":
-        from .detectors.wilor_keypoints import WiLoRKeypoints  # noqa: PLC0415
+        from handvis.detectors.wilor_keypoints import WiLoRKeypoints  # noqa: PLC0415
 
         try:
             keypoints = WiLoRKeypoints(args.mano, device=args.device)
@@ -234,10 +240,10 @@ def _say(line: str) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm  # noqa: PLC0415
 
-    from .crop import crop_hands  # noqa: PLC0415
-    from .imagesize import max_pixels_from  # noqa: PLC0415
-    from .video import process_video, video_info  # noqa: PLC0415
-    from .viz import draw_hands  # noqa: PLC0415
+    from handvis.crop import crop_hands  # noqa: PLC0415
+    from handvis.imagesize import max_pixels_from  # noqa: PLC0415
+    from handvis.video import process_video, video_info  # noqa: PLC0415
+    from handvis.viz import draw_hands  # noqa: PLC0415
 
     if not 0.0 <= args.smoothing < 1.0:
         raise ConfigError(f"must be in [0, 1), got {args.smoothing}", field="--smoothing")

@@ -5,6 +5,9 @@ import argparse
 import json
 
 HELP = "train a visibility head (or a whole model) from a YAML config; resumes from <out>/seed<k>/last"
+EXAMPLES = """  handvis train lite data.root=synth_data        # the embedded default model
+  handvis train table1/ours data.root=/data/HInt
+  handvis train defaults data.root=/data/HInt train.epochs=10 --seeds 0"""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -17,7 +20,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def parse_seeds(text: str) -> list[int]:
     """'0,1,2' -> [0, 1, 2]; ConfigError naming --seeds otherwise."""
-    from .errors import ConfigError
+    from handvis.errors import ConfigError
 
     parts = [p.strip() for p in text.split(",") if p.strip()]
     try:
@@ -30,8 +33,8 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .config import load_config
-    from .train import run_training
+    from handvis.config import load_config
+    from handvis.train import run_training
 
     cfg = load_config(None if args.config == "defaults" else args.config, args.overrides)
     seeds = parse_seeds(args.seeds) if args.seeds is not None else (cfg.seeds or [cfg.train.seed])

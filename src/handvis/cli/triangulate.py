@@ -6,6 +6,9 @@ import argparse
 from handvis.errors import ConfigError
 
 HELP = "triangulate multi-view 2D keypoints with visibility weights and compare weighting schemes"
+EXAMPLES = """  handvis triangulate --simulate 50 --out tri_sim
+  handvis triangulate handvis-demo/detections.npz --out tri_demo
+  handvis triangulate --dataset dexycb --root /data/DexYCB --predictions preds.npz --out tri_dexycb"""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

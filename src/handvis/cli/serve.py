@@ -5,6 +5,8 @@ import argparse
 import sys
 
 HELP = "web demo: upload an image or a short video, see the overlay and per-joint visibility"
+EXAMPLES = """  handvis serve                                 # then open http://127.0.0.1:7860/
+  handvis serve --port 8000 --max-frames 300"""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -31,10 +33,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .app import DemoApp, default_detector, make_server  # noqa: PLC0415
-    from .errors import ConfigError  # noqa: PLC0415
-    from .imagesize import max_pixels_from  # noqa: PLC0415
-    from .pipeline import HandVisibilityPipeline  # noqa: PLC0415
+    from handvis.app import DemoApp, default_detector, make_server  # noqa: PLC0415
+    from handvis.errors import ConfigError  # noqa: PLC0415
+    from handvis.imagesize import max_pixels_from  # noqa: PLC0415
+    from handvis.pipeline import HandVisibilityPipeline  # noqa: PLC0415
 
     max_pixels = max_pixels_from(args.max_pixels)
     for flag, value, low in (("--max-upload-mb", args.max_upload_mb, 1e-6), ("--max-frames", args.max_frames, 1),

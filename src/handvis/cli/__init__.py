@@ -11,59 +11,43 @@ import importlib
 import os
 import sys
 
-from . import __version__
-from .errors import HandvisError
+from handvis import __version__
+from handvis.errors import HandvisError
 
-# verb -> (module, object holding HELP/add_arguments/run, or "" for the module itself)
+# verb -> (module, attribute holding HELP/EXAMPLES/add_arguments/run, or "" for the module itself).
+# One module per verb under handvis.cli; library modules never parse arguments.
 VERBS: dict[str, tuple[str, str]] = {
-    "demo": ("handvis.demo", ""),
-    "predict": ("handvis.predict_cli", ""),
-    "train": ("handvis.train_cli", ""),
-    "evaluate": ("handvis.evaluate_cli", ""),
-    "extract": ("handvis.features_cli", ""),
-    "synth": ("handvis.data.synth_cli", ""),
-    "triangulate": ("handvis.triangulation.cli", ""),
-    "capture": ("handvis.capture.cli", ""),
+    "demo": ("handvis.cli.demo", ""),
+    "predict": ("handvis.cli.predict", ""),
+    "train": ("handvis.cli.train", ""),
+    "evaluate": ("handvis.cli.evaluate", ""),
+    "extract": ("handvis.cli.extract", ""),
+    "synth": ("handvis.cli.synth", ""),
+    "triangulate": ("handvis.cli.triangulate", ""),
+    "capture": ("handvis.cli.capture", ""),
     "download": ("handvis.weights_cli", "download"),
     "convert": ("handvis.weights_cli", "convert"),
-    "serve": ("handvis.serve_cli", ""),
-    "export": ("handvis.export", ""),
+    "serve": ("handvis.cli.serve", ""),
+    "export": ("handvis.cli.export", ""),
 }
-
-
-# verb -> examples shown at the end of `handvis VERB --help` (every verb has at least one).
-EXAMPLES: dict[str, str] = {
-    "demo": """  handvis demo                                  # 24 rendered scenes, overlays + triangulation in ./handvis-demo
-  handvis demo --scenes 4 --out /tmp/demo       # a quick look
-  handvis demo --image hand.jpg --boxes boxes.json""",
-    "predict": """  handvis predict photos/ --out results          # boxes from MediaPipe when installed
-  handvis predict hand.jpg --detector whole      # the image is one hand crop
-  handvis predict clip.mp4 --smoothing 0.5 --resume
-  handvis predict imgs/ --boxes boxes.json --model wilor --device cuda --dtype bf16""",
-    "train": """  handvis train lite data.root=synth_data        # the embedded default model
-  handvis train table1/ours data.root=/data/HInt
-  handvis train defaults data.root=/data/HInt train.epochs=10 --seeds 0""",
-    "evaluate": """  handvis evaluate runs/ours/seed0 runs/ours/seed1 --root /data/HInt --out runs/ours/eval
-  handvis evaluate synth --root synth_data --data hint""",
-    "extract": """  handvis extract configs/table1/ours.yaml data.root=/data/HInt --splits train,val""",
-    "synth": """  handvis synth --out synth_data --n 200
-  handvis synth --out synth_mv --n 0 --multiview-scenes 10 --views 6""",
-    "triangulate": """  handvis triangulate --simulate 50 --out tri_sim
-  handvis triangulate handvis-demo/detections.npz --out tri_demo
-  handvis triangulate --dataset dexycb --root /data/DexYCB --predictions preds.npz --out tri_dexycb""",
+_WEIGHTS_EXAMPLES = {
     "download": """  handvis download --list
   handvis download wilor""",
     "convert": """  handvis convert best.pt --out models/hvd-wilor
   handvis convert best.pt --out models/hvd-wilor-full --include-backbone""",
-    "serve": """  handvis serve                                 # then open http://127.0.0.1:7860/
-  handvis serve --port 8000 --max-frames 300""",
-    "export": """  handvis export lite --format pt2 --out lite.pt2
-  handvis export synth --format torchscript
-  handvis export synth --format onnx            # needs the onnx extra (README)""",
-    "capture": """  handvis capture cam01.mp4 cam02.mp4 cam03.mp4 cam04.mp4 --calibration Calib.qca.txt --out capture
-  handvis capture videos/*.mp4 --calibration calib.toml --offsets 0,0,4,0 --filter none
-  handvis capture videos/*.mp4 --calibration cams.yml --out capture --no-overlays --max-frames 200""",
 }
+
+
+def verb_module(verb: str):
+    """The object that implements ``verb``: it has HELP, EXAMPLES, add_arguments(parser) and run(args)."""
+    module_name, attr = VERBS[verb]
+    obj = importlib.import_module(module_name)
+    return getattr(obj, attr) if attr else obj
+
+
+def examples(verb: str) -> str:
+    """The examples shown at the end of `handvis VERB --help` (every verb has at least one)."""
+    return getattr(verb_module(verb), "EXAMPLES", None) or _WEIGHTS_EXAMPLES.get(verb, "")
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
@@ -91,7 +75,7 @@ def _show_defaults(p: argparse.ArgumentParser) -> None:
 
 
 def _epilog(verb: str) -> str | None:
-    ex = EXAMPLES.get(verb)
+    ex = examples(verb)
     return f"examples:\n{ex}" if ex else None
 
 
@@ -145,10 +129,7 @@ def _add_threads_option(p: argparse.ArgumentParser) -> None:
 
 
 def _load(verb: str):
-    module_name, attr = VERBS[verb]
-    obj = importlib.import_module(module_name)
-    if attr:
-        obj = getattr(obj, attr)
+    obj = verb_module(verb)
     return obj.HELP, obj.add_arguments, obj.run
 
 

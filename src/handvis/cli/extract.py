@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 
 HELP = "run the frozen backbone once over the train/val splits and cache the features (sharded, resumable)"
+EXAMPLES = """  handvis extract configs/table1/ours.yaml data.root=/data/HInt --splits train,val"""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -16,12 +17,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from .config import load_config
+    from handvis.config import load_config
     import torch
 
-    from .train import build_net, check_data_root, init_seed, prepare_cache, resolve_device
+    from handvis.train import build_net, check_data_root, init_seed, prepare_cache, resolve_device
 
-    from .errors import ConfigError
+    from handvis.errors import ConfigError
 
     splits = [s.strip() for s in args.splits.split(",") if s.strip()]
     unknown = [s for s in splits if s not in ("train", "val", "test")]

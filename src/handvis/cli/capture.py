@@ -7,6 +7,9 @@ from pathlib import Path
 from handvis.errors import ConfigError
 
 HELP = "3D hands from N synchronised videos and their calibration (hands3d.npz, TRC, overlays)"
+EXAMPLES = """  handvis capture cam01.mp4 cam02.mp4 cam03.mp4 cam04.mp4 --calibration Calib.qca.txt --out capture
+  handvis capture videos/*.mp4 --calibration calib.toml --offsets 0,0,4,0 --filter none
+  handvis capture videos/*.mp4 --calibration cams.yml --out capture --no-overlays --max-frames 200"""
 
 
 
@@ -17,7 +20,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "robustly with visibility as the RANSAC prior, filter over time and write DIR/hands3d.npz, "
         "DIR/hands3d.trc, one overlay video per view, DIR/errors.png and a summary. Detections are cached in "
         "DIR/cache, so a second run (or one after a crash) skips them.")
-    # examples: handvis.cli.EXAMPLES["capture"] (the epilog every verb gets)
     parser.add_argument("videos", nargs="+", help="one video per camera (matched to cameras by name, e.g. "
                         "cam01.mp4 -> camera cam01, else in order)")
     parser.add_argument("--calibration", required=True,
@@ -28,7 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the capture is frame k + offset of that video, e.g. 0,0,4,0")
     parser.add_argument("--max-offset", type=int, default=10, help="largest offset tried by --offsets auto "
                         "(frames, default 10)")
-    parser.add_argument("--filter", choices=("butterworth", "one-euro", "none"), default="butterworth",
+    from handvis.capture.filters import FILTERS  # noqa: PLC0415 (choices from the registry)
+
+    parser.add_argument("--filter", choices=FILTERS, default="butterworth",
                         help="temporal filter of the 3D result (default: zero-phase Butterworth, order 4)")
     parser.add_argument("--cutoff", type=float, default=8.0, help="filter cut-off in Hz (default 8)")
     parser.add_argument("--ransac-px", type=float, default=15.0,
@@ -47,9 +51,9 @@ def run(args: argparse.Namespace) -> int:
 
     os.environ.setdefault("GLOG_minloglevel", "2")        # MediaPipe's C++ log lines
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-    from .outputs import summary_table
-    from .run import run_capture
-    from .sync import parse_offsets
+    from handvis.capture.outputs import summary_table
+    from handvis.capture.run import run_capture
+    from handvis.capture.sync import parse_offsets
 
     if args.max_frames is not None and args.max_frames < 1:
         raise ConfigError("must be >= 1", field="--max-frames")

@@ -8,6 +8,8 @@ import re
 from handvis.errors import ConfigError
 
 HELP = "render synthetic hands with exact visibility labels (HInt layout and multi-view scenes)"
+EXAMPLES = """  handvis synth --out synth_data --n 200
+  handvis synth --out synth_mv --n 0 --multiview-scenes 10 --views 6"""
 
 
 def _size(text: str) -> tuple[int, int]:

@@ -1,0 +1,32 @@
+"""`handvis demo`: the method end to end offline on rendered scenes, or on one image (:mod:`handvis.demo`)."""
+from __future__ import annotations
+
+import argparse
+
+HELP = "run handvis end to end offline: render scenes, predict visibility, overlays, weighted triangulation"
+EXAMPLES = """  handvis demo                                  # 24 rendered scenes, overlays + triangulation in ./handvis-demo
+  handvis demo --scenes 4 --out /tmp/demo       # a quick look
+  handvis demo --image hand.jpg --boxes boxes.json"""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="handvis-demo", help="output folder (default: ./handvis-demo)")
+    p.add_argument("--scenes", type=int, default=24, help="number of rendered multi-view scenes (default 24)")
+    p.add_argument("--views", type=int, default=6, help="cameras per scene, 2-8 (default 6)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the rendered scenes and the simulated detector")
+    p.add_argument("--model", default="lite", help="model name or folder (default: the embedded 'lite')")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
+    p.add_argument("--threshold", type=float, default=0.5, help="probability above which a joint is 'visible'")
+    p.add_argument("--image", default=None, help="run on this image instead of rendered scenes")
+    p.add_argument("--boxes", default=None, help="with --image: a boxes JSON (see docs/json_schema.md)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from handvis.demo import demo_image, render_demo
+
+    common = dict(out=args.out, model=args.model, device=args.device, threshold=args.threshold)
+    if args.image:
+        demo_image(args.image, boxes=args.boxes, **common)
+    else:
+        render_demo(scenes=args.scenes, views=args.views, seed=args.seed, **common)
+    return 0

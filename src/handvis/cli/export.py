@@ -1,0 +1,31 @@
+"""`handvis export`: a model as one self-contained file (:mod:`handvis.export`)."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from handvis.export import FORMATS, export_model
+
+HELP = "export a model to TorchScript, torch.export (.pt2) or ONNX, checked against the eager model"
+EXAMPLES = """  handvis export lite --format pt2 --out lite.pt2
+  handvis export synth --format torchscript
+  handvis export synth --format onnx            # needs the onnx extra (README)"""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("model", help="model name ('synth', 'wilor', ...) or folder")
+    p.add_argument("--format", default="pt2", choices=FORMATS, help="pt2 (torch.export; default), torchscript (deprecated by PyTorch), onnx")
+    p.add_argument("--out", default=None, help="output file (default: <model>.<ext> in the current folder)")
+    p.add_argument("--trust-checkpoint", action="store_true", help="allow full unpickling of .pt checkpoints")
+
+
+def run(args: argparse.Namespace) -> int:
+    from handvis.models.net import load_model
+
+    net = load_model(args.model, trust_checkpoint=args.trust_checkpoint)
+    ext = {"torchscript": ".torchscript.pt", "pt2": ".pt2", "onnx": ".onnx"}[args.format]
+    out = Path(args.out) if args.out else Path(Path(args.model).name + ext)
+    export_model(net, out, args.format)
+    print(f"wrote {out} ({args.format}; input (B, 3, 256, 256) normalised crops -> logits (B, 21)"
+          f"{' and presence logits (B, 21)' if net.config.presence else ''})")
+    return 0
