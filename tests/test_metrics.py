@@ -231,12 +231,14 @@ def test_example_panels(tmp_path):
     panel = plots.draw_gt_pred(crops[0], targets[0], probs[0])
     assert panel.shape == (64, 128, 3)
     band = panel[-2]  # the strip of joint cells at the bottom
-    assert tuple(band[1]) == plots.vis_color(1.0) == (0, 255, 50)        # GT joint 0 visible: green
-    assert tuple(band[63]) == plots.vis_color(0.0) == (255, 0, 50)       # GT joint 20 occluded: red
-    assert tuple(band[64 + 1]) == (255, 0, 50) and tuple(band[127]) == (0, 255, 50)  # Pred 0 -> 1
+    from handvis.viz import OCCLUDED_COLOR, VISIBLE_COLOR
+
+    assert tuple(band[1]) == VISIBLE_COLOR             # GT joint 0 visible
+    assert tuple(band[63]) == OCCLUDED_COLOR           # GT joint 20 occluded
+    assert tuple(band[64 + 1]) == OCCLUDED_COLOR and tuple(band[127]) == VISIBLE_COLOR  # Pred 0 -> 1
     kp = np.stack([np.linspace(5, 58, 21), np.full(21, 32.0)], axis=1)
     with_kp = plots.draw_gt_pred(crops[0], targets[0], probs[0], keypoints=kp)
-    assert tuple(with_kp[32, int(round(kp[0, 0]))]) == (0, 255, 50)
+    assert tuple(with_kp[32, int(round(kp[0, 0]))]) == VISIBLE_COLOR
     out = plots.plot_examples(crops, targets, probs, tmp_path / "ex.png", keypoints=np.stack([kp] * 3))
     import cv2
     img = cv2.imread(str(out))

@@ -44,15 +44,8 @@ MANO_TO_OPENPOSE: tuple[int, ...] = (0, 13, 14, 15, 16, 1, 2, 3, 17, 4, 5, 6, 18
 # MANO's 15 pose joints (index, middle, pinky, ring, thumb; 3 each) -> handvis joint index.
 MANO_POSE_TO_OPENPOSE: tuple[int, ...] = (5, 6, 7, 9, 10, 11, 17, 18, 19, 13, 14, 15, 1, 2, 3)
 
-# InterHand2.6M per-hand order: thumb4..1, index4..1, middle4..1, ring4..1, pinky4..1, wrist.
-INTERHAND_TO_OPENPOSE: tuple[int, ...] = (20, 3, 2, 1, 0, 7, 6, 5, 4, 11, 10, 9, 8, 15, 14, 13, 12, 19, 18, 17, 16)
-
 
 def from_mano(x: np.ndarray, axis: int = -2) -> np.ndarray:
     """Reorder an array whose ``axis`` holds 21 joints in MANO(+tips) order into handvis order."""
     return np.take(np.asarray(x), MANO_TO_OPENPOSE, axis=axis)
 
-
-def from_interhand(x: np.ndarray, axis: int = -2) -> np.ndarray:
-    """Reorder 21 joints in InterHand2.6M per-hand order into handvis order."""
-    return np.take(np.asarray(x), INTERHAND_TO_OPENPOSE, axis=axis)

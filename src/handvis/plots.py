@@ -16,6 +16,7 @@ import numpy as np
 from . import metrics as M
 from .atomic import atomic_path
 from .joints import BONES, JOINT_NAMES
+from .viz import vis_color  # the one colour map of overlays and plots (colour-blind safe)
 
 MAX_CURVE_POINTS = 300
 FIGSIZE = (6, 6)
@@ -49,12 +50,6 @@ def thin(*arrays: np.ndarray, max_points: int = MAX_CURVE_POINTS) -> list[np.nda
         return list(arrays)
     idx = np.unique(np.linspace(0, n - 1, max_points).round().astype(int))
     return [a[idx] for a in arrays]
-
-
-def vis_color(v: float) -> tuple[int, int, int]:
-    """RGB colour of a visibility probability: red (0) -> green (1)."""
-    v = float(np.clip(v, 0.0, 1.0))
-    return int((1 - v) * 255), int(v * 255), 50
 
 
 def _two_class_pairs(curves: Curves):
@@ -163,7 +158,7 @@ def draw_gt_pred(crop: np.ndarray, target, prob, keypoints=None, mask=None) -> n
 
     With ``keypoints`` (21, 2) crop pixels the joints are drawn on the crop (bones in grey);
     without them a strip of 21 coloured cells under each half shows the joints in order.
-    Colours: ``vis_color`` (green visible, red occluded); masked GT joints are grey.
+    Colours: ``viz.vis_color`` (blue visible, vermillion occluded); masked GT joints are grey.
     """
     crop = np.ascontiguousarray(crop, dtype=np.uint8)
     s = crop.shape[0]

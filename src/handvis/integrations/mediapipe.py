@@ -135,12 +135,6 @@ def _read_handedness(hd: Any, api: str, where: str) -> tuple[str, float]:
     return label, float(score if score is not None else 1.0)
 
 
-def looks_right(label: str, labels: str) -> bool:
-    """Does a hand MediaPipe labelled ``label`` look like a right hand in the image given?"""
-    says_right = label.lower() == "right"
-    return (not says_right) if labels == "selfie" else says_right
-
-
 class MediaPipeVisibility:
     """``MediaPipeVisibility(model)(image_rgb, results)``: fill MediaPipe results' visibility/presence.
 
