@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from tests.colour_task import write_task
+from tests.helpers import edit_hint_annotation
 from handvis import cli
 from handvis.data import build_dataset
 from handvis.data.base import DatasetWarning
@@ -77,11 +78,7 @@ def test_a_missing_image_warning_names_the_file(tmp_path):
 def test_hint_labels_out_of_range_are_counted_and_named(tmp_path, key, value):
     root = tmp_path / "data"
     write_task(root, "TEST_x_img", 4, seed=0)
-    path = root / "TEST_x_img" / "0001_l.json"
-    ann = json.loads(path.read_text())
-    ann = ann[0] if isinstance(ann, list) else ann
-    ann[key][5] = value
-    path.write_text(json.dumps(ann))
+    edit_hint_annotation(root / "TEST_x_img" / "0001_l.json", key, value, index=5)
     with pytest.warns(DatasetWarning, match=r"bad_labels=1 \(.*0001_l.json\)"):
         ds = build_dataset("hint", root)
     assert len(ds) == 3 and ds.report.counts["TEST_x_img"]["bad_labels"] == 1

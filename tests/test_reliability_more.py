@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from tests.colour_task import write_task
+from tests.helpers import edit_hint_annotation
 from handvis import cli
 from handvis.errors import CacheMismatchError, CheckpointError, ConfigError
 from handvis.models.net import ModelConfig, build_model, load_model
@@ -91,11 +92,7 @@ def test_hand_edited_model_configs_are_checkpoint_errors(tmp_path, model_dir):
 def test_a_huge_box_in_a_dataset_is_skipped_not_a_memory_error(tmp_path, model_dir, capsys):
     root = tmp_path / "data"
     write_task(root, "TEST_x_img", 6, seed=0)
-    path = root / "TEST_x_img" / "0002_r.json"
-    ann = json.loads(path.read_text())
-    ann = ann[0] if isinstance(ann, list) else ann
-    ann["bbox"] = [0, 0, 1e9, 1e9]
-    path.write_text(json.dumps(ann))
+    edit_hint_annotation(root / "TEST_x_img" / "0002_r.json", "bbox", [0, 0, 1e9, 1e9])
     with pytest.warns(UserWarning, match="0002_r.json"):
         code = cli.main(["evaluate", str(model_dir), "--root", str(root), "--out", str(tmp_path / "e"),
                          "--workers", "0", "--examples", "0", "--quiet"])

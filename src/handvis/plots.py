@@ -60,31 +60,31 @@ def _two_class_pairs(curves: Curves):
             yield name, p, t
 
 
+def _curve_axes(title: str, xlabel: str, ylabel: str):
+    """A figure and axes with the shared look of the PR and ROC plots."""
+    fig, ax = _pyplot().subplots(figsize=FIGSIZE)
+    ax.set(xlabel=xlabel, ylabel=ylabel, xlim=(0, 1), ylim=(0, 1.02), title=title)
+    ax.grid(alpha=0.3)
+    return fig, ax
+
+
 def plot_pr_curves(curves: Curves, path: str | Path, title: str = "Precision-recall (micro)") -> Path:
     """Micro precision-recall curve per entry of ``curves``; the legend gives each one's AP."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=FIGSIZE)
+    fig, ax = _curve_axes(title, "recall", "precision")
     for name, p, t in _two_class_pairs(curves):
-        precision, recall, _ = M.precision_recall_curve(p, t)
-        precision, recall = thin(precision, recall)
+        precision, recall = thin(*M.precision_recall_curve(p, t)[:2])
         ax.step(recall, precision, where="post", label=f"{name} (AP {M.average_precision(p, t):.3f})")
-    ax.set(xlabel="recall", ylabel="precision", xlim=(0, 1), ylim=(0, 1.02), title=title)
-    ax.grid(alpha=0.3)
     ax.legend(loc="lower left", fontsize=8)
     return _save(fig, path)
 
 
 def plot_roc_curves(curves: Curves, path: str | Path, title: str = "ROC (micro)") -> Path:
     """Micro ROC curve per entry of ``curves``; the legend gives each one's AUC."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=FIGSIZE)
+    fig, ax = _curve_axes(title, "false positive rate", "true positive rate")
     for name, p, t in _two_class_pairs(curves):
-        fpr, tpr, _ = M.roc_curve(p, t)
-        fpr, tpr = thin(fpr, tpr)
+        fpr, tpr = thin(*M.roc_curve(p, t)[:2])
         ax.plot(fpr, tpr, label=f"{name} (AUC {M.roc_auc(p, t):.3f})")
     ax.plot([0, 1], [0, 1], color="0.7", lw=0.8, ls=":")
-    ax.set(xlabel="false positive rate", ylabel="true positive rate", xlim=(0, 1), ylim=(0, 1.02), title=title)
-    ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
     return _save(fig, path)
 
