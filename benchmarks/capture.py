@@ -30,7 +30,7 @@ import numpy as np
 from handvis.capture import metrics
 from handvis.capture.run import run_capture
 from handvis.triangulation.calibration import load_calibration
-from handvis.triangulation.dlt import triangulate
+from handvis.triangulation import triangulate
 
 DATA = Path("/work/shared/data/pose2sim-demo")
 TARGETS = {"offsets": "(0, 0, 4, 0)", "reprojection mean (px)": "<= 40", "reprojection median (px)": "<= 10",

@@ -13,27 +13,18 @@ from typing import Any
 
 import numpy as np
 
+from handvis._check import check_array
 from handvis.errors import CalibrationError
 from handvis.geometry import look_at_rotation, rq_decomposition
 
 __all__ = ["Camera"]
 
 
-def _as_array(value: Any, shape: tuple[int, ...], name: str, source: str | None, cam: str) -> np.ndarray:
-    """Float64 copy of ``value`` with exactly ``shape`` and only finite entries, else CalibrationError."""
-    where = f"camera '{cam}'"
-    try:
-        arr = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise CalibrationError(f"{where}: not numeric ({exc})", path=source, field=name) from None
-    if arr.shape != shape:
-        if arr.size == int(np.prod(shape)) and name in ("t", "translation", "dist", "distortions"):
-            arr = arr.reshape(shape)  # (3,1) translations and (1,5) distortions are common
-        else:
-            raise CalibrationError(f"{where}: expected shape {shape}, got {arr.shape}", path=source, field=name)
-    if not np.all(np.isfinite(arr)):
-        raise CalibrationError(f"{where}: contains NaN or inf", path=source, field=name)
-    return arr
+def _as_array(value: Any, shape: tuple[int, ...] | None, name: str, source: str | None, cam: str) -> np.ndarray:
+    """Float64 copy of one camera parameter with exactly ``shape``, finite, else CalibrationError."""
+    # (3, 1) translations and (1, 5) distortions are common: same numbers, other shape
+    return check_array(value, shape, field=name, path=source, error=CalibrationError, where=f"camera '{cam}'",
+                       finite=True, copy=True, reshape=name in ("t", "translation", "dist", "distortions"))
 
 
 def _distort_normalized(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
@@ -84,9 +75,11 @@ class Camera:
         self.K = _as_array(self.K, (3, 3), "K", src, nm)
         self.R = _as_array(self.R, (3, 3), "R", src, nm)
         self.t = _as_array(self.t, (3,), "t", src, nm)
-        self.dist = np.zeros(5) if self.dist is None else _as_array(
-            np.pad(np.ravel(np.asarray(self.dist, dtype=float)), (0, max(0, 5 - np.size(self.dist)))),
-            (5,), "dist", src, nm)
+        if self.dist is None:
+            self.dist = np.zeros(5)
+        else:  # 4 terms (k1 k2 p1 p2) are common: pad k3 = 0
+            d = np.ravel(_as_array(self.dist, None, "dist", src, nm))
+            self.dist = _as_array(np.pad(d, (0, max(0, 5 - d.size))), (5,), "dist", src, nm)
         if abs(self.K[2, 2]) < 1e-12 or self.K[0, 0] == 0 or self.K[1, 1] == 0:
             raise CalibrationError(f"camera '{nm}': K must have non-zero fx, fy and K[2,2]", path=src, field="K")
         self.K = self.K / self.K[2, 2]
@@ -119,11 +112,9 @@ class Camera:
     def from_camera_to_world(cls, K: np.ndarray, T_cam_to_world: np.ndarray, **kwargs: Any) -> "Camera":
         """Camera from K and a (3|4, 4) camera-to-world pose (DexYCB extrinsics, H2O cam_pose)."""
         name, src = str(kwargs.get("name", "cam")), kwargs.get("source")
-        T = np.asarray(T_cam_to_world, dtype=np.float64)
-        if T.shape not in ((3, 4), (4, 4)):
-            raise CalibrationError(f"camera '{name}': pose must be 3x4 or 4x4, got {T.shape}", path=src, field="pose")
-        Rcw = _as_array(T[:3, :3], (3, 3), "pose", src, name)
-        tcw = _as_array(T[:3, 3], (3,), "pose", src, name)
+        rows = 4 if np.shape(T_cam_to_world)[:1] == (4,) else 3   # 3x4 or 4x4
+        T = _as_array(T_cam_to_world, (rows, 4), "pose", src, name)
+        Rcw, tcw = T[:3, :3], T[:3, 3]
         return cls(K=K, R=Rcw.T, t=-Rcw.T @ tcw, **kwargs)
 
     # ---------------------------------------------------------------- geometry

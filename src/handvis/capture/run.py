@@ -238,7 +238,7 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
     """Everything after detection: sync, body, association, robust triangulation, filter, figures.
 
     dets: one :class:`ViewDetections` per camera of ``rig`` (same order)."""
-    from handvis.triangulation.robust import triangulate_ransac
+    from handvis.triangulation.cameras import triangulate_ransac  # takes the rig (undistorts)
 
     timings: dict[str, float] = {}
     V = len(dets)

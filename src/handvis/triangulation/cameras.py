@@ -1,22 +1,32 @@
-"""A rig of calibrated cameras (V of them) that can project and triangulate.
+"""A rig of calibrated cameras (V of them) that can project and triangulate, and the camera-aware API.
+
+The array layer (:mod:`~handvis.triangulation.dlt`, :mod:`~handvis.triangulation.robust`,
+:mod:`~handvis.triangulation.errors_stats`) takes pinhole pixels and (V, 3, 4) projections
+only. This module sits above it, like aniposelib's CameraGroup: :class:`CameraRig` owns
+``triangulate`` / ``reprojection_error`` (undistorting, or applying distortion, first), and
+:func:`prepare_projections` is the one place that turns "a CameraRig, a list of Cameras or
+projection arrays" into arrays; the public functions ``triangulate``, ``triangulate_ransac``,
+``triangulate_irls``, ``reprojection_error`` and ``project_points`` below accept all three.
 
 The camera itself (convention, distortion) is :class:`handvis.camera.Camera`; it is
 re-exported here because ``handvis.triangulation.Camera`` is public API.
 """
 from __future__ import annotations
 
-import json
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from handvis.camera import Camera, _as_array
-from handvis.errors import CalibrationError
+from handvis._check import check_array
+from handvis.camera import Camera
+from handvis.errors import CalibrationError, ShapeError
 from handvis.geometry import rodrigues, rq_decomposition
+from handvis.triangulation import dlt, errors_stats, robust
+from handvis.triangulation.calibration_formats import load_file, toml_cameras
 
-__all__ = ["Camera", "CameraRig", "rodrigues", "rq_decomposition"]
+__all__ = ["Camera", "CameraRig", "rodrigues", "rq_decomposition", "prepare_projections", "triangulate",
+           "triangulate_ransac", "triangulate_irls", "reprojection_error", "project_points"]
 
 
 class CameraRig:
@@ -60,13 +70,12 @@ class CameraRig:
                       *, names: Sequence[str] | None = None, sizes: Sequence[tuple[int, int]] | None = None,
                       source: str | None = None) -> "CameraRig":
         """Rig from stacked K (V,3,3), R (V,3,3), t (V,3), optional dist (V,5) and sizes [(w, h)]."""
-        K, R, t = np.asarray(K, float), np.asarray(R, float), np.asarray(t, float)
-        if K.ndim != 3 or R.shape[:1] != K.shape[:1] or t.shape[:1] != K.shape[:1]:
-            raise CalibrationError(f"K, R, t must stack V cameras: got K {K.shape}, R {R.shape}, t {t.shape}",
-                                   path=source, field="K/R/t")
+        K = check_array(K, ("V", 3, 3), field="K", path=source, error=CalibrationError)
         V = K.shape[0]
-        if dist is not None and np.shape(dist)[:1] != (V,):
-            raise CalibrationError(f"dist must be (V, 5) with V={V}, got {np.shape(dist)}", path=source, field="dist")
+        R = check_array(R, (V, 3, 3), field="R", path=source, error=CalibrationError)
+        t = check_array(t, (V, 3), field="t", path=source, error=CalibrationError, reshape=True)
+        if dist is not None:
+            dist = check_array(dist, (V, None), field="dist", path=source, error=CalibrationError)
         cams = []
         for v in range(V):
             w, h = (sizes[v] if sizes is not None else (None, None))
@@ -78,9 +87,7 @@ class CameraRig:
     def from_projections(cls, P: np.ndarray, *, names: Sequence[str] | None = None,
                          source: str | None = None) -> "CameraRig":
         """Rig from (V, 3, 4) projection matrices (RQ decomposition of each)."""
-        P = np.asarray(P, dtype=np.float64)
-        if P.ndim != 3 or P.shape[1:] != (3, 4):
-            raise CalibrationError(f"projections must be (V, 3, 4), got {P.shape}", path=source, field="P")
+        P = check_array(P, ("V", 3, 4), field="P", path=source, error=CalibrationError)
         return cls([Camera.from_projection(P[v], name=names[v] if names else f"cam{v}", source=source)
                     for v in range(P.shape[0])])
 
@@ -89,47 +96,14 @@ class CameraRig:
         """Rig from an aniposelib/anipose calibration TOML (Rodrigues rotation, translation, matrix, ...).
 
         Cameras come in aniposelib's order (table names sorted as strings); ``[c.name for c in rig]``
-        lists them.
+        lists them. The same reader as ``handvis.triangulation.calibration.read_toml``.
         """
-        from handvis._compat import tomllib
-
-        path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text())
-        except OSError as exc:
-            raise CalibrationError(f"cannot read ({exc.strerror})", path=path) from None
-        except tomllib.TOMLDecodeError as exc:
-            raise CalibrationError(f"not valid TOML ({exc})", path=path) from None
-        cams = []
-        # Camera order = aniposelib's (CameraGroup.load sorts the table names as strings: cam_0, cam_1,
-        # cam_10, cam_11, cam_2, ...), so 2D arrays made for aniposelib line up view by view.
-        for key in sorted(k for k in data if k.startswith("cam_")):
-            entry = data[key]
-            name = str(entry.get("name", key))
-            for fld in ("matrix", "rotation", "translation"):
-                if fld not in entry:
-                    raise CalibrationError(f"camera '{name}' has no '{fld}'", path=path, field=f"{key}.{fld}")
-            rvec = _as_array(entry["rotation"], (3,), f"{key}.rotation", str(path), name)
-            size = entry.get("size", (None, None))
-            cams.append(Camera(K=_as_array(entry["matrix"], (3, 3), f"{key}.matrix", str(path), name),
-                               R=rodrigues(rvec),
-                               t=_as_array(entry["translation"], (3,), f"{key}.translation", str(path), name),
-                               dist=entry.get("distortions"), width=size[0], height=size[1], name=name,
-                               source=str(path)))
-        if not cams:
-            raise CalibrationError("no [cam_*] tables found", path=path)
-        return cls(cams)
+        return cls(toml_cameras(path))
 
     @classmethod
     def from_scene_json(cls, path: str | Path) -> "CameraRig":
         """Rig from the ``cameras`` list of a handvis-multiview ``scene.json``."""
-        path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except OSError as exc:
-            raise CalibrationError(f"cannot read ({exc.strerror})", path=path) from None
-        except json.JSONDecodeError as exc:
-            raise CalibrationError(f"not valid JSON ({exc})", path=path) from None
+        data = load_file(path, "json")
         return cls.from_dicts(data.get("cameras") if isinstance(data, dict) else None, source=str(path))
 
     @classmethod
@@ -170,20 +144,25 @@ class CameraRig:
 
     def project(self, X: np.ndarray, *, distort: bool = True) -> np.ndarray:
         """World points (..., J, 3) -> pixels (..., V, J, 2), with each camera's distortion."""
-        X = np.asarray(X, dtype=np.float64)
+        X = check_array(X, ("...", "J", 3), field="points_3d")
         return np.stack([c.project(X, distort=distort) for c in self.cameras], axis=-3)
 
     def depths(self, X: np.ndarray) -> np.ndarray:
         """World points (..., J, 3) -> camera-frame depths (..., V, J)."""
-        X = np.asarray(X, dtype=np.float64)
+        X = check_array(X, ("...", "J", 3), field="points_3d")
         return np.stack([c.world_to_camera(X)[..., 2] for c in self.cameras], axis=-2)
+
+    def check_points(self, points_2d: Any) -> np.ndarray:
+        """points_2d (..., V, J, 2) as float64 with V = len(self), else ShapeError."""
+        pts = check_array(points_2d, ("...", "V", "J", 2), field="points_2d")
+        if pts.shape[-3] != len(self):
+            raise ShapeError(f"points_2d has V={pts.shape[-3]} views (shape {pts.shape}) "
+                             f"but the rig has {len(self)} cameras", field="points_2d")
+        return pts
 
     def undistort_points(self, points_2d: np.ndarray) -> np.ndarray:
         """Distorted pixels (..., V, J, 2) -> ideal-pinhole pixels (..., V, J, 2) (same K)."""
-        pts = np.asarray(points_2d, dtype=np.float64)
-        if pts.ndim < 3 or pts.shape[-3] != len(self) or pts.shape[-1] != 2:
-            from handvis.errors import ShapeError
-            raise ShapeError(f"points_2d must be (..., V={len(self)}, J, 2), got {pts.shape}", field="points_2d")
+        pts = self.check_points(points_2d)
         if not self.has_distortion:
             return pts.copy()
         out = np.empty_like(pts)
@@ -191,17 +170,81 @@ class CameraRig:
             out[..., v, :, :] = c.undistort_points(pts[..., v, :, :])
         return out
 
-    def triangulate(self, points_2d: np.ndarray, weights: np.ndarray | None = None, **kwargs: Any):
-        """Weighted DLT of distorted pixels (..., V, J, 2); see :func:`handvis.triangulation.triangulate`."""
-        from handvis.triangulation.dlt import triangulate
+    def triangulate(self, points_2d: np.ndarray, weights: np.ndarray | None = None, *, undistort: bool = True,
+                    **kwargs: Any) -> dlt.TriangulationResult:
+        """Weighted DLT of distorted pixels (..., V, J, 2); options of :func:`handvis.triangulation.dlt.triangulate`."""
+        return triangulate(points_2d, self, weights, undistort=undistort, **kwargs)
 
-        return triangulate(points_2d, self, weights, **kwargs)
+    def triangulate_ransac(self, points_2d: np.ndarray, weights: np.ndarray | None = None,
+                           **kwargs: Any) -> tuple[dlt.TriangulationResult, np.ndarray]:
+        """RANSAC over view pairs of distorted pixels; see :func:`handvis.triangulation.robust.triangulate_ransac`."""
+        return triangulate_ransac(points_2d, self, weights, **kwargs)
 
     def reprojection_error(self, points_3d: np.ndarray, points_2d: np.ndarray) -> np.ndarray:
         """Pixel distance (..., V, J) between projected points_3d (..., J, 3) and points_2d (..., V, J, 2)."""
-        from handvis.triangulation.errors_stats import reprojection_error
-
-        return reprojection_error(points_3d, points_2d, self)
+        return errors_stats.pixel_distance(self.project(points_3d), points_2d)
 
     def to_dicts(self) -> list[dict]:
         return [c.to_dict() for c in self.cameras]
+
+
+# ---------------------------------------------------------------------------- camera-aware functions
+def _as_rig(cameras_or_projections: Any) -> CameraRig | None:
+    """The rig for a CameraRig or a non-empty list of Cameras; None for anything else (arrays)."""
+    obj = cameras_or_projections
+    if isinstance(obj, (list, tuple)) and obj and all(isinstance(c, Camera) for c in obj):
+        return CameraRig(obj)
+    return obj if isinstance(obj, CameraRig) else None
+
+
+def prepare_projections(cameras_or_projections: Any, points_2d: Any, *, undistort: bool = True
+                        ) -> tuple[Any, np.ndarray]:
+    """(projections, pinhole points) for a CameraRig / list of Cameras / (V,3,4) / (..., V,3,4) projections.
+
+    A rig gives its (V, 3, 4) projections and the points undistorted with its distortion
+    (``undistort=True``); arrays are returned as given (the array layer checks them).
+    """
+    rig = _as_rig(cameras_or_projections)
+    if rig is None:
+        return cameras_or_projections, dlt._as_points(points_2d)
+    pts = rig.check_points(points_2d)
+    if undistort and rig.has_distortion:
+        pts = rig.undistort_points(pts)
+    return rig.projections(), pts
+
+
+def triangulate(points_2d: Any, cameras_or_projections: Any, weights: Any = None, *, undistort: bool = True,
+                **kwargs: Any) -> dlt.TriangulationResult:
+    """Weighted DLT of points_2d (..., V, J, 2) seen by a CameraRig (points are undistorted with its
+    distortion), a list of Cameras, projections (V, 3, 4) or per-frame projections (..., V, 3, 4).
+    weights (..., V, J) or (..., V). Options and result: :func:`handvis.triangulation.dlt.triangulate`."""
+    P, pts = prepare_projections(cameras_or_projections, points_2d, undistort=undistort)
+    return dlt.triangulate(pts, P, weights, **kwargs)
+
+
+def triangulate_ransac(points_2d: Any, cameras_or_projections: Any, weights: Any = None, *, undistort: bool = True,
+                       **kwargs: Any) -> tuple[dlt.TriangulationResult, np.ndarray]:
+    """:func:`handvis.triangulation.robust.triangulate_ransac` for a rig, Cameras or projections."""
+    P, pts = prepare_projections(cameras_or_projections, points_2d, undistort=undistort)
+    return robust.triangulate_ransac(pts, P, weights, **kwargs)
+
+
+def triangulate_irls(points_2d: Any, cameras_or_projections: Any, weights: Any = None, *, undistort: bool = True,
+                     **kwargs: Any) -> dlt.TriangulationResult:
+    """:func:`handvis.triangulation.robust.triangulate_irls` for a rig, Cameras or projections."""
+    P, pts = prepare_projections(cameras_or_projections, points_2d, undistort=undistort)
+    return robust.triangulate_irls(pts, P, weights, **kwargs)
+
+
+def project_points(points_3d: Any, cameras_or_projections: Any) -> np.ndarray:
+    """World points (..., J, 3) -> pixels (..., V, J, 2) with a CameraRig or Cameras (distortion
+    applied), projections (V, 3, 4) or per-frame projections (..., V, 3, 4)."""
+    rig = _as_rig(cameras_or_projections)
+    return rig.project(points_3d) if rig is not None else errors_stats.project_points(points_3d,
+                                                                                      cameras_or_projections)
+
+
+def reprojection_error(points_3d: Any, points_2d: Any, cameras_or_projections: Any) -> np.ndarray:
+    """Pixel distance (..., V, J) between the projection of points_3d (..., J, 3) and points_2d
+    (..., V, J, 2), with a rig's distortion applied. NaN where either is missing."""
+    return errors_stats.pixel_distance(project_points(points_3d, cameras_or_projections), points_2d)

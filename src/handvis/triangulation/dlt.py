@@ -33,9 +33,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from handvis.errors import HandvisError, ShapeError
+from handvis._check import check_array
+from handvis.errors import CalibrationError, HandvisError, ShapeError
 
-__all__ = ["TriangulationResult", "triangulate", "prepare_projections", "InvalidWeightsError"]
+__all__ = ["TriangulationResult", "triangulate", "check_projections", "InvalidWeightsError"]
 
 
 class InvalidWeightsError(HandvisError, ValueError):
@@ -68,46 +69,22 @@ class TriangulationResult:
 
 
 def _as_points(points_2d: Any) -> np.ndarray:
-    try:
-        pts = np.asarray(points_2d, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ShapeError(f"points_2d is not a numeric array ({exc})", field="points_2d") from None
-    if pts.ndim < 3 or pts.shape[-1] != 2:
-        raise ShapeError(f"points_2d must have shape (..., V, J, 2), got {pts.shape}", field="points_2d")
-    return pts
+    """points_2d (..., V, J, 2) as float64 (ShapeError otherwise)."""
+    return check_array(points_2d, ("...", "V", "J", 2), field="points_2d")
 
 
-def prepare_projections(cameras_or_projections: Any, points_2d: np.ndarray, *, undistort: bool = True
-                        ) -> tuple[np.ndarray, np.ndarray]:
-    """Resolve a CameraRig / list of Cameras / (V,3,4) / (..., V,3,4) into (projections, pinhole pixels).
-
-    Returns the projections as given (batch dims kept) and the points undistorted when a
-    rig with distortion is given.
-    """
-    from handvis.triangulation.cameras import Camera, CameraRig
-
-    obj = cameras_or_projections
-    if isinstance(obj, (list, tuple)) and obj and all(isinstance(c, Camera) for c in obj):
-        obj = CameraRig(obj)
-    if isinstance(obj, CameraRig):
-        if points_2d.shape[-3] != len(obj):
-            raise ShapeError(f"points_2d has V={points_2d.shape[-3]} views (shape {points_2d.shape}) "
-                             f"but the rig has {len(obj)} cameras", field="points_2d")
-        pts = obj.undistort_points(points_2d) if (undistort and obj.has_distortion) else points_2d
-        return obj.projections(), pts
-    try:
-        P = np.asarray(obj, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ShapeError(f"projections are not a numeric array ({exc})", field="projections") from None
-    if P.ndim < 3 or P.shape[-2:] != (3, 4):
-        raise ShapeError(f"projections must be (V, 3, 4) or (..., V, 3, 4), got {P.shape}", field="projections")
+def check_projections(projections: Any, points_2d: np.ndarray) -> np.ndarray:
+    """Projections (V, 3, 4) or per-frame (..., V, 3, 4) as float64, with the V of points_2d (..., V, J, 2)."""
+    if hasattr(projections, "projections"):  # a CameraRig: this layer takes arrays only
+        raise ShapeError("expected (V, 3, 4) projection arrays; for a CameraRig or Cameras use "
+                         "handvis.triangulation.triangulate or CameraRig.triangulate", field="projections")
+    P = check_array(projections, ("...", "V", 3, 4), field="projections")
     if P.shape[-3] != points_2d.shape[-3]:
         raise ShapeError(f"projections have V={P.shape[-3]} (shape {P.shape}) but points_2d has "
                          f"V={points_2d.shape[-3]} (shape {points_2d.shape})", field="projections")
     if not np.all(np.isfinite(P)):
-        from handvis.errors import CalibrationError
         raise CalibrationError("projection matrices contain NaN or inf", field="projections")
-    return P, points_2d
+    return P
 
 
 def _broadcast_weights(weights: Any, batch: tuple[int, ...], V: int, J: int) -> np.ndarray:
@@ -115,10 +92,7 @@ def _broadcast_weights(weights: Any, batch: tuple[int, ...], V: int, J: int) -> 
     target = batch + (V, J)
     if weights is None:
         return np.ones(target)
-    try:
-        w = np.asarray(weights, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ShapeError(f"weights are not a numeric array ({exc})", field="weights") from None
+    w = check_array(weights, None, field="weights")
     nb = len(batch)
     per_joint = None
     if w.ndim == nb + 2 and w.shape[-2:] == (V, J):
@@ -152,7 +126,6 @@ def _normalize_projections(P: np.ndarray) -> np.ndarray:
     sign = np.where(sign == 0, 1.0, sign)
     norm = np.linalg.norm(M[..., 2, :], axis=-1)
     if np.any(norm < 1e-300):
-        from handvis.errors import CalibrationError
         raise CalibrationError("a projection matrix has a zero third row", field="projections")
     return P * (sign / norm)[..., None, None]
 
@@ -443,15 +416,16 @@ def _triangulate_fast_batch(pts: np.ndarray, w: np.ndarray, Pn: np.ndarray, pp: 
     return _finish(X_c.T, ratio_f, behind, angle_f, num_views, batch, J, min_views, max_sv_ratio, min_angle_deg)
 
 
-def triangulate(points_2d: Any, cameras_or_projections: Any, weights: Any = None, *, min_views: int = 2,
+def triangulate(points_2d: Any, projections: Any, weights: Any = None, *, min_views: int = 2,
                 method: str = "fast", depth_reweight: bool = False, min_weight: float = 1e-6,
-                max_sv_ratio: float = 0.5, min_angle_deg: float = 1.0, undistort: bool = True,
+                max_sv_ratio: float = 0.5, min_angle_deg: float = 1.0,
                 chunk_size: int = 16_384) -> TriangulationResult:
-    """Weighted DLT triangulation of many joints in many frames at once.
+    """Weighted DLT triangulation of many joints in many frames at once (arrays only).
 
-    points_2d (..., V, J, 2) pixels, NaN = missing (weight 0). cameras_or_projections: a
-    CameraRig (points are undistorted with its distortion), a list of Cameras, projections
-    (V, 3, 4), or per-frame projections (..., V, 3, 4) broadcastable to the points' batch.
+    points_2d (..., V, J, 2) pinhole (undistorted) pixels, NaN = missing (weight 0).
+    projections (V, 3, 4), or per-frame projections (..., V, 3, 4) broadcastable to the
+    points' batch. (For a CameraRig or a list of Cameras, which also undistort the points,
+    use :func:`handvis.triangulation.triangulate` or :meth:`CameraRig.triangulate`.)
     weights (..., V, J) per view and joint, or (..., V) per view; None = all ones.
     min_views: fewer usable views -> NaN and ``too_few_views``. method: "fast" (default: the
     4x4 normal matrices of all points from one matrix product, then the smallest eigenvector
@@ -466,7 +440,7 @@ def triangulate(points_2d: Any, cameras_or_projections: Any, weights: Any = None
     the point at depth <= 0. See the module docstring for the weighting convention.
     """
     pts = _as_points(points_2d)
-    P, pts = prepare_projections(cameras_or_projections, pts, undistort=undistort)
+    P = check_projections(projections, pts)
     *batch, V, J, _ = pts.shape
     batch = tuple(batch)
     if P.ndim > 3:

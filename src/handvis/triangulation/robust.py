@@ -2,7 +2,9 @@
 
 Both use the visibility (or any per-view/joint weight) as a prior rather than a
 hard gate: in RANSAC it decides which view pairs are tried first and how much each
-inlier counts; in IRLS it multiplies the robust weight of each view.
+inlier counts; in IRLS it multiplies the robust weight of each view. Arrays only:
+pinhole pixels and (V, 3, 4) projections (the CameraRig versions, which undistort
+first, are :meth:`CameraRig.triangulate_ransac` and ``handvis.triangulation.triangulate_ransac``).
 """
 from __future__ import annotations
 
@@ -11,8 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from handvis.triangulation.dlt import (TriangulationResult, _as_points, _broadcast_weights, prepare_projections,
-                                       triangulate)
+from handvis.triangulation.dlt import TriangulationResult, _as_points, _broadcast_weights, check_projections, triangulate
 from handvis.triangulation.errors_stats import project_points
 
 __all__ = ["triangulate_ransac", "triangulate_irls"]
@@ -26,7 +27,7 @@ def _prior(points: np.ndarray, weights: Any) -> np.ndarray:
     return np.where(mx > 0, w / np.where(mx > 0, mx, 1.0), 0.0)
 
 
-def triangulate_ransac(points_2d: Any, cameras_or_projections: Any, weights: Any = None, *,
+def triangulate_ransac(points_2d: Any, projections: Any, weights: Any = None, *,
                        threshold_px: float = 10.0, min_views: int = 2, max_pairs: int = 66, seed: int = 0,
                        method: str = "fast", **kwargs: Any) -> tuple[TriangulationResult, np.ndarray]:
     """RANSAC over view pairs with the weights as a prior; returns (result, inliers (..., V, J) bool).
@@ -37,13 +38,13 @@ def triangulate_ransac(points_2d: Any, cameras_or_projections: Any, weights: Any
     ``threshold_px`` (ties: lower mean inlier error). The best candidate's inliers are then
     re-triangulated with the prior weights. Fewer than ``min_views`` inliers -> NaN + flag.
     """
-    pts = _as_points(points_2d)
-    P, pinhole = prepare_projections(cameras_or_projections, pts)
-    *batch, V, J, _ = pts.shape
-    prior = _prior(pts, weights)
+    pinhole = _as_points(points_2d)
+    P = check_projections(projections, pinhole)
+    *batch, V, J, _ = pinhole.shape
+    prior = _prior(pinhole, weights)
     pairs = np.array(list(combinations(range(V), 2)))
     if len(pairs) == 0:
-        res = triangulate(pts, cameras_or_projections, prior, min_views=min_views, method=method, **kwargs)
+        res = triangulate(pinhole, P, prior, min_views=min_views, method=method, **kwargs)
         return res, np.zeros(prior.shape, bool)
     if len(pairs) > max_pairs:
         # Gumbel top-k: sample max_pairs distinct pairs per joint with probability ~ w_a * w_b.
@@ -85,7 +86,7 @@ def triangulate_ransac(points_2d: Any, cameras_or_projections: Any, weights: Any
     return final, best_inl
 
 
-def triangulate_irls(points_2d: Any, cameras_or_projections: Any, weights: Any = None, *, loss: str = "huber",
+def triangulate_irls(points_2d: Any, projections: Any, weights: Any = None, *, loss: str = "huber",
                      scale_px: float = 5.0, iterations: int = 5, min_views: int = 2, method: str = "fast",
                      **kwargs: Any) -> TriangulationResult:
     """Iteratively reweighted DLT: weights = prior * sqrt(rho'(r)/r) on the pixel residual r.
@@ -97,9 +98,9 @@ def triangulate_irls(points_2d: Any, cameras_or_projections: Any, weights: Any =
     """
     if loss not in ("huber", "cauchy"):
         raise ValueError(f"loss must be 'huber' or 'cauchy', got {loss!r}")
-    pts = _as_points(points_2d)
-    P, pinhole = prepare_projections(cameras_or_projections, pts)
-    prior = _prior(pts, weights)
+    pinhole = _as_points(points_2d)
+    P = check_projections(projections, pinhole)
+    prior = _prior(pinhole, weights)
     kwargs.setdefault("depth_reweight", True)
     res = triangulate(pinhole, P, prior, min_views=min_views, method=method, **kwargs)
     for _ in range(int(iterations)):

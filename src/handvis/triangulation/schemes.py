@@ -14,11 +14,10 @@ from typing import Any
 
 import numpy as np
 
-from handvis.errors import ShapeError
+from handvis._check import check_array
 from handvis.joints import JOINT_NAMES
-from handvis.triangulation.dlt import triangulate
-from handvis.triangulation.errors_stats import (mpjpe, reprojection_error, split_by_visibility, summarize,
-                                                summarize_per_joint)
+from handvis.triangulation.cameras import project_points, reprojection_error, triangulate
+from handvis.triangulation.errors_stats import mpjpe, split_by_visibility, summarize, summarize_per_joint
 
 __all__ = ["SchemeComparison", "compare_schemes", "COLUMNS"]
 
@@ -74,12 +73,8 @@ def _fmt(v: Any) -> str:
 
 
 def _check(name: str, arr: Any, shape: tuple[int, ...]) -> np.ndarray | None:
-    if arr is None:
-        return None
-    a = np.asarray(arr, dtype=np.float64)
-    if a.shape != shape:
-        raise ShapeError(f"{name} must have shape {shape} to match points_2d, got {a.shape}", field=name)
-    return a
+    """None, or ``arr`` checked to have ``shape`` (the one that matches points_2d)."""
+    return None if arr is None else check_array(arr, shape, field=name)
 
 
 def compare_schemes(points_2d: Any, cameras: Any, *, visibility: Any = None, view_conf: Any = None,
@@ -96,9 +91,7 @@ def compare_schemes(points_2d: Any, cameras: Any, *, visibility: Any = None, vie
     the projection of gt_joints_3d when only 3D exists. Rows report the change of the
     mean errors relative to ``unweighted`` in percent.
     """
-    pts = np.asarray(points_2d, dtype=np.float64)
-    if pts.ndim != 4 or pts.shape[-1] != 2:
-        raise ShapeError(f"points_2d must be (F, V, J, 2), got {pts.shape}", field="points_2d")
+    pts = check_array(points_2d, ("F", "V", "J", 2), field="points_2d")
     F, V, J, _ = pts.shape
     visibility = _check("visibility", visibility, (F, V, J))
     view_conf = _check("view_conf", view_conf, (F, V))
@@ -106,7 +99,6 @@ def compare_schemes(points_2d: Any, cameras: Any, *, visibility: Any = None, vie
     gt_points_2d = _check("gt_points_2d", gt_points_2d, (F, V, J, 2))
     gt_joints_3d = _check("gt_joints_3d", gt_joints_3d, (F, J, 3))
     if gt_points_2d is None and gt_joints_3d is not None:
-        from handvis.triangulation.errors_stats import project_points
         gt_points_2d = project_points(gt_joints_3d, cameras)
 
     schemes: dict[str, Any] = {"unweighted": None}
