@@ -29,7 +29,7 @@ How weights enter (one convention, used everywhere in handvis):
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 

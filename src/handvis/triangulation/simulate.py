@@ -1,4 +1,4 @@
-"""Synthetic occlusion benchmark for visibility-weighted triangulation (reference section 7).
+"""Synthetic occlusion benchmark for visibility-weighted triangulation.
 
 Each frame draws its own rig (V cameras on a jittered ring looking at the origin),
 a 21-joint hand in handvis order with random curl and a random rotation, and an
@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from handvis.atomic import atomic_path
 from handvis.geometry import random_rotations
 from handvis.joints import BONES, FINGERS, NUM_JOINTS
 
@@ -173,8 +174,6 @@ class SyntheticBenchmark:
 
     def save_npz(self, path: str | Path) -> None:
         """Write the predictions NPZ of the handvis-multiview format (atomically)."""
-        from handvis.atomic import atomic_path
-
         with atomic_path(Path(path)) as tmp:
             with open(tmp, "wb") as f:
                 np.savez(f, points_2d=self.points_2d, visibility=self.visibility, view_conf=self.view_conf,

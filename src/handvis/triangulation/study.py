@@ -15,7 +15,9 @@ import numpy as np
 from handvis.atomic import atomic_path, write_json, write_text
 from handvis.errors import AnnotationError, HandvisError
 from handvis.triangulation.cameras import CameraRig
+from handvis.triangulation.readers import read_dataset, stack_frames
 from handvis.triangulation.schemes import COLUMNS, SchemeComparison, compare_schemes
+from handvis.triangulation.simulate import simulate
 
 __all__ = ["load_predictions", "run_predictions", "run_dataset", "run_simulation", "write_outputs", "box_plot"]
 
@@ -85,8 +87,6 @@ def run_dataset(name: str, root: str | Path, predictions: str | Path, *, reader_
     the reader's frames (one per (frame, hand)) in the reader's order."""
     from tqdm import tqdm
 
-    from handvis.triangulation.datasets import read_dataset, stack_frames
-
     frames = list(tqdm(read_dataset(name, root, **(reader_kwargs or {})), desc=f"reading {name}", unit="frame",
                        disable=None))
     if not frames:
@@ -107,10 +107,8 @@ def run_dataset(name: str, root: str | Path, predictions: str | Path, *, reader_
 
 def run_simulation(num_frames: int, *, num_views: int = 8, seed: int = 0,
                    aucs: Sequence[float] = (0.67, 0.8, 0.94, 1.0), **kwargs: Any) -> list[SchemeComparison]:
-    """The synthetic study: one comparison per visibility AUC (reference section 7)."""
+    """The synthetic study: one comparison per visibility AUC (see :mod:`handvis.triangulation.simulate`)."""
     from tqdm import tqdm
-
-    from handvis.triangulation.simulate import simulate
 
     out = []
     for auc in tqdm(list(aucs), desc="simulating", unit="setting", disable=None):
