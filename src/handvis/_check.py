@@ -60,6 +60,8 @@ def check_array(value: Any, shape: Sequence[Any] | None, *, field: str, path: st
     return a new array (for values the caller stores). The error gets ``path`` and ``field``.
     """
     prefix = f"{where}: " if where else ""
+    if isinstance(value, (str, bytes, dict)):  # numpy would parse "1.5" or refuse a dict obscurely
+        raise error(f"{prefix}{field} must be numbers, got {type(value).__name__}", path=path, field=field)
     try:
         arr = (np.array if copy else np.asarray)(value, dtype=dtype)
     except (TypeError, ValueError) as exc:
