@@ -7,7 +7,8 @@ and the ``CameraRig.from_*`` constructors wrap these lists.
 
 Qualisys facts (the ``pose2sim-demo`` calibration is one): each ``camera`` element has
 ``transform`` = camera centre (x, y, z, mm) and rotation r11..r33 *camera-to-world* (the nine
-numbers fill the matrix column by column), with the camera looking along its -z axis (so y and z are flipped to get OpenCV's camera frame);
+numbers fill the matrix column by column), with the camera looking along its -z axis (so y and
+z are flipped to get OpenCV's camera frame);
 ``intrinsic`` holds focal lengths, principal point and distortion in 1/64 pixel units
 (distortion terms are plain numbers); the principal point is on the full sensor, so the
 ``fov_video`` left/top offsets are subtracted for video pixels.

@@ -1,3 +1,4 @@
+# Over 500 lines: three interchangeable solvers (svd, eigh, closed-form "fast") share weights, conditioning, flags.
 """Batched, weighted direct linear transform (DLT) triangulation with diagnostics.
 
 For view v with projection P_v (rows p1, p2, p3) and pixel (u, v) the DLT stacks

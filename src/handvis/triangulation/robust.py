@@ -13,7 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from handvis.triangulation.dlt import TriangulationResult, _as_points, _broadcast_weights, check_projections, triangulate
+from handvis.triangulation.dlt import (TriangulationResult, _as_points, _broadcast_weights, check_projections,
+                                       triangulate)
 from handvis.triangulation.errors_stats import project_points
 
 __all__ = ["triangulate_ransac", "triangulate_irls"]
