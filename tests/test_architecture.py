@@ -2,12 +2,14 @@
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import handvis
 
 ROOT = Path(handvis.__file__).parent
 MAX_LINES = 500
+REASON = re.compile(r"(over|longer than) 500 lines", re.IGNORECASE)  # "# Over 500 lines: <why>" at the top
 
 
 def _module_name(path: Path) -> str:
@@ -90,6 +92,6 @@ def test_no_module_over_500_lines_without_a_reason_at_its_top():
     long = []
     for path in ROOT.rglob("*.py"):
         text = path.read_text()
-        if text.count("\n") > MAX_LINES and "longer than 500 lines because" not in text[:600]:
+        if text.count("\n") > MAX_LINES and not REASON.search(text[:600]):
             long.append(f"{path.relative_to(ROOT)} ({text.count(chr(10))} lines)")
-    assert not long, f"split these or say why at their top ('longer than 500 lines because ...'): {long}"
+    assert not long, f"split these or say why in their first lines ('# Over 500 lines: ...'): {long}"

@@ -18,7 +18,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "a dataset with --dataset/--root/--predictions, or the synthetic benchmark with --simulate N.")
     parser.add_argument("predictions_npz", nargs="?", help="predictions NPZ (handvis-multiview format) with cameras")
     parser.add_argument("--out", default="triangulation", help="output folder (default: ./triangulation)")
-    parser.add_argument("--dataset", choices=("dexycb", "ho3d", "h2o", "multiview"),
+    from handvis.triangulation.dlt import METHODS  # noqa: PLC0415 (choices from the registries)
+    from handvis.triangulation.readers import DATASETS  # noqa: PLC0415
+
+    parser.add_argument("--dataset", choices=DATASETS,
                         help="read cameras and ground truth from this dataset")
     parser.add_argument("--root", help="dataset root (for multiview: the scene folder)")
     parser.add_argument("--predictions", help="predictions NPZ aligned with the dataset's frames")
@@ -27,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--auc", type=float, nargs="+", default=[0.67, 0.8, 0.94, 1.0],
                         help="visibility AUCs of the synthetic settings")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--method", choices=("svd", "eigh", "fast"), default="svd",
+    parser.add_argument("--method", choices=METHODS, default="svd",
                         help="DLT solver (default svd; fast = closed-form normal equations, same points)")
     parser.add_argument("--depth-reweight", action="store_true", help="second DLT pass with rows / depth")
     parser.add_argument("--min-views", type=int, default=2)

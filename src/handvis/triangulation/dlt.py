@@ -69,6 +69,9 @@ class TriangulationResult:
         return len(self.points_3d)
 
 
+# DLT solvers: "fast" closed-form normal equations + inverse iteration, "svd", "eigh" (see triangulate).
+METHODS = ("fast", "svd", "eigh")
+
 def _as_points(points_2d: Any) -> np.ndarray:
     """points_2d (..., V, J, 2) as float64 (ShapeError otherwise)."""
     return check_array(points_2d, ("...", "V", "J", 2), field="points_2d")
@@ -454,8 +457,8 @@ def triangulate(points_2d: Any, projections: Any, weights: Any = None, *, min_vi
                              f"{pts.shape} (batch {batch})", field="projections")
     if int(min_views) < 1:
         raise ValueError("min_views must be >= 1")
-    if method not in ("fast", "svd", "eigh"):
-        raise ValueError(f"method must be 'fast', 'svd' or 'eigh', got {method!r}")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     Pn = _normalize_projections(P)
     C = _centers(Pn)                                                            # (..., V, 3)
     pp = np.einsum("...vrk,...vk->...vr", Pn[..., :2, :3], Pn[..., 2, :3])      # principal points
