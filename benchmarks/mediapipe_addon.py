@@ -1,6 +1,6 @@
 """Time per frame: MediaPipe Hands alone vs MediaPipe + handvis's visibility add-on (CPU).
 
-Frames are rendered synthetic hands (handvis.data.synthetic) composited into 640x480
+Frames are rendered synthetic hands (handvis.synth) composited into 640x480
 frames, kept only where MediaPipe (complexity 1) finds exactly the wanted number of hands,
 so both sides of the comparison see the same frames and the same hands in the same run.
 
@@ -41,7 +41,7 @@ def load_net(name: str):
 
 def make_frames(n_hands: int, count: int, hands_static, seed: int = 0, max_tries: int = 200):
     """``count`` 640x480 frames with ``n_hands`` rendered hands that MediaPipe detects."""
-    from handvis.data.synthetic import render_hand_sample
+    from handvis.synth.samples import render_hand_sample
 
     rng = np.random.default_rng(seed + n_hands)
     frames, tries = [], 0

@@ -15,8 +15,12 @@ import time
 import cv2
 import numpy as np
 
-from handvis.data import hand_model as hm
-from handvis.data import synthetic as syn
+from handvis.synth import hand_model as hm
+from handvis.synth.appearance import random_skin
+from handvis.synth.labels import LABELS
+from handvis.synth.render import rasterize
+from handvis.synth.samples import pinhole, render_hand_sample, sample_multiview
+from handvis.synth.scenes import hand_scene, place_hand
 
 
 def _scenes(n: int, size: int):
@@ -27,10 +31,9 @@ def _scenes(n: int, size: int):
         pose = hm.sample_pose(rng)
         skel = hm.forward_kinematics(pose, bool(i % 2))
         f = size * 1.3
-        cam = syn.Camera(np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1.0]]),
-                         np.eye(3), np.zeros(3), width=size, height=size)
-        R, T = syn._place_hand(rng, skel, f, size, size, 0.6, np.array([size / 2, size / 2]))
-        out.append((syn.hand_scene(skel, R, T, syn.random_skin(rng), 0, True), cam))
+        cam = pinhole(f, size, size)
+        R, T = place_hand(rng, skel, f, size, size, 0.6, np.array([size / 2, size / 2]))
+        out.append((hand_scene(skel, R, T, random_skin(rng), 0, True), cam))
     return out
 
 
@@ -53,24 +56,24 @@ def main() -> None:
     print(f"{'what':46s} {'size':>7s} {'img/CPU-s':>10s} {'img/wall-s':>11s}")
     for size in (128, 256):
         scenes = _scenes(args.n, size)
-        naive = _rate(lambda i: syn.rasterize(*scenes[i % len(scenes)], cull=False), max(4, args.n // 4))
-        culled = _rate(lambda i: syn.rasterize(*scenes[i % len(scenes)], cull=True), args.n)
-        full = _rate(lambda i: syn.render_hand_sample(np.random.default_rng([7, i]), size=size), args.n)
+        naive = _rate(lambda i: rasterize(*scenes[i % len(scenes)], cull=False), max(4, args.n // 4))
+        culled = _rate(lambda i: rasterize(*scenes[i % len(scenes)], cull=True), args.n)
+        full = _rate(lambda i: render_hand_sample(np.random.default_rng([7, i]), size=size), args.n)
         for name, r in (("rasterise, full image per primitive (baseline)", naive),
                         ("rasterise, pixel-window culled", culled),
                         ("render_hand_sample (scene+render+labels)", full)):
             print(f"{name:46s} {size:7d} {r[0]:10.1f} {r[1]:11.1f}")
-    mv = _rate(lambda i: syn.sample_multiview(np.random.default_rng([8, i]), 4, 320, 240), max(4, args.n // 4))
+    mv = _rate(lambda i: sample_multiview(np.random.default_rng([8, i]), 4, 320, 240), max(4, args.n // 4))
     print(f"{'sample_multiview, 4 views (views/s)':46s} {'320x240':>7s} {4 * mv[0]:10.1f} {4 * mv[1]:11.1f}")
 
     if args.stats:
-        counts = np.zeros(len(syn.LABELS))
+        counts = np.zeros(len(LABELS))
         for i in range(args.stats):
-            s = syn.render_hand_sample(np.random.default_rng([11, i]), size=256)
-            counts += [(s.labels == lab).sum() for lab in syn.LABELS]
+            s = render_hand_sample(np.random.default_rng([11, i]), size=256)
+            counts += [(s.labels == lab).sum() for lab in LABELS]
         frac = counts / counts.sum()
         print(f"\nlabel fractions over {args.stats} samples x 21 joints (256 px):")
-        for lab, f in zip(syn.LABELS, frac):
+        for lab, f in zip(LABELS, frac):
             print(f"  {lab:16s} {f:6.3f}")
 
 

@@ -9,8 +9,8 @@ import pytest
 
 import handvis
 from handvis.data import build_dataset
-from handvis.data.synth_writer import sample_spec, write_hint_sample
 from handvis.metrics import visibility_metrics
+from handvis.synth.writer import sample_spec, write_hint_sample
 
 ASSETS = Path(handvis.__file__).parent / "assets"
 BACKBONE = {"lite": "mediapipe_joints", "synth": "mediapipe_hand"}

@@ -332,7 +332,7 @@ def test_degenerate_box_in_predict_cli_is_a_warning_not_a_crash(tmp_path, model_
 
 
 def test_pipeline_on_rendered_hands_with_keypoints(tmp_path):
-    from handvis.data import synthetic
+    from handvis.synth import samples as synthetic
     from handvis.viz import draw_hands
 
     rng = np.random.default_rng(5)

@@ -50,10 +50,10 @@ def render_demo(out: str | Path = "handvis-demo", scenes: int = 24, views: int =
     import cv2
 
     from handvis.atomic import atomic_path, write_json
-    from handvis.data.synthetic import sample_multiview
     from handvis.joints import JOINT_NAMES
     from handvis.metrics import visibility_metrics
     from handvis.pipeline import HandVisibilityPipeline
+    from handvis.synth.samples import sample_multiview
     from handvis.triangulation import compare_schemes
     from handvis.triangulation.study import write_outputs
     from handvis.viz import draw_hands

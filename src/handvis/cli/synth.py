@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("nothing to do: give --n and/or --multiview-scenes", field="--n")
     workers = args.workers if args.workers > 0 else (os.cpu_count() or 1)
 
-    from handvis.data import synth_writer  # heavy imports only when the verb runs
+    from handvis.synth import writer as synth_writer  # heavy imports only when the verb runs
 
     if args.n:
         new = synth_writer.write_hint_dataset(args.out, args.n, args.seed, args.size, workers,

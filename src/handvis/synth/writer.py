@@ -1,0 +1,172 @@
+"""Write synthetic hands to disk: the HInt layout and handvis-multiview scenes, in parallel.
+
+Every sample is drawn from its own generator seeded by (seed, index, stream), so a sample
+does not depend on which worker made it or on how many were asked for: parallel output is
+byte-identical to serial output, and a run can be resumed (samples whose files already
+exist are skipped). Every file is written atomically.
+
+HInt layout: ``<out>/{TRAIN,VAL,TEST}_synth_img/<index:07d>_{r,l}.{jpg,json}`` with the HInt
+fields (keypoints 21x2, bbox xyxy, occlusion, existence) plus ``labels`` and ``is_right``.
+Multi-view: ``<out>/multiview/scene_<index:05d>/scene.json`` + ``images/`` (handvis-multiview v1).
+"""
+from __future__ import annotations
+
+import functools
+import multiprocessing as mp
+from pathlib import Path
+from typing import Callable, Iterable
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from handvis import atomic
+from handvis.synth.samples import MultiviewSample, Sample, render_hand_sample, sample_multiview
+
+SPLITS: tuple[str, ...] = ("TRAIN", "VAL", "TEST")
+SUBSET_SUFFIX = "_synth_img"
+MULTIVIEW_DIR = "multiview"
+_STREAM_HINT, _STREAM_MULTIVIEW, _STREAM_SPEC = 0, 1, 2
+
+
+def sample_rng(seed: int, index: int, stream: int = _STREAM_HINT) -> np.random.Generator:
+    """The generator of sample ``index``: independent of every other sample and of the worker."""
+    return np.random.default_rng([int(seed), int(index), int(stream)])
+
+
+def sample_spec(seed: int, index: int, val_frac: float = 0.1, test_frac: float = 0.1) -> tuple[str, bool]:
+    """(split, is_right) of sample ``index``, drawn without rendering (so resuming can find files)."""
+    rng = sample_rng(seed, index, _STREAM_SPEC)
+    r, side = rng.random(2)
+    split = "TEST" if r < test_frac else ("VAL" if r < test_frac + val_frac else "TRAIN")
+    return split, bool(side < 0.5)
+
+
+def hint_paths(out: str | Path, seed: int, index: int, val_frac: float = 0.1,
+               test_frac: float = 0.1) -> tuple[Path, Path]:
+    """(jpg, json) paths of sample ``index`` in the HInt layout."""
+    split, is_right = sample_spec(seed, index, val_frac, test_frac)
+    base = Path(out) / f"{split}{SUBSET_SUFFIX}" / f"{index:07d}_{'r' if is_right else 'l'}"
+    return base.with_suffix(".jpg"), base.with_suffix(".json")
+
+
+def _round(a: np.ndarray, nd: int) -> list:
+    return np.round(np.asarray(a, float), nd).tolist()
+
+
+def hint_record(sample: Sample) -> dict:
+    """The HInt JSON of a sample: keypoints, bbox, occlusion (1 = occluded), existence (0 = out of frame).
+
+    Joints outside the image get occlusion 0 and existence 0, so the HInt target
+    (existence > .5) & (occlusion < .5) equals ``sample.visibility``.
+    """
+    labels = [str(x) for x in sample.labels]
+    return {
+        "keypoints": _round(sample.keypoints_2d, 3),
+        "bbox": _round(sample.box, 2),
+        "occlusion": [int(lab in ("self_occluded", "object_occluded")) for lab in labels],
+        "existence": [int(lab != "outside") for lab in labels],
+        "labels": labels,
+        "is_right": bool(sample.is_right),
+    }
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int = 92) -> bytes:
+    """RGB uint8 (H, W, 3) -> JPEG bytes (BGR on disk, as cv2 writes it)."""
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise RuntimeError("cv2.imencode failed")
+    return buf.tobytes()
+
+
+def write_hint_sample(out: str | Path, seed: int, index: int, size: int = 256, val_frac: float = 0.1,
+                      test_frac: float = 0.1, quality: int = 92) -> bool:
+    """Render and write sample ``index``; False (and no work) if its jpg and json both exist."""
+    jpg, js = hint_paths(out, seed, index, val_frac, test_frac)
+    if jpg.exists() and js.exists():
+        return False
+    _, is_right = sample_spec(seed, index, val_frac, test_frac)
+    sample = render_hand_sample(sample_rng(seed, index, _STREAM_HINT), size=size, is_right=is_right)
+    atomic.write_bytes(jpg, encode_jpeg(sample.image, quality))
+    atomic.write_json(js, hint_record(sample))
+    return True
+
+
+def multiview_record(mv: MultiviewSample, image_names: list[str], frame_index: int = 0) -> dict:
+    """scene.json content (handvis-multiview v1) for one frame with one hand."""
+    views = []
+    for v, name in zip(mv.views, image_names):
+        views.append({
+            "image": name,
+            "keypoints_2d": _round(v["keypoints_2d"], 3),
+            "visibility": [int(x) for x in v["visibility"]],
+            "label": [str(x) for x in v["labels"]],
+            "box": None if v["box"] is None else _round(v["box"], 2),
+        })
+    return {
+        "format": "handvis-multiview", "version": 1, "units": "m",
+        "cameras": [{**c.to_dict(), "name": f"cam{i}"} for i, c in enumerate(mv.cameras)],
+        "frames": [{"index": frame_index, "hands": [
+            {"is_right": bool(mv.is_right), "joints_3d": _round(mv.joints_3d, 6), "views": views}]}],
+    }
+
+
+def write_multiview_scene(out: str | Path, seed: int, index: int, n_views: int = 4, width: int = 320,
+                          height: int = 240, quality: int = 92) -> bool:
+    """Render and write multi-view scene ``index``; False if its scene.json exists already."""
+    folder = Path(out) / MULTIVIEW_DIR / f"scene_{index:05d}"
+    if (folder / "scene.json").exists():
+        return False
+    mv = sample_multiview(sample_rng(seed, index, _STREAM_MULTIVIEW), n_views, width, height)
+    names = [f"images/000000_cam{i}.jpg" for i in range(n_views)]
+    for name, view in zip(names, mv.views):
+        atomic.write_bytes(folder / name, encode_jpeg(view["image"], quality))
+    # scene.json last: its presence marks the scene complete.
+    atomic.write_json(folder / "scene.json", multiview_record(mv, names))
+    return True
+
+
+def _init_worker() -> None:
+    cv2.setNumThreads(1)  # one process per core; cv2's own threads would oversubscribe
+
+
+def _call(fn: Callable[[int], bool], index: int) -> bool:
+    return fn(index)
+
+
+def run_parallel(fn: Callable[[int], bool], indices: Iterable[int], workers: int = 1, desc: str = "synth") -> int:
+    """Apply ``fn`` (picklable, e.g. a functools.partial of a module function) to every index.
+
+    Uses spawn-started processes when workers > 1. Returns how many calls returned True.
+    """
+    indices = list(indices)
+    done = 0
+    with tqdm(total=len(indices), desc=desc, disable=None, unit="img") as bar:
+        if workers <= 1:
+            for i in indices:
+                done += bool(fn(i))
+                bar.update()
+        else:
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(workers, initializer=_init_worker) as pool:
+                chunk = max(1, min(16, len(indices) // (workers * 8)))
+                for ok in pool.imap_unordered(functools.partial(_call, fn), indices, chunksize=chunk):
+                    done += bool(ok)
+                    bar.update()
+    return done
+
+
+def write_hint_dataset(out: str | Path, n: int, seed: int = 0, size: int = 256, workers: int = 1,
+                       val_frac: float = 0.1, test_frac: float = 0.1, quality: int = 92) -> int:
+    """Write ``n`` single-hand images in the HInt layout; returns how many were newly written."""
+    fn = functools.partial(write_hint_sample, str(out), seed, size=size, val_frac=val_frac,
+                           test_frac=test_frac, quality=quality)
+    return run_parallel(fn, range(n), workers, "synth images")
+
+
+def write_multiview_dataset(out: str | Path, n_scenes: int, n_views: int = 4, seed: int = 0, width: int = 320,
+                            height: int = 240, workers: int = 1, quality: int = 92) -> int:
+    """Write ``n_scenes`` multi-view scenes; returns how many were newly written."""
+    fn = functools.partial(write_multiview_scene, str(out), seed, n_views=n_views, width=width,
+                           height=height, quality=quality)
+    return run_parallel(fn, range(n_scenes), workers, "synth scenes")
