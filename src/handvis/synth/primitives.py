@@ -116,9 +116,9 @@ class Cone(Primitive):
             ok = (h >= 0) & (k2 > 1e-12) & (y > 0) & (y < d2) & (tc < t) & (tc > 0)
             t = np.where(ok, tc, t)
             s = np.where(ok, y / d2, s)
-        X = t[..., None] * d
-        centre = a + s[..., None] * ba
-        with np.errstate(invalid="ignore"):
+        with np.errstate(invalid="ignore"):  # misses: inf * 0 for a ray with a zero component
+            X = t[..., None] * d
+            centre = a + s[..., None] * ba
             n = (X - centre) / (ra - s * rr)[..., None]
         return t, n, s
 
