@@ -15,7 +15,7 @@ import time
 import cv2
 import numpy as np
 
-from handvis.synth import hand_model as hm
+import handvis.synth.hand_model as hm
 from handvis.synth.appearance import random_skin
 from handvis.synth.labels import LABELS
 from handvis.synth.render import rasterize

@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import handvis.synth.hand_model as hm
 from handvis.joints import FINGERS
-from handvis.synth import hand_model as hm
 
 
 def test_left_hand_is_the_mirror_of_the_right():

@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+import handvis.synth.hand_model as hm
 from handvis.joints import FINGERTIPS, NUM_JOINTS
-from handvis.synth import hand_model as hm
 from handvis.synth.render import NEAR
 
 __all__ = ["LABELS", "VISIBLE", "SELF_OCCLUDED", "OBJECT_OCCLUDED", "OUTSIDE", "OBJECT_BASE", "SECOND_HAND_BASE",

@@ -10,9 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+import handvis.synth.hand_model as hm
 from handvis.camera import Camera
 from handvis.geometry import look_at_rotation, random_rotation
-from handvis.synth import hand_model as hm
 from handvis.synth.appearance import random_background, random_light, random_skin
 from handvis.synth.labels import LABELS, OBJECT_BASE, VISIBLE, hand_box, joint_spheres, label_joints
 from handvis.synth.render import Lighting, Render, render
