@@ -4,7 +4,7 @@ Convention (the handvis-multiview one): world-to-camera ``x_cam = R @ X + t``,
 ``pixel = K @ distort(x_cam / z)``, distortion = OpenCV k1 k2 p1 p2 k3 applied in
 normalised coordinates exactly as ``cv2.projectPoints`` does. Units are whatever
 the calibration uses (metres for handvis files, millimetres for aniposelib ones).
-The renderer (:mod:`handvis.data.synthetic`) and triangulation use the same class.
+The renderer (:mod:`handvis.synth`) and triangulation use the same class.
 """
 from __future__ import annotations
 
