@@ -10,7 +10,10 @@ head epochs. Layout of a cache folder::
     ...
 
 Shards are written to a temporary name and renamed, so a shard that exists is
-complete: an interrupted extraction resumes at the first missing shard. A cache
+complete: an interrupted extraction resumes at the first missing shard. Shard
+``s`` always holds rows ``[s * shard_size, (s + 1) * shard_size)``; under torchrun
+the ranks take different shards (docs/distributed.md), so the cache does not
+depend on the world size. A cache
 is refused (CacheMismatchError) if its manifest differs from the requested
 settings, so features from different backbones or crops are never mixed.
 """
@@ -28,6 +31,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from . import distributed
 from .atomic import atomic_path, write_json
 from .data.base import SkipUnreadable, split_unreadable, warn_unreadable
 from .errors import CacheMismatchError, HandvisError
@@ -134,13 +138,22 @@ def extract_features(
     if n == 0:
         raise HandvisError("cannot build a feature cache of an empty dataset", path=folder)
     total = n * (1 + settings.copies)
+    # Under torchrun: rank 0 writes the manifest, every rank lists the missing shards before any
+    # is written (so all agree on the list), then each computes its block of that list.
+    if distributed.is_main():
+        _check_manifest(folder, settings, total, shard_size)
+    distributed.barrier()
     _check_manifest(folder, settings, total, shard_size)
     num_shards = math.ceil(total / shard_size)
     todo = [s for s in range(num_shards) if not (folder / f"shard_{s:05d}.labels.npz").exists()]
-    bar = tqdm(total=total, desc=f"extract {folder.name}", unit="crop", disable=not progress or None)
-    bar.update(total - sum(_shard_len(s, total, shard_size) for s in todo))
+    distributed.barrier()
+    mine = distributed.shard(todo)
+    done = total - sum(_shard_len(s, total, shard_size) for s in todo)
+    bar = tqdm(total=done + sum(_shard_len(s, total, shard_size) for s in mine), desc=f"extract {folder.name}",
+               unit="crop", disable=not progress or not distributed.is_main() or None)
+    bar.update(done)
     skipped_now: list[str] = []
-    for s in todo:
+    for count, s in enumerate(mine, 1):
         start, stop = s * shard_size, min((s + 1) * shard_size, total)
         feats, labels = [], {"target": [], "mask": [], "presence": [], "ids": [], "copy": []}
         skipped: list[str] = []
@@ -172,16 +185,28 @@ def extract_features(
                 np.save(fh, np.concatenate(feats))
         # The labels file is written last: its presence marks the shard as complete.
         with atomic_path(folder / f"shard_{s:05d}.labels.npz") as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, target=np.concatenate(labels["target"]), mask=np.concatenate(labels["mask"]),
-                         presence=np.concatenate(labels["presence"]), ids=np.array(labels["ids"], dtype=str),
-                         copy=np.array(labels["copy"], dtype=np.int32), skipped=np.array(skipped, dtype=str))
+            _save_npz(tmp, target=np.concatenate(labels["target"]), mask=np.concatenate(labels["mask"]),
+                      presence=np.concatenate(labels["presence"]), ids=np.array(labels["ids"], dtype=str),
+                      copy=np.array(labels["copy"], dtype=np.int32), skipped=np.array(skipped, dtype=str))
+        distributed.fault_point("extract", count)
     bar.close()
     warn_unreadable(skipped_now, f"extract {folder}")
-    manifest = json.loads((folder / MANIFEST).read_text())
-    manifest.update(complete=True, num_shards=num_shards)
-    write_json(folder / MANIFEST, manifest)
+    distributed.barrier()  # every shard is written
+    if distributed.is_main():
+        manifest = json.loads((folder / MANIFEST).read_text())
+        manifest.update(complete=True, num_shards=num_shards, world_size=distributed.world_size())
+        write_json(folder / MANIFEST, manifest)
+    distributed.barrier()  # the manifest says complete before any rank reads the cache
     return FeatureCache(folder)
+
+
+def _save_npz(path: Path, **arrays: np.ndarray) -> None:
+    """``np.savez`` with a fixed time stamp in the zip entries, so the same labels give the same bytes."""
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for key, value in arrays.items():
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            with zf.open(info, "w", force_zip64=True) as fh:
+                np.lib.format.write_array(fh, np.asanyarray(value), allow_pickle=False)
 
 
 def _shard_len(s: int, total: int, shard_size: int) -> int:

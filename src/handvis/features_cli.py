@@ -16,6 +16,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from . import distributed
     from .config import load_config
     import torch
 
@@ -29,12 +30,14 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"must be a comma-separated subset of train,val,test, got {args.splits!r}", field="--splits")
     cfg = load_config(args.config, args.overrides)
     check_data_root(cfg)  # before the backbone: a missing dataset is the first thing to fix
-    device = resolve_device(cfg.train.device)
+    distributed.init()  # under torchrun the ranks split the shards (docs/distributed.md)
+    device = distributed.local_device(resolve_device(cfg.train.device))
     torch.manual_seed(init_seed(cfg))  # as `handvis train` does, so a random-init backbone matches its cache
     net = build_net(cfg).to(device).eval()
     root = Path(cfg.train.cache_dir) if cfg.train.cache_dir else Path(cfg.out) / "features"
     for split in splits:
         cache = prepare_cache(net, cfg, split, root / split, device=device, progress=not args.quiet)
         skipped = f"; skipped {len(cache.skipped)} unreadable: {'; '.join(cache.skipped[:3])}" if cache.skipped else ""
-        print(f"{split}: {len(cache)} rows of {cache.feature_shape} in {cache.folder}{skipped}")
+        if distributed.is_main():
+            print(f"{split}: {len(cache)} rows of {cache.feature_shape} in {cache.folder}{skipped}")
     return 0

@@ -16,6 +16,7 @@ for cached training, ``features/`` (shared by all seeds of the experiment).
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
@@ -28,11 +29,13 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
+from . import distributed
 from .atomic import (atomic_path, ensure_writable_dir, exclusive, recover_dir, remove_stale_temps, replace_dir,
                      staging_dir, write_text)
 from .config import ExperimentConfig, save_config, to_dict
 from .data.base import SkipUnreadable
 from .errors import CheckpointError, ConfigError, HandvisError
+from .train_distributed import distributed_loss_scale, gather_predictions, rank_batches, wrap
 
 TRAINER_STATE = "trainer_state.pt"
 
@@ -72,8 +75,12 @@ class Batch:
 
 
 def cached_batches(cache, batch_size: int, *, epoch: int, seed: int, shuffle: bool, drop_last: bool,
-                   features: torch.Tensor | None = None) -> Iterator[Batch]:
-    """Batches from a FeatureCache. With K augmented copies, each epoch picks one copy per sample."""
+                   features: torch.Tensor | None = None, split: str | None = None) -> Iterator[Batch]:
+    """Batches from a FeatureCache. With K augmented copies, each epoch picks one copy per sample.
+
+    Under torchrun, ``split="batch"`` gives this rank its block of every global batch (training),
+    ``split="block"`` its block of the whole order (evaluation; see distributed.shard).
+    """
     num_copies = int(cache.copy.max()) + 1 if len(cache) else 1
     base = len(cache) // num_copies
     gen = torch.Generator().manual_seed(epoch_seed(seed, epoch))
@@ -81,8 +88,9 @@ def cached_batches(cache, batch_size: int, *, epoch: int, seed: int, shuffle: bo
     if num_copies > 1 and shuffle:
         order = order + base * torch.randint(0, num_copies, (base,), generator=gen).numpy()
     stop = (len(order) // batch_size) * batch_size if drop_last and len(order) >= batch_size else len(order)
-    for i in range(0, stop, batch_size):
-        idx = order[i:i + batch_size]
+    order = distributed.shard(order[:stop]) if split == "block" else order[:stop]
+    for i in range(0, len(order), batch_size):
+        idx = distributed.shard(order[i:i + batch_size]) if split == "batch" else order[i:i + batch_size]
         feats = features[torch.as_tensor(idx)] if features is not None else cache.features(idx)
         yield Batch(feats, torch.from_numpy(cache.target[idx]), torch.from_numpy(cache.mask[idx]),
                     torch.from_numpy(cache.presence[idx]))
@@ -95,7 +103,8 @@ class Trainer:
                  forward: Callable[[torch.Tensor], dict[str, torch.Tensor]], device: torch.device,
                  progress: bool = True):
         self.net, self.cfg, self.out, self.forward, self.device = net, cfg, Path(out), forward, device
-        self.progress = progress
+        self.progress = progress and distributed.is_main()
+        self.train_forward = forward  # train_distributed.wrap() puts DistributedDataParallel here
         t = cfg.train
         self.params = [p for p in net.parameters() if p.requires_grad]
         if not self.params:
@@ -122,7 +131,7 @@ class Trainer:
         resolvable = self.cfg.model.pretrained and (
             spec.bundled or spec.default_weights is not None or self.cfg.model.backbone_weights)
         include_backbone = not self.cfg.model.freeze_backbone or not resolvable
-        provenance = {"experiment": to_dict(self.cfg), "epoch": epoch + 1,
+        provenance = {"experiment": to_dict(self.cfg), "epoch": epoch + 1, "world_size": distributed.world_size(),
                       "best_" + self.cfg.train.select_metric: self.best,
                       "last_metrics": self.history[-1] if self.history else {}}
         state = {"epoch": epoch, "best": self.best, "optimizer": self.opt.state_dict(),
@@ -186,15 +195,16 @@ class Trainer:
 
     def train_epoch(self, epoch: int, batches: Iterator[Batch], num_batches: int) -> float:
         self.net.train()
-        torch.manual_seed(epoch_seed(self.cfg.train.seed, epoch) + 1)  # dropout masks
+        torch.manual_seed(epoch_seed(self.cfg.train.seed, epoch) + 1 + distributed.rank())  # dropout masks
         total, count = 0.0, 0
         bar = tqdm(batches, total=num_batches, desc=f"epoch {epoch + 1}/{self.cfg.train.epochs}",
                    leave=False, disable=not self.progress or None)
         for b in bar:
             b = Batch(*(x.to(self.device, non_blocking=True) for x in (b.inputs, b.target, b.mask, b.presence)))
             with torch.autocast("cuda", dtype=torch.float16, enabled=self.use_amp):
-                out = self.forward(b.inputs)
-            loss = self._loss(out, b)
+                out = self.train_forward(b.inputs)
+            # Under torchrun: scaled so that DDP's mean of the ranks' gradients is the global batch's.
+            loss = self._loss(out, b) * distributed_loss_scale(b.mask)
             self.opt.zero_grad(set_to_none=True)
             self.scaler.scale(loss).backward()
             self.scaler.unscale_(self.opt)
@@ -205,6 +215,7 @@ class Trainer:
             total += float(loss.detach()) * len(b.target)
             count += len(b.target)
             bar.set_postfix(loss=f"{total / max(count, 1):.4f}")
+        total, count = distributed.all_reduce_sum([total, count])
         return total / max(count, 1)
 
     @torch.no_grad()
@@ -234,9 +245,10 @@ class Trainer:
             lr = self._set_lr(epoch)
             start = time.perf_counter()
             loss = self.train_epoch(epoch, train_batches(epoch), num_batches)
-            row: dict[str, Any] = {"epoch": epoch + 1, "lr": lr, "train_loss": loss}
+            row: dict[str, Any] = {"epoch": epoch + 1, "lr": lr, "train_loss": loss,
+                                   "world_size": distributed.world_size()}
             if val_batches is not None:
-                pred = self.predict(val_batches())
+                pred = gather_predictions(self.predict(val_batches()))
                 row["val_loss"] = float(F.binary_cross_entropy(
                     torch.from_numpy(pred["visible"]).clamp(1e-7, 1 - 1e-7), torch.from_numpy(pred["target"]),
                     weight=torch.from_numpy(pred["mask"]), reduction="sum") / max(pred["mask"].sum(), 1))
@@ -252,14 +264,16 @@ class Trainer:
             if improved:
                 self.best = score
             self.history.append(row)
-            # The log line is appended first; on resume, lines of epochs after last/ are dropped.
-            self._write_log(log_path)
-            if improved:
-                self.save(self.out / "best", epoch)
-            self.save(self.out / "last", epoch)
+            if distributed.is_main():  # the other ranks hold the same weights and history
+                # The log line is appended first; on resume, lines of epochs after last/ are dropped.
+                self._write_log(log_path)
+                if improved:
+                    self.save(self.out / "best", epoch)
+                self.save(self.out / "last", epoch)
             if self.progress:
                 shown = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}
                 tqdm.write(json.dumps(shown))
+        distributed.barrier()  # no rank returns before rank 0 wrote the last checkpoint
         return {"best": self.best, "history": self.history}
 
     def _write_log(self, path: Path) -> None:
@@ -342,8 +356,9 @@ def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, devic
         except HandvisError as exc:
             if "incomplete" not in str(exc):
                 raise
-    ensure_writable_dir(folder, field="train.cache_dir")
-    remove_stale_temps(folder)  # shards of a killed extraction that never got their final name
+    if distributed.is_main():  # (the other ranks wait for it in extract_features)
+        ensure_writable_dir(folder, field="train.cache_dir")
+        remove_stale_temps(folder)  # shards of a killed extraction that never got their final name
 
     def dataset_for_copy(k: int):
         return base if k == 0 else build_datasets(cfg, split, augment=True, copy=k, seed=settings.seed)
@@ -359,21 +374,25 @@ def run_training(cfg: ExperimentConfig, *, seed: int | None = None, progress: bo
     seed = cfg.train.seed if seed is None else seed
     cfg.train.seed = seed
     check_data_root(cfg)  # before the backbone: a missing dataset is the first thing to fix
-    device = resolve_device(cfg.train.device)
+    distributed.init()  # a no-op outside torchrun (docs/distributed.md)
+    device = distributed.local_device(resolve_device(cfg.train.device))
     root = Path(cfg.out)
     out = ensure_writable_dir(root / f"seed{seed}", field="out")
-    with exclusive(out, "handvis train"):
+    # Only rank 0 writes the run folder, so only it holds the lock.
+    with exclusive(out, "handvis train") if distributed.is_main() else contextlib.nullcontext():
         return _train_locked(cfg, seed, root, out, device, progress=progress, resume=resume)
 
 
 def _train_locked(cfg: ExperimentConfig, seed: int, root: Path, out: Path, device, *, progress: bool,
                   resume: bool) -> Path:
-    # What a killed run left: a checkpoint caught between its two renames, temp files of atomic writes.
-    for name in ("last", "best"):
-        recover_dir(out / name)
-        remove_stale_temps(out / name)
-    remove_stale_temps(out)
-    save_config(cfg, out / "config.yaml")
+    if distributed.is_main():
+        # What a killed run left: a checkpoint caught between its two renames, temp files of atomic writes.
+        for name in ("last", "best"):
+            recover_dir(out / name)
+            remove_stale_temps(out / name)
+        remove_stale_temps(out)
+        save_config(cfg, out / "config.yaml")
+    distributed.barrier()  # last/ is whole again before any rank resumes from it
     # The backbone is built from the experiment's init seed, not this run's: all seeds share one
     # feature cache, so a randomly initialised backbone (the test CNN) must be the same in each.
     torch.manual_seed(init_seed(cfg))
@@ -396,11 +415,11 @@ def _train_locked(cfg: ExperimentConfig, seed: int, root: Path, out: Path, devic
 
         def train_batches(epoch):
             return cached_batches(train_cache, t.batch_size, epoch=epoch, seed=seed, shuffle=True,
-                                  drop_last=True, features=tr_mem)
+                                  drop_last=True, features=tr_mem, split="batch")
 
         def val_batches():
             return cached_batches(val_cache, 512, epoch=0, seed=seed, shuffle=False, drop_last=False,
-                                  features=va_mem)
+                                  features=va_mem, split="block")
 
         forward = net.head_outputs
     else:
@@ -413,19 +432,21 @@ def _train_locked(cfg: ExperimentConfig, seed: int, root: Path, out: Path, devic
             if hasattr(train_ds, "set_epoch"):
                 train_ds.set_epoch(epoch)
             gen = torch.Generator().manual_seed(epoch_seed(seed, epoch))
-            loader = torch.utils.data.DataLoader(SkipUnreadable(train_ds), batch_size=t.batch_size, shuffle=True,
-                                                 generator=gen, drop_last=len(train_ds) >= t.batch_size,
+            batches = rank_batches(len(train_ds), t.batch_size, gen, drop_last=len(train_ds) >= t.batch_size)
+            loader = torch.utils.data.DataLoader(SkipUnreadable(train_ds), batch_sampler=batches,
                                                  num_workers=cfg.data.num_workers, collate_fn=_collate,
                                                  pin_memory=device.type == "cuda")
             return _readable(loader, unreadable)
 
         def val_batches():
-            loader = torch.utils.data.DataLoader(SkipUnreadable(val_ds), batch_size=64,
+            mine = distributed.shard(range(len(val_ds)))  # this rank's block; gathered for the metrics
+            loader = torch.utils.data.DataLoader(torch.utils.data.Subset(SkipUnreadable(val_ds), mine), batch_size=64,
                                                  num_workers=cfg.data.num_workers, collate_fn=_collate)
             return _readable(loader, unreadable)
 
         forward = net.forward_outputs
     trainer = Trainer(net, cfg, out, forward=forward, device=device, progress=progress)
+    trainer.train_forward = wrap(net, forward)
     if resume and trainer.try_resume() and progress:
         tqdm.write(f"resuming {out} at epoch {trainer.start_epoch + 1}")
     trainer.fit(train_batches, num_batches, val_batches if cfg.data.val_subsets else None)

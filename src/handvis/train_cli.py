@@ -30,6 +30,7 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from . import distributed
     from .config import load_config
     from .train import run_training
 
@@ -42,5 +43,6 @@ def run(args: argparse.Namespace) -> int:
         summary = json.loads(best.read_text()).get("provenance", {}) if best.exists() else {}
         value = summary.get("best_" + metric)
         shown = f"{value:.3f}" if isinstance(value, (int, float)) else "n/a (no epoch improved it)"
-        print(f"seed {seed}: {out} (best {metric} = {shown})")
+        if distributed.is_main():  # under torchrun every rank trains; one reports
+            print(f"seed {seed}: {out} (best {metric} = {shown})")
     return 0
