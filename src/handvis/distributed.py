@@ -121,12 +121,14 @@ def barrier() -> None:
         dist.barrier()
 
 
-def local_device(name: str | torch.device) -> torch.device:
-    """``cuda`` (no index) means this rank's GPU, ``cuda:LOCAL_RANK``, when several processes run."""
-    device = torch.device(name)
-    if device.type == "cuda" and device.index is None and active():
-        return torch.device("cuda", local_rank())
-    return device
+def local_device(name: str | torch.device) -> str | torch.device:
+    """``cuda`` (no index) means this rank's GPU, ``cuda:LOCAL_RANK``, when several processes run.
+
+    Anything else (and everything in one process) comes back as given, string or device.
+    """
+    if not active() or torch.device(name).type != "cuda" or torch.device(name).index is not None:
+        return name
+    return torch.device("cuda", local_rank()) if isinstance(name, torch.device) else f"cuda:{local_rank()}"
 
 
 def _comm_device() -> torch.device:

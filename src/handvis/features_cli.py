@@ -11,6 +11,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("overrides", nargs="*", help="key.sub=value overrides")
     p.add_argument("--splits", default="train,val", help="comma-separated splits to extract (train,val,test)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--shard-size", type=int, default=1024,
+                   help="rows per shard file: the unit of resuming and of the work each torchrun rank takes")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -28,6 +30,8 @@ def run(args: argparse.Namespace) -> int:
     unknown = [s for s in splits if s not in ("train", "val", "test")]
     if unknown or not splits:
         raise ConfigError(f"must be a comma-separated subset of train,val,test, got {args.splits!r}", field="--splits")
+    if args.shard_size < 1:
+        raise ConfigError(f"must be at least 1, got {args.shard_size}", field="--shard-size")
     cfg = load_config(args.config, args.overrides)
     check_data_root(cfg)  # before the backbone: a missing dataset is the first thing to fix
     distributed.init()  # under torchrun the ranks split the shards (docs/distributed.md)
@@ -36,7 +40,8 @@ def run(args: argparse.Namespace) -> int:
     net = build_net(cfg).to(device).eval()
     root = Path(cfg.train.cache_dir) if cfg.train.cache_dir else Path(cfg.out) / "features"
     for split in splits:
-        cache = prepare_cache(net, cfg, split, root / split, device=device, progress=not args.quiet)
+        cache = prepare_cache(net, cfg, split, root / split, device=device, progress=not args.quiet,
+                              shard_size=args.shard_size)
         skipped = f"; skipped {len(cache.skipped)} unreadable: {'; '.join(cache.skipped[:3])}" if cache.skipped else ""
         if distributed.is_main():
             print(f"{split}: {len(cache)} rows of {cache.feature_shape} in {cache.folder}{skipped}")

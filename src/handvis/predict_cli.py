@@ -234,6 +234,7 @@ def _say(line: str) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm  # noqa: PLC0415
 
+    from . import distributed  # noqa: PLC0415
     from .crop import crop_hands  # noqa: PLC0415
     from .imagesize import max_pixels_from  # noqa: PLC0415
     from .video import process_video, video_info  # noqa: PLC0415
@@ -250,10 +251,13 @@ def run(args: argparse.Namespace) -> int:
         if value is not None and value < 1:
             raise ConfigError(f"must be at least 1, got {value}", field=flag)
     max_pixels = max_pixels_from(getattr(args, "max_pixels", None))
+    distributed.init()  # under torchrun each rank predicts its block of the inputs (docs/distributed.md)
+    args.device = distributed.local_device(args.device)
     images, videos, problems = collect_inputs(args.paths)
     images, videos = _unique(images), _unique(videos)  # the same file given twice is predicted once
     for msg in problems:
-        print(f"handvis predict: {msg}", file=sys.stderr)
+        if distributed.is_main():
+            print(f"handvis predict: {msg}", file=sys.stderr)
     if not images and not videos:
         return 1
     out = Path(args.out)
@@ -273,7 +277,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--save-crops would overwrite an input in a *_crops folder; choose another --out",
                           field="--out")
     ensure_writable_dir(out, field="--out")
-    failed = len(problems)
+    # Output names were given above over all the inputs; now this rank's block of them.
+    given = {"images": bool(images), "videos": bool(videos)}
+    images, videos = list(distributed.shard(images)), list(distributed.shard(videos))
+    failed = len(problems) if distributed.is_main() else 0
     totals = {"images": 0, "hands": 0, "empty": 0, "videos": 0}
     pipe = build_pipeline(args) if images else None
     chunk = 8  # images per predict_batch: one forward pass for all their hands, bounded memory
@@ -339,12 +346,17 @@ def run(args: argparse.Namespace) -> int:
         except ImageReadError as exc:
             print(f"handvis predict: {exc}", file=sys.stderr)
             failed += 1
+    # The merged summary: every rank's counts, reported once.
+    *counts, failed = distributed.all_reduce_sum([*totals.values(), failed])
+    totals, failed = dict(zip(totals, map(int, counts))), int(failed)
+    if not distributed.is_main():
+        return 1 if failed else 0
     parts = []
-    if images:
+    if given["images"]:
         parts.append(f"{totals['images']} image{'s' if totals['images'] != 1 else ''}, {totals['hands']} "
                      f"hand{'s' if totals['hands'] != 1 else ''}"
                      + (f" ({totals['empty']} with no hands found)" if totals["empty"] else ""))
-    if videos:
+    if given["videos"]:
         parts.append(f"{totals['videos']} video{'s' if totals['videos'] != 1 else ''}")
     _say(f"handvis predict: {'; '.join(parts)}; results in {out}" + (f"; {failed} input(s) failed" if failed else ""))
     if failed:

@@ -35,7 +35,7 @@ from .atomic import (atomic_path, ensure_writable_dir, exclusive, recover_dir, r
 from .config import ExperimentConfig, save_config, to_dict
 from .data.base import SkipUnreadable
 from .errors import CheckpointError, ConfigError, HandvisError
-from .train_distributed import distributed_loss_scale, gather_predictions, rank_batches, wrap
+from .train_distributed import RankBatches, distributed_loss_scale, gather_predictions, wrap
 
 TRAINER_STATE = "trainer_state.pt"
 
@@ -338,7 +338,7 @@ def build_datasets(cfg: ExperimentConfig, split: str, *, augment: bool, copy: in
                          augment=d.augment if augment else "none", seed=seed, copy=copy)
 
 
-def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, device, progress=True):
+def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, device, progress=True, shard_size=1024):
     """Extract (or reuse) the feature cache of one split. Training splits get ``augment_copies`` copies."""
     from .features import ExtractSettings, FeatureCache, extract_features, ids_sha, module_fingerprint
 
@@ -364,7 +364,8 @@ def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, devic
         return base if k == 0 else build_datasets(cfg, split, augment=True, copy=k, seed=settings.seed)
 
     return extract_features(lambda x: net.features(x), dataset_for_copy, folder, settings, sample_ids=ids,
-                            batch_size=min(cfg.train.batch_size, 64), num_workers=cfg.data.num_workers,
+                            shard_size=shard_size, batch_size=min(cfg.train.batch_size, 64),
+                            num_workers=cfg.data.num_workers,
                             device=device, progress=progress)
 
 
@@ -432,8 +433,8 @@ def _train_locked(cfg: ExperimentConfig, seed: int, root: Path, out: Path, devic
             if hasattr(train_ds, "set_epoch"):
                 train_ds.set_epoch(epoch)
             gen = torch.Generator().manual_seed(epoch_seed(seed, epoch))
-            batches = rank_batches(len(train_ds), t.batch_size, gen, drop_last=len(train_ds) >= t.batch_size)
-            loader = torch.utils.data.DataLoader(SkipUnreadable(train_ds), batch_sampler=batches,
+            batches = RankBatches(len(train_ds), t.batch_size, gen, drop_last=len(train_ds) >= t.batch_size)
+            loader = torch.utils.data.DataLoader(SkipUnreadable(train_ds), batch_sampler=batches, generator=gen,
                                                  num_workers=cfg.data.num_workers, collate_fn=_collate,
                                                  pin_memory=device.type == "cuda")
             return _readable(loader, unreadable)

@@ -15,7 +15,7 @@ backbones have none).
 """
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 import torch
@@ -53,16 +53,25 @@ def wrap(net: torch.nn.Module, forward: Callable) -> Callable:
     return DDP(module, device_ids=[device.index] if device.type == "cuda" else None, broadcast_buffers=False)
 
 
-def rank_batches(n: int, batch_size: int, generator: torch.Generator, *, drop_last: bool) -> list[list[int]]:
-    """This rank's indices of each global batch of a shuffled pass over ``n`` samples.
+class RankBatches(torch.utils.data.Sampler):
+    """A DataLoader ``batch_sampler``: this rank's indices of each global batch of a shuffled pass.
 
-    The global order is ``torch.randperm(n, generator)`` cut into batches of ``batch_size``,
-    exactly as ``DataLoader(shuffle=True, generator=generator)`` orders them, so one process
-    gets the batches it always got.
+    The global order is ``torch.randperm(n, generator)`` drawn when iterated, cut into batches
+    of ``batch_size``: what ``DataLoader(shuffle=True, generator=generator)`` draws. Give the
+    DataLoader the same ``generator`` (it takes its workers' base seed from it first), and one
+    process gets exactly the batches it got without this class.
     """
-    order = torch.randperm(n, generator=generator).tolist()
-    stop = (n // batch_size) * batch_size if drop_last else n
-    return [list(distributed.shard(order[i:i + batch_size])) for i in range(0, stop, batch_size)]
+
+    def __init__(self, n: int, batch_size: int, generator: torch.Generator, *, drop_last: bool):
+        self.n, self.batch_size, self.generator, self.drop_last = n, batch_size, generator, drop_last
+
+    def __len__(self) -> int:
+        return self.n // self.batch_size if self.drop_last else -(-self.n // self.batch_size)
+
+    def __iter__(self) -> Iterator[list[int]]:
+        order = torch.randperm(self.n, generator=self.generator).tolist()
+        for i in range(0, len(self) * self.batch_size, self.batch_size):
+            yield list(distributed.shard(order[i:i + self.batch_size]))
 
 
 def distributed_loss_scale(mask: torch.Tensor) -> float:
