@@ -61,7 +61,7 @@ def world(tmp_path_factory):
         "data": {"kind": "hint", "root": str(root), "train_subsets": ["TRAIN_gen_img"],
                  "val_subsets": ["VAL_gen_img"], "test_subsets": ["VAL_gen_img"],
                  "augment": "hint", "augment_copies": 1, "num_workers": 0},
-        "train": {"epochs": 3, "batch_size": 8, "lr": 0.02, "warmup_epochs": 1, "cache_dtype": "float32"},
+        "train": {"epochs": 3, "batch_size": 7, "lr": 0.02, "warmup_epochs": 1, "cache_dtype": "float32"},
     }
     config = base / "exp.yaml"
     config.write_text(yaml.safe_dump(cfg))
@@ -144,13 +144,14 @@ def test_two_rank_training_matches_one_process(world, mode):
 
     base = world["base"]
     extra = ([f"train.cache_dir={world['cache1']}"] if mode == "cached" else
-             ["train.cache=false", "model.freeze_backbone=false", "train.epochs=2", "data.augment_copies=0"])
+             ["train.cache=false", "model.freeze_backbone=false", "train.epochs=1", "train.warmup_epochs=0"])
     assert main(["train", str(world["config"]), "--quiet", f"out={base / mode / 'one'}", *extra]) == 0
     run_ranks("train", world["config"], "--quiet", f"out={base / mode / 'two'}", *extra)
     one, two = base / mode / "one" / "seed0", base / mode / "two" / "seed0"
     log1, log2 = read_log(one), read_log(two)
     assert [r["world_size"] for r in log1] == [1] * len(log1) and [r["world_size"] for r in log2] == [2] * len(log2)
-    # The same global batches and gradients, summed in another order: equal to float rounding.
+    # The same global batches (of 7: 4 + 3 samples on the ranks) and the same gradients, summed in
+    # another order: equal to float rounding.
     for r1, r2 in zip(log1, log2, strict=True):
         for key in ("train_loss", "val_loss", "val_mAP"):
             assert r2[key] == pytest.approx(r1[key], abs=1e-5), (key, r1, r2)

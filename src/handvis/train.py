@@ -203,10 +203,10 @@ class Trainer:
             b = Batch(*(x.to(self.device, non_blocking=True) for x in (b.inputs, b.target, b.mask, b.presence)))
             with torch.autocast("cuda", dtype=torch.float16, enabled=self.use_amp):
                 out = self.train_forward(b.inputs)
-            # Under torchrun: scaled so that DDP's mean of the ranks' gradients is the global batch's.
-            loss = self._loss(out, b) * distributed_loss_scale(b.mask)
+            loss = self._loss(out, b)
             self.opt.zero_grad(set_to_none=True)
-            self.scaler.scale(loss).backward()
+            # Under torchrun: scaled so that DDP's mean of the ranks' gradients is the global batch's.
+            self.scaler.scale(loss * distributed_loss_scale(b.mask)).backward()
             self.scaler.unscale_(self.opt)
             if self.cfg.train.grad_clip > 0:
                 torch.nn.utils.clip_grad_norm_(self.params, self.cfg.train.grad_clip)
