@@ -193,3 +193,43 @@ def test_two_rank_predict_writes_the_outputs_of_one_process(world, capfd):
     # The merged summary, printed once by rank 0, counts every rank's images.
     summaries = [line for line in printed.splitlines() if line.startswith("handvis predict: ")]
     assert summaries == [f"handvis predict: 5 images, 5 hands; results in {out2}"], printed
+
+
+# ---------------------------------------------------------------- benchmarks/gpu.sh and its driver
+
+REPO = Path(__file__).resolve().parents[1]
+no_cuda = pytest.mark.skipif(torch.cuda.is_available(), reason="checks what happens without a GPU")
+
+
+def gpu_recipe():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("gpu_recipe", REPO / "benchmarks" / "gpu_recipe.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_gpu_recipe_driver_runs_on_cpu_with_a_tiny_backbone(tmp_path, capsys):
+    code = gpu_recipe().main(["--device", "cpu", "--backbone", "tiny_cnn", "--backbone-kwargs", '{"feat_dim": 32}',
+                              "--dtype", "fp32", "--crops", "12", "--epochs", "1", "--batch", "4", "--workers", "0",
+                              "--peak-tflops", "1", "--work", str(tmp_path)])
+    assert code == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    # TinyCNN's five stride-2 3x3 convs on a 256x256 crop: 2 * cin * 9 * cout * h * w FLOPs each.
+    convs = [(3, 8, 128), (8, 16, 64), (16, 16, 32), (16, 32, 16), (32, 32, 8)]
+    assert result["gflop_per_crop"] * 1e9 == sum(2 * a * 9 * b * s * s for a, b, s in convs) == 24_772_608
+    assert result["flop_floor_crops_per_s"] == pytest.approx(1e12 / 24_772_608)
+    assert (result["cache_rows"], result["head_epochs"]) == (12, 1)
+    assert result["recipe_s"] == pytest.approx(result["extract_s"] + result["head_s"])
+    assert np.isfinite(result["final_train_loss"])
+
+
+@no_cuda
+def test_gpu_benchmarks_refuse_to_run_without_cuda(capsys):
+    assert gpu_recipe().main(["--device", "cuda"]) == 2
+    assert "needs a CUDA GPU" in capsys.readouterr().err
+    proc = subprocess.run(["bash", str(REPO / "benchmarks" / "gpu.sh")], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "PYTHON": sys.executable, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 2 and "gpu.sh: needs a CUDA GPU" in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr and proc.stdout == ""
