@@ -10,12 +10,13 @@ head epochs. Layout of a cache folder::
     ...
 
 Shards are written to a temporary name and renamed, so a shard that exists is
-complete: an interrupted extraction resumes at the first missing shard. Shard
-``s`` always holds rows ``[s * shard_size, (s + 1) * shard_size)``; under torchrun
-the ranks take different shards (docs/distributed.md), so the cache does not
-depend on the world size. A cache
+complete: an interrupted extraction resumes at the first missing shard. A cache
 is refused (CacheMismatchError) if its manifest differs from the requested
 settings, so features from different backbones or crops are never mixed.
+
+Shard ``s`` always holds rows ``[s * shard_size, (s + 1) * shard_size)``; under
+torchrun the ranks only take different shards (docs/distributed.md), so the
+cache does not depend on the world size (the manifest records it).
 """
 from __future__ import annotations
 

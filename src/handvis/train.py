@@ -448,7 +448,7 @@ def _train_locked(cfg: ExperimentConfig, seed: int, root: Path, out: Path, devic
         forward = net.forward_outputs
     trainer = Trainer(net, cfg, out, forward=forward, device=device, progress=progress)
     trainer.train_forward = wrap(net, forward)
-    if resume and trainer.try_resume() and progress:
+    if resume and trainer.try_resume() and trainer.progress:
         tqdm.write(f"resuming {out} at epoch {trainer.start_epoch + 1}")
     trainer.fit(train_batches, num_batches, val_batches if cfg.data.val_subsets else None)
     return out
