@@ -3,7 +3,7 @@
 ``torchrun --nproc_per_node N -m handvis VERB ...`` starts N processes and gives
 each one its place in the environment (``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``,
 ``MASTER_ADDR``, ``MASTER_PORT``). :func:`init` joins the group those describe
-(NCCL where CUDA is available, gloo otherwise). A process that was not started
+(NCCL for CUDA tensors where CUDA is available, gloo for the rest). A process not started
 by torchrun (no ``RANK`` / ``WORLD_SIZE``) is a world of one: every function
 here is then a no-op (``rank() == 0``, ``world_size() == 1``, ``shard(x) == x``),
 so the verbs run one code path with or without torchrun.
@@ -74,7 +74,8 @@ def init() -> bool:
     if use_nccl:
         # One GPU per process: collectives and `--device cuda` of rank r go to cuda:LOCAL_RANK.
         torch.cuda.set_device(local_rank())
-    dist.init_process_group("nccl" if use_nccl else "gloo", init_method="env://",
+    # NCCL for CUDA tensors (DDP's gradients), gloo for CPU ones (counts, a run on train.device=cpu).
+    dist.init_process_group("cpu:gloo,cuda:nccl" if use_nccl else "gloo", init_method="env://",
                             timeout=datetime.timedelta(seconds=timeout))
     atexit.register(cleanup)  # the verbs call init() once and leave the group when the process ends
     return True
@@ -131,17 +132,13 @@ def local_device(name: str | torch.device) -> str | torch.device:
     return torch.device("cuda", local_rank()) if isinstance(name, torch.device) else f"cuda:{local_rank()}"
 
 
-def _comm_device() -> torch.device:
-    return torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else torch.device("cpu")
-
-
 def all_reduce_sum(values: Sequence[float]) -> list[float]:
     """Element-wise sum of ``values`` over the ranks (float64), on every rank."""
     if not active():
         return [float(v) for v in values]
-    t = torch.tensor([float(v) for v in values], dtype=torch.float64, device=_comm_device())
+    t = torch.tensor([float(v) for v in values], dtype=torch.float64)  # gloo: a few numbers, no GPU sync
     dist.all_reduce(t, op=dist.ReduceOp.SUM)
-    return t.cpu().tolist()
+    return t.tolist()
 
 
 def all_reduce_mean(values: Sequence[float]) -> list[float]:
