@@ -177,7 +177,8 @@ def run(args, kwargs: dict, work: Path) -> int:
     clean = build_dataset("hint", work / "hint", subsets=subsets, augment="none")
 
     def dataset_for_copy(k: int):
-        return clean if k == 0 else build_dataset("hint", work / "hint", subsets=subsets, augment="hint", seed=0, copy=k)
+        return clean if k == 0 else build_dataset("hint", work / "hint", subsets=subsets, augment="hint", seed=0,
+                                                  copy=k)
 
     settings = ExtractSettings(backbone=args.backbone, weights_fingerprint="bench", dataset=f"bench:{args.crops}",
                                sample_ids_sha="bench", crop={"size": 256, "expand": 1.25},
@@ -190,15 +191,15 @@ def run(args, kwargs: dict, work: Path) -> int:
                                  num_workers=args.workers, device=args.device, progress=False)
     rows = len(cache)
 
-    cfg = load_config(None, [f"model.backbone={args.backbone}", "model.hidden_dim=256", f"train.batch_size={args.batch}",
-                             f"train.epochs={args.epochs}", f"out={work / 'run'}"])
+    cfg = load_config(None, [f"model.backbone={args.backbone}", "model.hidden_dim=256",
+                             f"train.batch_size={args.batch}", f"train.epochs={args.epochs}", f"out={work / 'run'}"])
     trainer = Trainer(net, cfg, work / "run", forward=net.head_outputs, device=torch.device(args.device),
                       progress=False)
     with Phase(args.device) as head:
         # The cache's features on the device (bf16), so head epochs do not wait for the host.
         feats = torch.empty((rows,) + cache.feature_shape, dtype=torch.bfloat16, device=args.device)
-        for i in range(0, rows, 4096):
-            feats[i:i + 4096] = cache.features(np.arange(i, min(i + 4096, rows))).to(args.device, torch.bfloat16)
+        for i in range(0, rows, 1024):  # 1 GB of float32 at a time for ViT-H features
+            feats[i:i + 1024] = cache.features(np.arange(i, min(i + 1024, rows))).to(args.device, torch.bfloat16)
         num_batches = max(args.crops // args.batch, 1)
         for epoch in range(args.epochs):
             trainer._set_lr(epoch)
