@@ -33,6 +33,7 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from handvis import distributed
     from handvis.config import load_config
     from handvis.train import run_training
 
@@ -45,5 +46,6 @@ def run(args: argparse.Namespace) -> int:
         summary = json.loads(best.read_text()).get("provenance", {}) if best.exists() else {}
         value = summary.get("best_" + metric)
         shown = f"{value:.3f}" if isinstance(value, (int, float)) else "n/a (no epoch improved it)"
-        print(f"seed {seed}: {out} (best {metric} = {shown})")
+        if distributed.is_main():  # under torchrun every rank trains; one reports
+            print(f"seed {seed}: {out} (best {metric} = {shown})")
     return 0
