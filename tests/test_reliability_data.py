@@ -8,15 +8,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
-from colour_task import write_task
+from tests.colour_task import write_task
+from tests.helpers import edit_hint_annotation
 from handvis import cli
-from handvis.data.base import DatasetWarning, build_dataset
+from handvis.data import build_dataset
+from handvis.data.base import DatasetWarning
 from handvis.data.coco_wholebody import CocoWholeBodyHands
 from handvis.errors import AnnotationError
-from handvis.evaluate_cli import default_subsets
-from handvis.models.net import ModelConfig, build_model
+from handvis.cli.evaluate import default_subsets
 
 
 @pytest.fixture
@@ -28,13 +28,6 @@ def hint_root(tmp_path):
     for subset in ("TRAIN_x_img", "TEST_x_img"):
         (root / subset / "0003_l.jpg").write_bytes(b"\xff\xd8\xff\xe0 this is not really a jpeg")
     return root
-
-
-@pytest.fixture
-def model_dir(tmp_path):
-    torch.manual_seed(0)
-    return build_model(ModelConfig("tiny_cnn", hidden_dim=8, backbone_kwargs={"feat_dim": 8}),
-                       pretrained=False).save_pretrained(tmp_path / "model", include_backbone=True)
 
 
 def config(tmp_path, root, **train):
@@ -85,11 +78,7 @@ def test_a_missing_image_warning_names_the_file(tmp_path):
 def test_hint_labels_out_of_range_are_counted_and_named(tmp_path, key, value):
     root = tmp_path / "data"
     write_task(root, "TEST_x_img", 4, seed=0)
-    path = root / "TEST_x_img" / "0001_l.json"
-    ann = json.loads(path.read_text())
-    ann = ann[0] if isinstance(ann, list) else ann
-    ann[key][5] = value
-    path.write_text(json.dumps(ann))
+    edit_hint_annotation(root / "TEST_x_img" / "0001_l.json", key, value, index=5)
     with pytest.warns(DatasetWarning, match=r"bad_labels=1 \(.*0001_l.json\)"):
         ds = build_dataset("hint", root)
     assert len(ds) == 3 and ds.report.counts["TEST_x_img"]["bad_labels"] == 1

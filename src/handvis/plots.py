@@ -16,6 +16,7 @@ import numpy as np
 from . import metrics as M
 from .atomic import atomic_path
 from .joints import BONES, JOINT_NAMES
+from .viz import vis_color  # the one colour map of overlays and plots (colour-blind safe)
 
 MAX_CURVE_POINTS = 300
 FIGSIZE = (6, 6)
@@ -51,12 +52,6 @@ def thin(*arrays: np.ndarray, max_points: int = MAX_CURVE_POINTS) -> list[np.nda
     return [a[idx] for a in arrays]
 
 
-def vis_color(v: float) -> tuple[int, int, int]:
-    """RGB colour of a visibility probability: red (0) -> green (1)."""
-    v = float(np.clip(v, 0.0, 1.0))
-    return int((1 - v) * 255), int(v * 255), 50
-
-
 def _two_class_pairs(curves: Curves):
     """(name, scores, labels) of the valid pairs of each entry that has both classes (a curve needs both)."""
     for name, (probs, targets, mask) in curves.items():
@@ -65,31 +60,31 @@ def _two_class_pairs(curves: Curves):
             yield name, p, t
 
 
+def _curve_axes(title: str, xlabel: str, ylabel: str):
+    """A figure and axes with the shared look of the PR and ROC plots."""
+    fig, ax = _pyplot().subplots(figsize=FIGSIZE)
+    ax.set(xlabel=xlabel, ylabel=ylabel, xlim=(0, 1), ylim=(0, 1.02), title=title)
+    ax.grid(alpha=0.3)
+    return fig, ax
+
+
 def plot_pr_curves(curves: Curves, path: str | Path, title: str = "Precision-recall (micro)") -> Path:
     """Micro precision-recall curve per entry of ``curves``; the legend gives each one's AP."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=FIGSIZE)
+    fig, ax = _curve_axes(title, "recall", "precision")
     for name, p, t in _two_class_pairs(curves):
-        precision, recall, _ = M.precision_recall_curve(p, t)
-        precision, recall = thin(precision, recall)
+        precision, recall = thin(*M.precision_recall_curve(p, t)[:2])
         ax.step(recall, precision, where="post", label=f"{name} (AP {M.average_precision(p, t):.3f})")
-    ax.set(xlabel="recall", ylabel="precision", xlim=(0, 1), ylim=(0, 1.02), title=title)
-    ax.grid(alpha=0.3)
     ax.legend(loc="lower left", fontsize=8)
     return _save(fig, path)
 
 
 def plot_roc_curves(curves: Curves, path: str | Path, title: str = "ROC (micro)") -> Path:
     """Micro ROC curve per entry of ``curves``; the legend gives each one's AUC."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=FIGSIZE)
+    fig, ax = _curve_axes(title, "false positive rate", "true positive rate")
     for name, p, t in _two_class_pairs(curves):
-        fpr, tpr, _ = M.roc_curve(p, t)
-        fpr, tpr = thin(fpr, tpr)
+        fpr, tpr = thin(*M.roc_curve(p, t)[:2])
         ax.plot(fpr, tpr, label=f"{name} (AUC {M.roc_auc(p, t):.3f})")
     ax.plot([0, 1], [0, 1], color="0.7", lw=0.8, ls=":")
-    ax.set(xlabel="false positive rate", ylabel="true positive rate", xlim=(0, 1), ylim=(0, 1.02), title=title)
-    ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
     return _save(fig, path)
 
@@ -163,7 +158,7 @@ def draw_gt_pred(crop: np.ndarray, target, prob, keypoints=None, mask=None) -> n
 
     With ``keypoints`` (21, 2) crop pixels the joints are drawn on the crop (bones in grey);
     without them a strip of 21 coloured cells under each half shows the joints in order.
-    Colours: ``vis_color`` (green visible, red occluded); masked GT joints are grey.
+    Colours: ``viz.vis_color`` (blue visible, vermillion occluded); masked GT joints are grey.
     """
     crop = np.ascontiguousarray(crop, dtype=np.uint8)
     s = crop.shape[0]

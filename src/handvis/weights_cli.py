@@ -73,7 +73,7 @@ class convert:
             if not isinstance(kwargs, dict):
                 raise ConfigError(f"must be a JSON object, got {type(kwargs).__name__} {args.backbone_kwargs!r}",
                                   field="--backbone-kwargs")
-        from handvis.evaluate_cli import with_flag_hint
+        from handvis.cli.evaluate import with_flag_hint
 
         net = with_flag_hint(load_model, args.src, backbone=args.backbone, trust_checkpoint=args.trust_checkpoint,
                              backbone_kwargs=kwargs)

@@ -10,10 +10,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .atomic import atomic_path, ensure_writable_dir, write_json
-from .errors import ConfigError, ImageReadError
+from handvis.atomic import atomic_path, ensure_writable_dir, write_json
+from handvis.errors import ConfigError, ImageReadError
 
 HELP = "predict per-joint visibility for images, folders and videos (overlays + JSON)"
+EXAMPLES = """  handvis predict photos/ --out results          # boxes from MediaPipe when installed
+  handvis predict hand.jpg --detector whole      # the image is one hand crop
+  handvis predict clip.mp4 --smoothing 0.5 --resume
+  handvis predict imgs/ --boxes boxes.json --model wilor --device cuda --dtype bf16"""
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
 
@@ -24,7 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default="lite",
                    help="'lite' (the embedded offline default), 'synth' (the older embedded model), a model name "
                         "(wilor, hamer, ...) or a model folder")
-    from .detectors import DETECTORS  # noqa: PLC0415  (the one list of detector kinds)
+    from handvis.detectors import DETECTORS  # noqa: PLC0415 (choices from the registry)
 
     p.add_argument("--detector", choices=DETECTORS, default=None,
                    help="hand detector (default: boxes if --boxes is given, else mediapipe if installed); "
@@ -56,7 +60,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def collect_inputs(paths: list[str]) -> tuple[list[Path], list[Path], list[str]]:
     """(images, videos, problems): folders are expanded (non-recursively, sorted)."""
-    from .video import is_video  # noqa: PLC0415
+    from handvis.video import is_video  # noqa: PLC0415
 
     images, videos, problems = [], [], []
     for raw in paths:
@@ -81,7 +85,7 @@ def read_image(path: str | Path, max_pixels: int | None = None) -> np.ndarray:
     The pixel count is read from the header first and refused above ``max_pixels``
     (default: $HANDVIS_MAX_PIXELS or 64e6), so a small file cannot decode to gigabytes.
     """
-    from .imagesize import check_pixels, max_pixels_from  # noqa: PLC0415
+    from handvis.imagesize import check_pixels, max_pixels_from  # noqa: PLC0415
 
     path = Path(path)
     try:
@@ -198,14 +202,14 @@ class SizeGuard:
 
 def build_pipeline(args: argparse.Namespace, *, video: bool = False):
     """The pipeline for these arguments (detector, keypoint source, model)."""
-    from .detectors import make_detector  # noqa: PLC0415
-    from .pipeline import HandVisibilityPipeline  # noqa: PLC0415
+    from handvis.detectors import make_detector  # noqa: PLC0415
+    from handvis.pipeline import HandVisibilityPipeline  # noqa: PLC0415
 
     detector = make_detector(args.detector, boxes=args.boxes, weights=args.detector_weights, device=args.device,
                              video=video)
     keypoints = {"none": "none", "detector": "detector"}.get(args.keypoints)
     if args.keypoints == "wilor":
-        from .detectors.wilor_keypoints import WiLoRKeypoints  # noqa: PLC0415
+        from handvis.detectors.wilor_keypoints import WiLoRKeypoints  # noqa: PLC0415
 
         try:
             keypoints = WiLoRKeypoints(args.mano, device=args.device)
@@ -236,10 +240,11 @@ def _say(line: str) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm  # noqa: PLC0415
 
-    from .crop import crop_hands  # noqa: PLC0415
-    from .imagesize import max_pixels_from  # noqa: PLC0415
-    from .video import process_video, video_info  # noqa: PLC0415
-    from .viz import draw_hands  # noqa: PLC0415
+    from handvis import distributed  # noqa: PLC0415
+    from handvis.crop import crop_hands  # noqa: PLC0415
+    from handvis.imagesize import max_pixels_from  # noqa: PLC0415
+    from handvis.video import process_video, video_info  # noqa: PLC0415
+    from handvis.viz import draw_hands  # noqa: PLC0415
 
     if not 0.0 <= args.smoothing < 1.0:
         raise ConfigError(f"must be in [0, 1), got {args.smoothing}", field="--smoothing")
@@ -252,10 +257,13 @@ def run(args: argparse.Namespace) -> int:
         if value is not None and value < 1:
             raise ConfigError(f"must be at least 1, got {value}", field=flag)
     max_pixels = max_pixels_from(getattr(args, "max_pixels", None))
+    distributed.init()  # under torchrun each rank predicts its block of the inputs (docs/distributed.md)
+    args.device = distributed.local_device(args.device)
     images, videos, problems = collect_inputs(args.paths)
     images, videos = _unique(images), _unique(videos)  # the same file given twice is predicted once
     for msg in problems:
-        print(f"handvis predict: {msg}", file=sys.stderr)
+        if distributed.is_main():
+            print(f"handvis predict: {msg}", file=sys.stderr)
     if not images and not videos:
         return 1
     out = Path(args.out)
@@ -275,7 +283,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--save-crops would overwrite an input in a *_crops folder; choose another --out",
                           field="--out")
     ensure_writable_dir(out, field="--out")
-    failed = len(problems)
+    # Output names were given above over all the inputs; now this rank's block of them.
+    given = {"images": bool(images), "videos": bool(videos)}
+    images, videos = list(distributed.shard(images)), list(distributed.shard(videos))
+    failed = len(problems) if distributed.is_main() else 0
     totals = {"images": 0, "hands": 0, "empty": 0, "videos": 0}
     pipe = build_pipeline(args) if images else None
     chunk = 8  # images per predict_batch: one forward pass for all their hands, bounded memory
@@ -341,12 +352,17 @@ def run(args: argparse.Namespace) -> int:
         except ImageReadError as exc:
             print(f"handvis predict: {exc}", file=sys.stderr)
             failed += 1
+    # The merged summary: every rank's counts, reported once.
+    *counts, failed = distributed.all_reduce_sum([*totals.values(), failed])
+    totals, failed = dict(zip(totals, map(int, counts))), int(failed)
+    if not distributed.is_main():
+        return 1 if failed else 0
     parts = []
-    if images:
+    if given["images"]:
         parts.append(f"{totals['images']} image{'s' if totals['images'] != 1 else ''}, {totals['hands']} "
                      f"hand{'s' if totals['hands'] != 1 else ''}"
                      + (f" ({totals['empty']} with no hands found)" if totals["empty"] else ""))
-    if videos:
+    if given["videos"]:
         parts.append(f"{totals['videos']} video{'s' if totals['videos'] != 1 else ''}")
     _say(f"handvis predict: {'; '.join(parts)}; results in {out}" + (f"; {failed} input(s) failed" if failed else ""))
     if failed:
