@@ -229,3 +229,13 @@ def test_one_collate_drops_unreadable_samples_and_names_them():
     tensors, unreadable = train_collate([good])
     assert [t.shape for t in tensors] == [(1, 3, 4, 4), (1, 21), (1, 21), (1, 21)] and unreadable == []
     assert train_collate([{"unreadable": "z", "index": 0}]) == (None, ["z"])
+
+
+def test_bfloat16_backbones_normalise_with_float32_constants():
+    net = build_model(ModelConfig("tiny_cnn", dropout=0.0), pretrained=False).eval()
+    crops = to_tensor(_crops())
+    net.to_dtype(torch.bfloat16)
+    got = net.backbone.normalise(crops)
+    assert got.dtype == torch.bfloat16
+    assert torch.equal(got, _old_normalisation(_crops()).to(torch.bfloat16))   # float32 arithmetic, then rounded
+    assert net.backbone.pixel_mean == IMAGENET_MEAN

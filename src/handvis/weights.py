@@ -349,7 +349,7 @@ def _normalisation(backbone: nn.Module) -> dict:
     mean, std = getattr(backbone, "pixel_mean", None), getattr(backbone, "pixel_std", None)
     if mean is None or std is None:
         return {}
-    return {"mean": [round(float(v), 6) for v in mean.flatten()], "std": [round(float(v), 6) for v in std.flatten()]}
+    return {"mean": list(mean), "std": list(std)}
 
 
 _MODEL_TYPES = {"backbone": (str,), "head": (str,), "hidden_dim": (int,), "dropout": (int, float),

@@ -155,8 +155,9 @@ class Backbone(nn.Module):
         self.set_normalisation(mean, std)
 
     def set_normalisation(self, mean, std) -> None:
-        self.register_buffer("pixel_mean", torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("pixel_std", torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
+        # Plain floats, not buffers: net.to_dtype(bfloat16) must not round them (0.485 -> 0.484375).
+        self.pixel_mean = tuple(float(v) for v in mean)
+        self.pixel_std = tuple(float(v) for v in std)
 
     @property
     def param_dtype(self) -> torch.dtype:
@@ -166,7 +167,8 @@ class Backbone(nn.Module):
     def normalise(self, x: torch.Tensor) -> torch.Tensor:
         """Crops (B, 3, H, W) in 0..255 -> normalised (B, 3, H, W) in the parameters' dtype."""
         check_crop(x, type(self).__name__)
-        mean, std = self.pixel_mean.to(x.device), self.pixel_std.to(x.device)
+        mean = torch.tensor(self.pixel_mean, dtype=torch.float32, device=x.device).view(1, 3, 1, 1)
+        std = torch.tensor(self.pixel_std, dtype=torch.float32, device=x.device).view(1, 3, 1, 1)
         x = (x.to(torch.float32) / 255.0 - mean) / std
         return x.to(self.param_dtype)
 
