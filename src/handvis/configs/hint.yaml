@@ -1,4 +1,4 @@
-# The paper's recipe on HInt (reference section 3): frozen WiLoR ViT-H + GAU head, 3 seeds.
+# The paper's recipe on HInt: frozen WiLoR ViT-H + GAU head, 3 seeds.
 # Differences from the published code: selection on VAL_* (not TEST_*), VAL_* not merged into training.
 name: hint-wilor-gau
 out: runs/hint-wilor-gau
