@@ -239,3 +239,13 @@ def test_bfloat16_backbones_normalise_with_float32_constants():
     assert got.dtype == torch.bfloat16
     assert torch.equal(got, _old_normalisation(_crops()).to(torch.bfloat16))   # float32 arithmetic, then rounded
     assert net.backbone.pixel_mean == IMAGENET_MEAN
+
+
+def test_config_and_cache_import_without_torch():
+    """config.py reads the model section with ModelConfig, yet stays light (CLI start-up, --help)."""
+    import subprocess
+    import sys
+
+    code = "import sys, handvis.config, handvis.cache; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
