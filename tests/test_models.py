@@ -205,7 +205,8 @@ def test_registry_names_and_shapes():
 def test_hand_vits_take_the_centre_columns():
     bb = build_backbone("hamer", pretrained=False, **TINY).eval()
     x = torch.randint(0, 256, (1, 3, 256, 256), dtype=torch.uint8)
-    mean, std = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1), torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+    std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
     with torch.no_grad():   # the backbone normalises the crop itself (ImageNet mean/std), then takes the centre
         torch.testing.assert_close(bb(x), bb.encoder((x[..., 32:-32].float() / 255 - mean) / std))
     assert list(bb.state_dict())[0].startswith("vit.")

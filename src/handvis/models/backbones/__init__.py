@@ -20,7 +20,8 @@ from handvis.models.backbones.registry import (ALIASES, BACKBONES, IMAGENET_MEAN
                                                canonical_name, published_models, register_backbone)
 # importing a family registers its specs
 from handvis.models.backbones.hand_vit import HaMeRBackbone, WiLoRBackbone, build_hamer, build_wilor
-from handvis.models.backbones.resnet import BasicBlock, Bottleneck, ResNetBackbone, build_resnet, torchvision_resnet_to_body
+from handvis.models.backbones.resnet import (BasicBlock, Bottleneck, ResNetBackbone, build_resnet,
+                                             torchvision_resnet_to_body)
 from handvis.models.backbones.cspnext import CSPNeXtBackbone, build_cspnext
 from handvis.models.backbones.tv_vit import TorchvisionViT
 from handvis.models.backbones.mediapipe import MediaPipeHandWrapper, MediaPipeJointTokens, build_mediapipe_hand

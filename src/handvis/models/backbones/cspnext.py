@@ -149,5 +149,6 @@ _FILES = {"tiny": "cspnext-tiny_imagenet_600e-3a2dd350.pth", "s": "cspnext-s_ima
           "x": "cspnext-x_8xb256-rsb-a1-600e_in1k-b3f78edd.pth"}
 for _size, (_, _widen) in _CSPNEXT_SIZE.items():
     register_backbone(f"cspnext_{_size}", feat_dim=int(_CSPNEXT_STAGES[-1][1] * _widen),
-                      weights=_mm_file(f"cspnext_{_size}.pth", _FILES[_size]), aliases=("cspnext",) if _size == "m" else (),
+                      weights=_mm_file(f"cspnext_{_size}.pth", _FILES[_size]),
+                      aliases=("cspnext",) if _size == "m" else (),
                       note="OpenMMLab CSPNeXt (ImageNet)")(partial(build_cspnext, _size))
