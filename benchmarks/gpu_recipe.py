@@ -157,7 +157,7 @@ def main(argv=None) -> int:
 
 def run(args, kwargs: dict, work: Path) -> int:
     from handvis.config import load_config
-    from handvis.data.base import build_dataset
+    from handvis.data import build_dataset
     from handvis.features import ExtractSettings, extract_features
     from handvis.train import Trainer, cached_batches
 
