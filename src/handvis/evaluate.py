@@ -28,7 +28,7 @@ from .atomic import atomic_path, write_json, write_text
 from .data.base import SkipUnreadable, split_unreadable, warn_unreadable
 from .errors import HandvisError
 from .features import module_fingerprint
-from .metrics import METRIC_KEYS as SCALAR_KEYS  # one list of headline metrics
+from .metrics import METRIC_KEYS  # the one list of headline metrics
 
 
 @dataclass
@@ -125,7 +125,7 @@ def metrics_table(result: dict[str, dict[str, SubsetPredictions]], *, threshold:
         rows = {}
         for subset, p in list(subsets.items()) + [("overall", _concat(list(subsets.values())))]:
             m = visibility_metrics(p.probs, p.target, p.mask, threshold=threshold)
-            row = {k: float(m[k]) for k in SCALAR_KEYS}
+            row = {k: float(m[k]) for k in METRIC_KEYS}
             row["n_samples"] = int(len(p.ids))
             row["per_joint_ap"] = [float(x) for x in m["per_joint_ap"]]
             if p.presence is not None:
@@ -139,7 +139,7 @@ def metrics_table(result: dict[str, dict[str, SubsetPredictions]], *, threshold:
     subsets = list(next(iter(per_model.values())).keys())
     aggregate = {}
     for subset in subsets:
-        agg = aggregate_seeds([{k: per_model[m][subset][k] for k in SCALAR_KEYS} for m in per_model])
+        agg = aggregate_seeds([{k: per_model[m][subset][k] for k in METRIC_KEYS} for m in per_model])
         aggregate[subset] = {k: {"mean": float(v[0]), "std": float(v[1])} for k, v in agg.items()}
         aggregate[subset]["n_samples"] = per_model[next(iter(per_model))][subset]["n_samples"]
     return {"threshold": threshold, "models": list(per_model), "per_model": per_model, "aggregate": aggregate,
@@ -158,19 +158,19 @@ def write_tables(table: dict[str, Any], out: Path, name: str = "metrics") -> lis
     write_json(out / f"{name}.json", table)
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["model", "subset", "n_samples", *SCALAR_KEYS])
+    w.writerow(["model", "subset", "n_samples", *METRIC_KEYS])
     for model, rows in table["per_model"].items():
         for subset, row in rows.items():
-            w.writerow([model, subset, row["n_samples"], *(f"{row[k]:.6f}" for k in SCALAR_KEYS)])
+            w.writerow([model, subset, row["n_samples"], *(f"{row[k]:.6f}" for k in METRIC_KEYS)])
     write_text(out / f"{name}.csv", buf.getvalue())
     over = f"mean ± std over {len(table['models'])}" if len(table["models"]) > 1 else "one model"
     lines = [f"Models: {', '.join(table['models'])} ({over}); "
              f"F1/precision/recall/accuracy at threshold {table['threshold']}.", "",
-             "| subset | n | " + " | ".join(SCALAR_KEYS) + " |", "|---" * (len(SCALAR_KEYS) + 2) + "|"]
+             "| subset | n | " + " | ".join(METRIC_KEYS) + " |", "|---" * (len(METRIC_KEYS) + 2) + "|"]
     for subset, agg in table["aggregate"].items():
         lines.append(f"| {subset} | {agg['n_samples']} | " +
                      " | ".join(_fmt(agg[k]["mean"], agg[k]["std"], len(table["models"]) > 1)
-                                for k in SCALAR_KEYS) + " |")
+                                for k in METRIC_KEYS) + " |")
     write_text(out / f"{name}.md", "\n".join(lines) + "\n")
     return [out / f"{name}.{ext}" for ext in ("json", "csv", "md")]
 
