@@ -68,7 +68,7 @@ def test_every_spec_has_what_the_hub_and_download_list_need():
 
 
 def test_download_list_shows_every_file_with_its_licence(capsys):
-    from handvis.weights_cli import download
+    from handvis.cli import download
 
     assert download.run(argparse.Namespace(list=True, names=[], force=False)) == 0
     out = capsys.readouterr().out
@@ -79,7 +79,7 @@ def test_download_list_shows_every_file_with_its_licence(capsys):
 
 @pytest.mark.parametrize("value", ["[1, 2]", "3", "{bad json"])
 def test_convert_refuses_backbone_kwargs_that_are_not_an_object(value, tmp_path):
-    from handvis.weights_cli import convert
+    from handvis.cli import convert
 
     args = argparse.Namespace(src="best.pt", out=str(tmp_path / "o"), backbone=None, include_backbone=False,
                               trust_checkpoint=False, backbone_kwargs=value)

@@ -20,7 +20,7 @@ def _examples(verb: str) -> list[list[str]]:
 
 @pytest.mark.parametrize("verb", list(cli.VERBS))
 def test_every_verb_has_examples_in_its_help(verb, capsys):
-    assert cli.examples(verb).strip(), f"add EXAMPLES for `handvis {verb}` to its module, {cli.VERBS[verb][0]}"
+    assert cli.examples(verb).strip(), f"add EXAMPLES for `handvis {verb}` to its module, {cli.VERBS[verb]}"
     with pytest.raises(SystemExit) as exc:
         cli.main([verb, "--help"])
     assert exc.value.code == 0
@@ -67,11 +67,11 @@ def test_every_verb_lives_in_the_cli_package_and_library_modules_parse_no_argume
     import handvis
 
     root = Path(handvis.__file__).parent
-    for verb, (module, _) in cli.VERBS.items():
-        assert module.startswith("handvis.cli.") or module == "handvis.weights_cli", (verb, module)
+    for verb, module in cli.VERBS.items():
+        assert module.startswith("handvis.cli."), (verb, module)
     offenders = []
     for path in root.rglob("*.py"):
-        if path.parent.name == "cli" or path.name == "weights_cli.py":
+        if path.parent.name == "cli":
             continue
         tree = ast.parse(path.read_text())
         if any(isinstance(n, ast.FunctionDef) and n.name == "add_arguments" for n in ast.walk(tree)):

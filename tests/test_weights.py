@@ -216,7 +216,7 @@ def test_safetensors_round_trip_with_and_without_backbone(tmp_path):
 
 
 def test_convert_verb(tmp_path):
-    from handvis.weights_cli import convert
+    from handvis.cli import convert
 
     vit = _wilor_ckpt(tmp_path / "w.ckpt")
     head = VisibilityHead(64).state_dict()

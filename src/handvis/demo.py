@@ -8,8 +8,8 @@
    visibility (and by ground-truth visibility, the oracle), and compare against ground truth.
 
 The 2D keypoints are a *simulated* detector: ground truth plus noise that is small for visible
-joints and large, with gross errors, for occluded ones (the synthetic benchmark of the
-triangulation reference). No keypoint model of ours is accurate on these renders, and the
+joints and large, with gross errors, for occluded ones (the usual synthetic occlusion benchmark
+of weighted triangulation). No keypoint model of ours is accurate on these renders, and the
 point of the demo is the visibility weighting, which uses the real model's output.
 
 ``--image PATH`` runs the model on your own image instead (boxes from ``--boxes`` or a detector).
@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-# Simulated 2D detector noise (triangulation reference, section 7).
+# Simulated 2D detector noise in pixels: N(0, 2) for visible joints, N(0, 12) for occluded ones, plus gross
+# errors of 25-70 px with probability 2 % (visible) and 30 % (occluded).
 VISIBLE_SIGMA, OCCLUDED_SIGMA = 2.0, 12.0
 VISIBLE_GROSS, OCCLUDED_GROSS, GROSS_RANGE = 0.02, 0.30, (25.0, 70.0)
 

@@ -14,40 +14,32 @@ import sys
 from handvis import __version__
 from handvis.errors import HandvisError
 
-# verb -> (module, attribute holding HELP/EXAMPLES/add_arguments/run, or "" for the module itself).
+# verb -> its module, which defines HELP, EXAMPLES, add_arguments(parser) and run(args).
 # One module per verb under handvis.cli; library modules never parse arguments.
-VERBS: dict[str, tuple[str, str]] = {
-    "demo": ("handvis.cli.demo", ""),
-    "predict": ("handvis.cli.predict", ""),
-    "train": ("handvis.cli.train", ""),
-    "evaluate": ("handvis.cli.evaluate", ""),
-    "extract": ("handvis.cli.extract", ""),
-    "synth": ("handvis.cli.synth", ""),
-    "triangulate": ("handvis.cli.triangulate", ""),
-    "capture": ("handvis.cli.capture", ""),
-    "download": ("handvis.weights_cli", "download"),
-    "convert": ("handvis.weights_cli", "convert"),
-    "serve": ("handvis.cli.serve", ""),
-    "export": ("handvis.cli.export", ""),
-}
-_WEIGHTS_EXAMPLES = {
-    "download": """  handvis download --list
-  handvis download wilor""",
-    "convert": """  handvis convert best.pt --out models/hvd-wilor
-  handvis convert best.pt --out models/hvd-wilor-full --include-backbone""",
+VERBS: dict[str, str] = {
+    "demo": "handvis.cli.demo",
+    "predict": "handvis.cli.predict",
+    "train": "handvis.cli.train",
+    "evaluate": "handvis.cli.evaluate",
+    "extract": "handvis.cli.extract",
+    "synth": "handvis.cli.synth",
+    "triangulate": "handvis.cli.triangulate",
+    "capture": "handvis.cli.capture",
+    "download": "handvis.cli.download",
+    "convert": "handvis.cli.convert",
+    "serve": "handvis.cli.serve",
+    "export": "handvis.cli.export",
 }
 
 
 def verb_module(verb: str):
-    """The object that implements ``verb``: it has HELP, EXAMPLES, add_arguments(parser) and run(args)."""
-    module_name, attr = VERBS[verb]
-    obj = importlib.import_module(module_name)
-    return getattr(obj, attr) if attr else obj
+    """The module that implements ``verb``: it has HELP, EXAMPLES, add_arguments(parser) and run(args)."""
+    return importlib.import_module(VERBS[verb])
 
 
 def examples(verb: str) -> str:
     """The examples shown at the end of `handvis VERB --help` (every verb has at least one)."""
-    return getattr(verb_module(verb), "EXAMPLES", None) or _WEIGHTS_EXAMPLES.get(verb, "")
+    return getattr(verb_module(verb), "EXAMPLES", "")
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
