@@ -42,7 +42,7 @@ import numpy as np
 from .detectors.base import Detection, WholeImageDetector
 from .errors import HandvisError
 from .imagesize import DEFAULT_MAX_PIXELS, image_kind, image_size
-from .joints import JOINT_NAMES
+from .joints import JOINT_NAMES, VISIBLE_THRESHOLD
 from .pipeline import HandVisibilityPipeline
 
 WEB_DIR = Path(__file__).resolve().parent / "web"
@@ -88,7 +88,7 @@ class DemoApp:
     """
 
     def __init__(self, pipeline: HandVisibilityPipeline, *, detector_label: str, model_label: str = "",
-                 max_upload_bytes: int = 20 << 20, max_video_frames: int = 60, threshold: float = 0.5,
+                 max_upload_bytes: int = 20 << 20, max_video_frames: int = 60, threshold: float = VISIBLE_THRESHOLD,
                  max_pixels: int = DEFAULT_MAX_PIXELS, max_queue: int = 16, timeout: float = 30.0):
         self.pipeline = pipeline
         self.detector_label = detector_label

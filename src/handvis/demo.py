@@ -17,9 +17,12 @@ point of the demo is the visibility weighting, which uses the real model's outpu
 from __future__ import annotations
 
 import time
+
 from pathlib import Path
 
 import numpy as np
+
+from .joints import VISIBLE_THRESHOLD
 
 # Simulated 2D detector noise in pixels: N(0, 2) for visible joints, N(0, 12) for occluded ones, plus gross
 # errors of 25-70 px with probability 2 % (visible) and 30 % (occluded).
@@ -40,7 +43,7 @@ def simulate_detections(gt_2d: np.ndarray, gt_vis: np.ndarray, rng: np.random.Ge
 
 
 def render_demo(out: str | Path = "handvis-demo", scenes: int = 24, views: int = 6, seed: int = 0,
-                model: str = "lite", device: str = "cpu", threshold: float = 0.5) -> dict:
+                model: str = "lite", device: str = "cpu", threshold: float = VISIBLE_THRESHOLD) -> dict:
     """Render ``scenes`` multi-view scenes, predict, triangulate; write everything under ``out``.
 
     Returns the visibility metrics and the triangulation rows (what ``results.json`` holds).
@@ -149,7 +152,7 @@ def _print_summary(comparison, vm, F, V, in_view, out: Path, seconds: float) -> 
 
 
 def demo_image(image_path: str | Path, out: str | Path, boxes: str | Path | None = None, model: str = "lite",
-               device: str = "cpu", threshold: float = 0.5) -> list:
+               device: str = "cpu", threshold: float = VISIBLE_THRESHOLD) -> list:
     """Run the pipeline on one image file; write ``<stem>.png`` (overlay) and ``<stem>.json`` under ``out``."""
     from handvis.data.base import read_image_rgb
     from handvis.pipeline import HandVisibilityPipeline

@@ -27,6 +27,7 @@ from .atomic import atomic_path, write_json, write_text
 from .data.base import SkipUnreadable, collate, warn_unreadable
 from .errors import HandvisError
 from .features import module_fingerprint
+from .joints import VISIBLE_THRESHOLD
 from .metrics import METRIC_KEYS  # the one list of headline metrics
 
 
@@ -102,7 +103,7 @@ def _concat(preds: Sequence[SubsetPredictions]) -> SubsetPredictions:
         np.concatenate([p.presence_target for p in preds]) if has_q else None)
 
 
-def metrics_table(result: dict[str, dict[str, SubsetPredictions]], *, threshold: float = 0.5
+def metrics_table(result: dict[str, dict[str, SubsetPredictions]], *, threshold: float = VISIBLE_THRESHOLD
                   ) -> dict[str, Any]:
     """Metrics per model x subset (+ overall), and their mean/std over models."""
     from .metrics import aggregate_seeds, threshold_sweep, visibility_metrics

@@ -9,6 +9,8 @@ from __future__ import annotations
 import numpy as np
 
 NUM_JOINTS = 21
+# The probability at or above which a joint is called visible (the paper's F1@0.5), the default everywhere.
+VISIBLE_THRESHOLD = 0.5
 
 FINGERS: dict[str, tuple[int, int, int, int]] = {
     "thumb": (1, 2, 3, 4),

@@ -29,6 +29,7 @@ from typing import Iterable, Mapping
 import numpy as np
 
 from .errors import ShapeError
+from .joints import VISIBLE_THRESHOLD
 
 DEFAULT_THRESHOLDS = np.arange(0.1, 0.91, 0.05)
 METRIC_KEYS = ("mAP", "f1", "precision", "recall", "accuracy", "roc_auc", "pr_auc", "within_hand_auc")
@@ -181,7 +182,7 @@ def within_hand_auc(probs, targets, mask=None) -> tuple[float, int]:
     return (float(np.mean(aucs)) if aucs else float("nan")), len(aucs)
 
 
-def visibility_metrics(probs, targets, mask=None, threshold: float = 0.5) -> dict:
+def visibility_metrics(probs, targets, mask=None, threshold: float = VISIBLE_THRESHOLD) -> dict:
     """All headline metrics of the paper for one set of predictions.
 
     Args:

@@ -16,7 +16,7 @@ import torch
 from .crop import crop_hands, to_tensor, validate_box
 from .detectors.base import Detection
 from .errors import BoxError, ConfigError
-from .joints import JOINT_NAMES, NUM_JOINTS
+from .joints import JOINT_NAMES, NUM_JOINTS, VISIBLE_THRESHOLD
 from .models.net import DEFAULT_MODEL
 
 DTYPES = {"fp32": torch.float32, "float32": torch.float32, "bf16": torch.bfloat16, "bfloat16": torch.bfloat16,
@@ -44,11 +44,11 @@ class HandResult:
     visibility_raw: np.ndarray | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
-    def visible(self, threshold: float = 0.5) -> np.ndarray:
+    def visible(self, threshold: float = VISIBLE_THRESHOLD) -> np.ndarray:
         """(21,) bool: visibility >= threshold."""
         return np.asarray(self.visibility) >= threshold
 
-    def to_dict(self, threshold: float = 0.5) -> dict[str, Any]:
+    def to_dict(self, threshold: float = VISIBLE_THRESHOLD) -> dict[str, Any]:
         """JSON-ready dict (schema: docs/json_schema.md)."""
         d: dict[str, Any] = {
             "box": [round(float(v), 2) for v in self.box],

@@ -31,6 +31,7 @@ import numpy as np
 
 from .atomic import write_text
 from .errors import ConfigError, ImageReadError
+from .joints import VISIBLE_THRESHOLD
 from .pipeline import HandResult, HandVisibilityPipeline
 from .tracking import HandTracker
 from .viz import draw_hands
@@ -204,7 +205,7 @@ def read_jsonl(path: str | Path) -> dict[int, dict]:
 
 def process_video(pipeline: HandVisibilityPipeline, path: str | Path, out_dir: str | Path, *,
                   frame_skip: int = 1, max_frames: int | None = None, smoothing: float = 0.0,
-                  resume: bool = False, threshold: float = 0.5, write_video: bool = True,
+                  resume: bool = False, threshold: float = VISIBLE_THRESHOLD, write_video: bool = True,
                   batch_frames: int = 8, progress: bool = True, tracker: HandTracker | None = None) -> VideoSummary:
     """Run ``pipeline`` over a video; write ``<out_dir>/<stem>.jsonl`` (+ ``<stem>.mp4``).
 

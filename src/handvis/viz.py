@@ -28,7 +28,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from .joints import BONES, NUM_JOINTS
+from .joints import BONES, NUM_JOINTS, VISIBLE_THRESHOLD
 
 BOX_COLOR = (0, 200, 255)
 OUTSIDE_COLOR = (150, 150, 150)
@@ -78,7 +78,7 @@ class _Sizes:
                    font=font, text=max(1, int(round(font * 2))))
 
 
-def draw_hands(image_rgb: np.ndarray, hands: Sequence, *, threshold: float = 0.5, bones: bool = True,
+def draw_hands(image_rgb: np.ndarray, hands: Sequence, *, threshold: float = VISIBLE_THRESHOLD, bones: bool = True,
                legend: bool = True, presence_threshold: float = 0.5) -> np.ndarray:
     """A copy of ``image_rgb`` (H, W, 3) uint8 with every hand (HandResult-like) drawn on it.
 
@@ -99,7 +99,7 @@ def draw_hands(image_rgb: np.ndarray, hands: Sequence, *, threshold: float = 0.5
     return img
 
 
-def draw_hand(img: np.ndarray, hand, *, threshold: float = 0.5, bones: bool = True,
+def draw_hand(img: np.ndarray, hand, *, threshold: float = VISIBLE_THRESHOLD, bones: bool = True,
               presence_threshold: float = 0.5, others: Sequence[tuple[int, int, int, int]] = (),
               taken: Sequence[tuple[int, int, int, int]] = ()) -> list[tuple[int, int, int, int]]:
     """Draw one hand in place: box + label, then skeleton (or the per-joint bars).
@@ -210,7 +210,7 @@ def place_panel(size: tuple[int, int], box: np.ndarray, image_shape,
     return px, py, px + w, py + h
 
 
-def draw_joint_bars(img: np.ndarray, vis: np.ndarray, box: np.ndarray, *, threshold: float = 0.5,
+def draw_joint_bars(img: np.ndarray, vis: np.ndarray, box: np.ndarray, *, threshold: float = VISIBLE_THRESHOLD,
                     avoid: Sequence[tuple[int, int, int, int]] = ()) -> tuple[int, int, int, int]:
     """Draw the 21 probabilities as bars next to ``box`` (in place); return the panel rectangle.
 
@@ -243,7 +243,7 @@ def draw_joint_bars(img: np.ndarray, vis: np.ndarray, box: np.ndarray, *, thresh
     return px, py, qx, qy
 
 
-def legend_rows(threshold: float = 0.5, *, keypoints: bool = True, bars: bool = False, presence: bool = False,
+def legend_rows(threshold: float = VISIBLE_THRESHOLD, *, keypoints: bool = True, bars: bool = False, presence: bool = False,
                 track: bool = False) -> list[str]:
     """The legend's text, row by row (the colour bar row first)."""
     rows = ["visibility: occluded 0 ... 1 visible"]
@@ -255,7 +255,7 @@ def legend_rows(threshold: float = 0.5, *, keypoints: bool = True, bars: bool = 
     return rows
 
 
-def draw_legend(img: np.ndarray, *, threshold: float = 0.5, keypoints: bool = True, bars: bool = False,
+def draw_legend(img: np.ndarray, *, threshold: float = VISIBLE_THRESHOLD, keypoints: bool = True, bars: bool = False,
                 presence: bool = False, track: bool = False) -> tuple[int, int, int, int] | None:
     """The legend (colour bar, marker shapes, box label) bottom-left, in place; returns its rectangle.
 

@@ -3,6 +3,9 @@ from __future__ import annotations
 
 import argparse
 
+from handvis.joints import VISIBLE_THRESHOLD
+
+
 HELP = "run handvis end to end offline: render scenes, predict visibility, overlays, weighted triangulation"
 EXAMPLES = """  handvis demo                                  # 24 rendered scenes, overlays + triangulation in ./handvis-demo
   handvis demo --scenes 4 --out /tmp/demo       # a quick look
@@ -16,7 +19,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the rendered scenes and the simulated detector")
     p.add_argument("--model", default="lite", help="model name or folder (default: the embedded 'lite')")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
-    p.add_argument("--threshold", type=float, default=0.5, help="probability above which a joint is 'visible'")
+    p.add_argument("--threshold", type=float, default=VISIBLE_THRESHOLD, help="probability above which a joint is 'visible'")
     p.add_argument("--image", default=None, help="run on this image instead of rendered scenes")
     p.add_argument("--boxes", default=None, help="with --image: a boxes JSON (see docs/json_schema.md)")
 

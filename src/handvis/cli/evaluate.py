@@ -3,6 +3,9 @@ from __future__ import annotations
 
 import argparse
 
+from handvis.joints import VISIBLE_THRESHOLD
+
+
 HELP = "evaluate models (e.g. the seeds of a run) per subset and overall; writes CSV/JSON/Markdown and plots"
 EXAMPLES = """  handvis evaluate runs/ours/seed0 runs/ours/seed1 --root /data/HInt --out runs/ours/eval
   handvis evaluate synth --root synth_data --data hint"""
@@ -18,7 +21,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="comma-separated subsets (HInt default: the TEST_* subsets in --root, e.g. "
                         "TEST_ego4d_img,TEST_epick_img,TEST_newdays_img or TEST_synth_img)")
     p.add_argument("--out", default="runs/eval", help="output folder")
-    p.add_argument("--threshold", type=float, default=0.5)
+    p.add_argument("--threshold", type=float, default=VISIBLE_THRESHOLD)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--device", default="cpu")

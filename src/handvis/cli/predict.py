@@ -12,6 +12,7 @@ import numpy as np
 
 from handvis.atomic import atomic_path, ensure_writable_dir, write_json
 from handvis.errors import ConfigError, ImageReadError
+from handvis.joints import VISIBLE_THRESHOLD
 
 HELP = "predict per-joint visibility for images, folders and videos (overlays + JSON)"
 EXAMPLES = """  handvis predict photos/ --out results          # boxes from MediaPipe when installed
@@ -40,7 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "or none (per-joint bars instead)")
     p.add_argument("--mano", default=None, help="path to the licensed MANO_RIGHT.pkl (for --keypoints wilor)")
     p.add_argument("--conf", type=float, default=0.5, help="minimum detector score (default 0.5)")
-    p.add_argument("--threshold", type=float, default=0.5,
+    p.add_argument("--threshold", type=float, default=VISIBLE_THRESHOLD,
                    help="visibility threshold for the 'visible' flags in the JSON (default 0.5)")
     p.add_argument("--save-crops", action="store_true", help="also write each hand's 256x256 crop")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")

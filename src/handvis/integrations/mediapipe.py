@@ -57,7 +57,7 @@ from ..crop import crop_hands, crop_to_image, to_tensor, validate_box
 from ..detectors.base import Detection
 from ..detectors.mediapipe_hands import detection_from_landmarks
 from ..errors import BoxError, ConfigError, ShapeError
-from ..joints import NUM_JOINTS
+from ..joints import NUM_JOINTS, VISIBLE_THRESHOLD
 from ..models.net import DEFAULT_MODEL
 from ..pipeline import HandResult, HandVisibilityPipeline, _check_image
 
@@ -156,7 +156,7 @@ class MediaPipeVisibility:
             multi-threaded kernels were measured 30-70x slower (benchmarks/mediapipe_addon.py).
     """
 
-    def __init__(self, model: Any = DEFAULT_MODEL, *, threshold: float = 0.5, device: str = "cpu",
+    def __init__(self, model: Any = DEFAULT_MODEL, *, threshold: float = VISIBLE_THRESHOLD, device: str = "cpu",
                  dtype: str | torch.dtype | None = None, labels: str | None = None, mirrored: bool = False,
                  box_margin: float = 0.12, batch_size: int = 32, num_threads: int | None = 1):
         if labels is not None and labels not in LABEL_CONVENTIONS:
@@ -261,7 +261,7 @@ def _default_instance(model: str, device: str) -> MediaPipeVisibility:
     return MediaPipeVisibility(model, device=device)
 
 
-def add_visibility(image_rgb: np.ndarray, results: Any, *, model: Any = DEFAULT_MODEL, threshold: float = 0.5,
+def add_visibility(image_rgb: np.ndarray, results: Any, *, model: Any = DEFAULT_MODEL, threshold: float = VISIBLE_THRESHOLD,
                    device: str = "cpu", return_hands: bool = False):
     """Fill MediaPipe results' landmark visibility/presence in place; returns ``results``.
 
@@ -299,7 +299,7 @@ class OnePassTracker:
     """
 
     def __init__(self, model: Any = DEFAULT_MODEL, detect: Callable[[np.ndarray], Any] | None = None, *,
-                 device: str = "cpu", threshold: float = 0.5, min_hand_flag: float = 0.5, redetect_every: int = 0,
+                 device: str = "cpu", threshold: float = VISIBLE_THRESHOLD, min_hand_flag: float = 0.5, redetect_every: int = 0,
                  labels: str | None = None, mirrored: bool = False, box_margin: float = 0.12,
                  num_threads: int | None = 1):
         self.addon = MediaPipeVisibility(model, device=device, threshold=threshold, labels=labels,
