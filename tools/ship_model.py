@@ -7,7 +7,7 @@
 Evaluates the run's best checkpoint on the held-out TEST_synth_img split (never used for
 training or selection), breaks the errors down by the renderer's finer labels, and copies
 model.safetensors + config.json into src/handvis/assets/<name>/ with the figures in
-config.json's provenance (tests/test_embedded_model.py checks them against fresh renders).
+config.json's provenance (tests/models/test_embedded_model.py checks them against fresh renders).
 """
 from __future__ import annotations
 

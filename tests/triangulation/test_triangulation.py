@@ -13,7 +13,7 @@ from handvis.triangulation import Camera, CameraRig, compare_schemes, reprojecti
 from handvis.triangulation.robust import triangulate_irls, triangulate_ransac
 from handvis.triangulation.simulate import ring_rig, simulate
 
-CALIB = Path(__file__).parent / "data" / "calib-12cam-aniposelib.toml"  # real rig, see tests/data/README.md
+CALIB = Path(__file__).parents[1] / "data" / "calib-12cam-aniposelib.toml"  # real rig, see tests/data/README.md
 
 
 def ring(V=6, seed=0):

@@ -24,7 +24,7 @@ from handvis.models.mediapipe_hand import (
     load_mediapipe_hand_backbone,
 )
 
-GOLDEN = Path(__file__).parent / "data" / "mediapipe_hand_golden.npz"
+GOLDEN = Path(__file__).parents[1] / "data" / "mediapipe_hand_golden.npz"
 TFLITE_SHA256 = "11c272b891e1a99ab034208e23937a8008388cf11ed2a9d776ed3d01d0ba00e3"
 HEADS = ("landmarks", "hand_flag", "handedness", "world_landmarks")
 
