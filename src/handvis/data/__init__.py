@@ -6,10 +6,12 @@ import :mod:`handvis.data.base` and nothing imports back (no import loop).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
-from handvis.data.base import HandCropDataset
 from handvis.errors import ConfigError
+
+if TYPE_CHECKING:  # the readers (and torch) load only when a dataset is built: `handvis --help` stays fast
+    from handvis.data.base import HandCropDataset
 
 __all__ = ["DATASET_KINDS", "build_dataset"]
 
@@ -17,7 +19,7 @@ DATASET_KINDS = ("hint", "coco", "jsonl")
 
 
 def build_dataset(kind: str, root: str | Path, subsets: Sequence[str] | str | None = None,
-                  **kwargs) -> HandCropDataset:
+                  **kwargs) -> "HandCropDataset":
     """Build a dataset by kind.
 
     - ``hint``: ``root`` holds ``<subset>/<base>.{json,jpg}`` (``HIntDataset``);
