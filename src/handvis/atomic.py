@@ -169,7 +169,9 @@ def ensure_writable_dir(folder: str | Path, *, field: str) -> Path:
         folder.mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(prefix=".handvis_write_test.", suffix=".tmp", dir=folder)
         os.close(fd)
-        os.unlink(probe)
+        # Another process may already have swept the probe away (rank 0's remove_stale_temps under
+        # torchrun): the write worked, which is all this checks.
+        Path(probe).unlink(missing_ok=True)
     except OSError as exc:
         raise ConfigError(f"cannot write there ({exc.strerror or exc})", path=folder, field=field) from None
     return folder
