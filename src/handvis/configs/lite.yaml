@@ -2,7 +2,11 @@
 # shipped in the package), frozen, read out as one token per joint (local features at the predicted
 # joint + self-occlusion geometry ray cast through a hand volume on its 3D landmarks), and a small
 # joint-token head with the GAU across joints, with a presence output.
-# Data: `handvis synth --out data/synth --n 5000 --seed 0 --val-frac 0.1 --test-frac 0.15`
+# Data (7,257 training hands: the 3,750 of the first render + 3,507 from a second seed; its VAL/TEST as before):
+#   handvis synth --out data/synth --n 5000 --seed 0 --val-frac 0.1 --test-frac 0.15
+#   handvis synth --out data/synth_more --n 3507 --seed 7 --val-frac 0 --test-frac 0
+#   ln -s ../synth_more/TRAIN_synth_img data/synth/TRAIN_new_img
+# (on 3,750 hands alone, `data.train_subsets=[TRAIN_synth_img]`, the test mAP was 0.837 instead of 0.861)
 # Train: `handvis train lite`  (then `handvis evaluate runs/lite/seed0 --root data/synth --subsets TEST_synth_img`)
 name: lite
 out: runs/lite
@@ -18,7 +22,7 @@ model:
 data:
   kind: hint
   root: data/synth
-  train_subsets: [TRAIN_synth_img]
+  train_subsets: [TRAIN_synth_img, TRAIN_new_img]
   val_subsets: [VAL_synth_img]
   test_subsets: [TEST_synth_img]
   min_bbox_side: 20
