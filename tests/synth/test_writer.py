@@ -74,3 +74,18 @@ def test_multiview_scene_parses_and_keypoints_are_projections(tmp_path):
         assert (folder / view["image"]).is_file()
         assert view["box"] is None or (view["box"][2] > view["box"][0] and view["box"][3] > view["box"][1])
     assert not sw.write_multiview_scene(tmp_path, seed=2, index=0, n_views=3, width=128, height=96)
+
+
+def test_a_subset_name_changes_the_folders_not_the_renders(tmp_path):
+    """`handvis synth --name new`: a second seed's images beside the first, in TRAIN_new_img."""
+    from handvis import cli
+
+    assert cli.main(["synth", "--out", str(tmp_path / "a"), "--n", "3", "--seed", "7", "--val-frac", "0",
+                     "--test-frac", "0", "--size", "64"]) == 0
+    assert cli.main(["synth", "--out", str(tmp_path / "b"), "--n", "3", "--seed", "7", "--val-frac", "0",
+                     "--test-frac", "0", "--size", "64", "--name", "new"]) == 0
+    a = sorted((tmp_path / "a" / "TRAIN_synth_img").iterdir())
+    b = sorted((tmp_path / "b" / "TRAIN_new_img").iterdir())
+    assert [p.name for p in a] == [p.name for p in b] and len(a) == 6
+    assert all(p.read_bytes() == q.read_bytes() for p, q in zip(a, b))
+    assert cli.main(["synth", "--out", str(tmp_path / "c"), "--n", "1", "--name", "../x"]) == 2

@@ -30,6 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mv-size", type=_size, default=(320, 240), help="multi-view image WIDTHxHEIGHT")
     parser.add_argument("--val-frac", type=float, default=0.1, help="fraction of images in VAL_synth_img")
     parser.add_argument("--test-frac", type=float, default=0.1, help="fraction of images in TEST_synth_img")
+    parser.add_argument("--name", default="synth",
+                        help="subset folders TRAIN/VAL/TEST_<name>_img, e.g. a second seed's images beside the first")
     parser.add_argument("--quality", type=int, default=92, help="JPEG quality")
 
 
@@ -48,6 +50,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("need 0 <= val, test and val + test < 1", field="--val-frac/--test-frac")
     if not 1 <= args.quality <= 100:
         raise ConfigError(f"must be 1-100, got {args.quality}", field="--quality")
+    if not re.fullmatch(r"[A-Za-z0-9-]+", args.name):
+        raise ConfigError(f"letters, digits and '-' only, got {args.name!r}", field="--name")
     if args.n == 0 and args.multiview_scenes == 0:
         raise ConfigError("nothing to do: give --n and/or --multiview-scenes", field="--n")
     workers = args.workers if args.workers > 0 else (os.cpu_count() or 1)
@@ -56,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.n:
         new = synth_writer.write_hint_dataset(args.out, args.n, args.seed, args.size, workers,
-                                              args.val_frac, args.test_frac, args.quality)
+                                              args.val_frac, args.test_frac, args.quality, name=args.name)
         print(f"images: {new} written, {args.n - new} already there -> {args.out}")
     if args.multiview_scenes:
         w, h = args.mv_size

@@ -4,8 +4,7 @@
 # joint-token head with the GAU across joints, with a presence output.
 # Data (7,257 training hands: the 3,750 of the first render + 3,507 from a second seed; its VAL/TEST as before):
 #   handvis synth --out data/synth --n 5000 --seed 0 --val-frac 0.1 --test-frac 0.15
-#   handvis synth --out data/synth_more --n 3507 --seed 7 --val-frac 0 --test-frac 0
-#   ln -s ../synth_more/TRAIN_synth_img data/synth/TRAIN_new_img
+#   handvis synth --out data/synth --n 3507 --seed 7 --val-frac 0 --test-frac 0 --name new   (TRAIN_new_img)
 # (on 3,750 hands alone, `data.train_subsets=[TRAIN_synth_img]`, the test mAP was 0.837 instead of 0.861)
 # Train: `handvis train lite`  (then `handvis evaluate runs/lite/seed0 --root data/synth --subsets TEST_synth_img`)
 name: lite

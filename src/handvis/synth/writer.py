@@ -43,10 +43,10 @@ def sample_spec(seed: int, index: int, val_frac: float = 0.1, test_frac: float =
 
 
 def hint_paths(out: str | Path, seed: int, index: int, val_frac: float = 0.1,
-               test_frac: float = 0.1) -> tuple[Path, Path]:
-    """(jpg, json) paths of sample ``index`` in the HInt layout."""
+               test_frac: float = 0.1, name: str = "synth") -> tuple[Path, Path]:
+    """(jpg, json) paths of sample ``index`` in the HInt layout, in ``<SPLIT>_<name>_img``."""
     split, is_right = sample_spec(seed, index, val_frac, test_frac)
-    base = Path(out) / f"{split}{SUBSET_SUFFIX}" / f"{index:07d}_{'r' if is_right else 'l'}"
+    base = Path(out) / f"{split}_{name}_img" / f"{index:07d}_{'r' if is_right else 'l'}"
     return base.with_suffix(".jpg"), base.with_suffix(".json")
 
 
@@ -80,9 +80,9 @@ def encode_jpeg(rgb: np.ndarray, quality: int = 92) -> bytes:
 
 
 def write_hint_sample(out: str | Path, seed: int, index: int, size: int = 256, val_frac: float = 0.1,
-                      test_frac: float = 0.1, quality: int = 92) -> bool:
+                      test_frac: float = 0.1, quality: int = 92, name: str = "synth") -> bool:
     """Render and write sample ``index``; False (and no work) if its jpg and json both exist."""
-    jpg, js = hint_paths(out, seed, index, val_frac, test_frac)
+    jpg, js = hint_paths(out, seed, index, val_frac, test_frac, name)
     if jpg.exists() and js.exists():
         return False
     _, is_right = sample_spec(seed, index, val_frac, test_frac)
@@ -157,10 +157,11 @@ def run_parallel(fn: Callable[[int], bool], indices: Iterable[int], workers: int
 
 
 def write_hint_dataset(out: str | Path, n: int, seed: int = 0, size: int = 256, workers: int = 1,
-                       val_frac: float = 0.1, test_frac: float = 0.1, quality: int = 92) -> int:
-    """Write ``n`` single-hand images in the HInt layout; returns how many were newly written."""
+                       val_frac: float = 0.1, test_frac: float = 0.1, quality: int = 92, name: str = "synth") -> int:
+    """Write ``n`` single-hand images in the HInt layout (subsets ``<SPLIT>_<name>_img``); returns how many
+    were newly written. The name changes only the folders, never the renders."""
     fn = functools.partial(write_hint_sample, str(out), seed, size=size, val_frac=val_frac,
-                           test_frac=test_frac, quality=quality)
+                           test_frac=test_frac, quality=quality, name=name)
     return run_parallel(fn, range(n), workers, "synth images")
 
 
