@@ -77,3 +77,14 @@ def test_every_verb_lives_in_the_cli_package_and_library_modules_parse_no_argume
         if any(isinstance(n, ast.FunctionDef) and n.name == "add_arguments" for n in ast.walk(tree)):
             offenders.append(str(path.relative_to(root)))
     assert not offenders, f"argument parsing outside handvis.cli: {offenders}"
+
+
+def test_top_level_help_imports_no_torch():
+    """`handvis --help` lists the verbs without building their options, so it stays fast (no torch)."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom handvis.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert "handvis VERB --help" in out and out.strip().endswith("False")

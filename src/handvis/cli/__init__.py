@@ -126,6 +126,12 @@ def _load(verb: str):
 
 
 def build_parser(verbs: list[str] | None = None) -> argparse.ArgumentParser:
+    """The top-level parser: the verbs with one line each.
+
+    A verb's own options come from ``_verb_parser``, which ``main`` uses whenever the command line
+    starts with a verb; so this parser does not build them, and `handvis --help` imports no verb's
+    dependencies (torch, the backbone registry).
+    """
     parser = argparse.ArgumentParser(prog="handvis", description="Per-joint hand visibility.",
                                      epilog="`handvis VERB --help` shows each verb's options and examples; "
                                             "start with `handvis demo`.")
@@ -133,18 +139,13 @@ def build_parser(verbs: list[str] | None = None) -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="verb", metavar="VERB")
     for verb in verbs if verbs is not None else VERBS:
         try:
-            help_text, add_arguments, run = _load(verb)
+            help_text, _, run = _load(verb)
         except ImportError as exc:  # a verb whose module or optional dependency is missing
             p = sub.add_parser(verb, help=f"(unavailable: {exc})")
             p.set_defaults(_run=_unavailable(verb, exc))
             continue
-        p = sub.add_parser(verb, help=help_text, description=help_text, epilog=_epilog(verb),
-                           formatter_class=HelpFormatter)
-        add_arguments(p)
-        if verb in THREADED_VERBS:
-            _add_threads_option(p)
-        _show_defaults(p)
-        p.set_defaults(_run=run)
+        sub.add_parser(verb, help=help_text, description=help_text, epilog=_epilog(verb),
+                       formatter_class=HelpFormatter).set_defaults(_run=run)
     return parser
 
 

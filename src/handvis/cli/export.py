@@ -4,8 +4,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from handvis.export import FORMATS, export_model
-
 HELP = "export a model to TorchScript, torch.export (.pt2) or ONNX, checked against the eager model"
 EXAMPLES = """  handvis export lite --format pt2 --out lite.pt2
   handvis export synth --format torchscript
@@ -13,6 +11,8 @@ EXAMPLES = """  handvis export lite --format pt2 --out lite.pt2
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from handvis.export import FORMATS  # noqa: PLC0415 (imports torch: only when this verb is used)
+
     p.add_argument("model", help="model name ('synth', 'wilor', ...) or folder")
     p.add_argument("--format", default="pt2", choices=FORMATS, help="pt2 (torch.export; default), torchscript (deprecated by PyTorch), onnx")
     p.add_argument("--out", default=None, help="output file (default: <model>.<ext> in the current folder)")
@@ -20,6 +20,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from handvis.export import export_model  # noqa: PLC0415
     from handvis.models.net import load_model
 
     net = load_model(args.model, trust_checkpoint=args.trust_checkpoint)
