@@ -27,12 +27,10 @@ DEFAULT_IMAGES = ("panoptic/005880453_01_l.jpg", "panoptic/ex2_2.flv_000040_r.jp
 TILE = 240
 
 
-def landmarks_in_image(image: np.ndarray, box: np.ndarray, is_right: bool) -> np.ndarray:
-    """MediaPipe's 21 predicted joints of the hand in ``box``, in image pixels (21, 2)."""
-    import handvis
+def landmarks_in_image(backbone, image: np.ndarray, box: np.ndarray, is_right: bool) -> np.ndarray:
+    """MediaPipe's 21 predicted joints of the hand in ``box`` (``backbone``: lite's), in image pixels (21, 2)."""
     from handvis.crop import CROP_SIZE, crop_hands, crop_to_image, to_tensor
 
-    backbone = handvis.load_model("lite").backbone
     crops, windows = crop_hands(image, box[None], [is_right])
     with torch.inference_mode():
         _, heads = backbone.features_and_landmarks(to_tensor(crops))
@@ -77,6 +75,9 @@ def main(argv=None) -> int:
             for line in (root / "hands.jsonl").read_text().splitlines() if line.strip()}
     models = [m.strip() for m in args.models.split(",") if m.strip()]
     pipes = {m: HandVisibilityPipeline(model=m, detector=None, keypoints="none") for m in models}
+    import handvis
+
+    landmark_backbone = handvis.load_model("lite").backbone  # loaded once: the keypoints every panel shows
     pairs = []
     for name in [s.strip() for s in args.images.split(",") if s.strip()]:
         row = rows.get(f"images/{name}")
@@ -84,7 +85,7 @@ def main(argv=None) -> int:
             raise SystemExit(f"{root / 'hands.jsonl'}: no hand with image images/{name}")
         image = cv2.cvtColor(cv2.imread(str(root / row["image"])), cv2.COLOR_BGR2RGB)
         box, right = np.asarray(row["box_xyxy"], float), row.get("side") != "left"
-        keypoints = landmarks_in_image(image, box, right)
+        keypoints = landmarks_in_image(landmark_backbone, image, box, right)
         views = []
         for m, pipe in pipes.items():
             (hand,) = pipe.predict_boxes(image, box[None], [right])
