@@ -38,7 +38,8 @@ def test_hint_writer_fields_determinism_parallel_and_resume(tmp_path):
         if ext != "json":
             continue
         rec = json.loads(data)
-        assert set(rec) == {"keypoints", "bbox", "occlusion", "existence", "labels", "is_right"}
+        assert set(rec) == {"keypoints", "bbox", "occlusion", "existence", "labels", "is_right",
+                            "joints_3d", "K"}
         assert np.asarray(rec["keypoints"]).shape == (21, 2)
         assert len(rec["occlusion"]) == len(rec["existence"]) == len(rec["labels"]) == 21
         assert rec["is_right"] == (stem[-2:] == "_r")
@@ -50,6 +51,11 @@ def test_hint_writer_fields_determinism_parallel_and_resume(tmp_path):
         assert np.array_equal(target, labels == "visible")
         assert np.array_equal(ex == 0, labels == "outside")
         assert not np.any((labels == "outside") & (occ == 1))
+        # The 3D joints are the camera-frame hand whose projection is the 2D keypoints.
+        X, K = np.asarray(rec["joints_3d"]), np.asarray(rec["K"])
+        uvw = X @ K.T
+        assert np.all(X[:, 2] > 0)
+        np.testing.assert_allclose(uvw[:, :2] / uvw[:, 2:], rec["keypoints"], atol=0.05)
 
 
 def test_multiview_scene_parses_and_keypoints_are_projections(tmp_path):

@@ -58,7 +58,9 @@ def hint_record(sample: Sample) -> dict:
     """The HInt JSON of a sample: keypoints, bbox, occlusion (1 = occluded), existence (0 = out of frame).
 
     Joints outside the image get occlusion 0 and existence 0, so the HInt target
-    (existence > .5) & (occlusion < .5) equals ``sample.visibility``.
+    (existence > .5) & (occlusion < .5) equals ``sample.visibility``.  Beyond HInt's fields:
+    ``joints_3d`` (21, 3), the camera-frame joints in metres, and ``K``, the intrinsics, so that
+    a model can be trained on the true 3D hand (handvis reads them as the hand's depth).
     """
     labels = [str(x) for x in sample.labels]
     return {
@@ -68,6 +70,8 @@ def hint_record(sample: Sample) -> dict:
         "existence": [int(lab != "outside") for lab in labels],
         "labels": labels,
         "is_right": bool(sample.is_right),
+        "joints_3d": _round(sample.joints_3d, 5),
+        "K": _round(sample.K, 3),
     }
 
 
