@@ -324,3 +324,28 @@ def test_build_dataset_unknown_kind(tmp_path):
     from handvis.errors import ConfigError
     with pytest.raises(ConfigError, match="kind"):
         build_dataset("nope", tmp_path)
+
+
+def test_hint_depth_from_joints_3d(tmp_path):
+    """joints_3d + K (what `handvis synth` writes) become keypoints_3d: crop pixels, depth relative to the hand."""
+    sub = tmp_path / "TRAIN_synth_img"
+    sub.mkdir()
+    K = [[500.0, 0, 64], [0, 500.0, 64], [0, 0, 1]]
+    X = np.array([[0.01 * j, 0.0, 0.5 + 0.002 * j] for j in range(21)])   # farther towards the pinky
+    uv = X[:, :2] / X[:, 2:] * 500 + 64
+    ann = {"keypoints": uv.tolist(), "bbox": [40, 40, 110, 110], "occlusion": [0] * 21, "existence": [1] * 21}
+    for name, extra in (("a_r", {"joints_3d": X.tolist(), "K": K}), ("b_r", {}),
+                        ("c_r", {"joints_3d": X[:20].tolist(), "K": K})):
+        (sub / f"{name}.json").write_text(json.dumps({**ann, **extra}))
+        cv2.imwrite(str(sub / f"{name}.jpg"), np.full((128, 128, 3), 90, np.uint8))
+    ds = HIntDataset(tmp_path, ["TRAIN_synth_img"], warn=False)
+    assert ds.report.counts["TRAIN_synth_img"].get("joints_3d_ignored") == 1   # 20 joints: ignored, named
+    items = {it["meta"]["name"]: it for it in (ds[i] for i in range(len(ds)))}
+    kp3 = items["a_r"]["keypoints_3d"].numpy()
+    assert np.allclose(kp3[:, :2], items["a_r"]["keypoints"].numpy())
+    rel = X[:, 2] - X[:, 2].mean()
+    scale = kp3[20, 0] - kp3[0, 0]                                    # crop px per image px, times the 0.2 m x-span
+    image_span = uv[20, 0] - uv[0, 0]
+    assert np.allclose(kp3[:, 2], rel * 500 / X[:, 2].mean() * scale / image_span, rtol=1e-3, atol=1e-3)
+    assert np.all(np.diff(kp3[:, 2]) > 0)                             # larger = farther, as MediaPipe's z
+    assert torch.isnan(items["b_r"]["keypoints_3d"][:, 2]).all() and torch.isnan(items["c_r"]["keypoints_3d"][:, 2]).all()

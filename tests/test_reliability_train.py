@@ -191,6 +191,8 @@ def test_a_truncated_trainer_state_names_the_way_out(task, tmp_path):
     ("data.augment=strong", "data.augment"), ("model.head=mlp", "model.head"), ("model.dropout=1.5", "model.dropout"),
     ("model.backbone=resnet9", "model.backbone"), ("train.select_metric=loss", "train.select_metric"),
     ("data.num_workers=-1", "data.num_workers"), ("train.device=gpu", "train.device"),
+    ("data.landmarks=true", "data.landmarks"), ("data.landmark_noise=0.1", "data.landmark_noise"),
+    ("data.landmark_noise=0.1,-1", "data.landmark_noise"),
 ])
 def test_bad_config_values_are_one_line_errors_naming_the_field(override, field):
     with pytest.raises(ConfigError) as exc:

@@ -35,6 +35,12 @@ class DataConfig:
     augment: str = "hint"              # hint | coco | none
     augment_copies: int = 0            # augmented copies per training sample in the feature cache
     num_workers: int = 2
+    # Joint-token backbones only: build the *training* features on the dataset's true 3D joints
+    # ("true_3d", jittered by landmark_noise: xy and z std as fractions of the wrist-to-middle-knuckle
+    # length) instead of the landmark network's own ("predicted"). Validation and test stay on
+    # the predicted landmarks, the path a user's images take.
+    landmarks: str = "predicted"       # predicted | true_3d
+    landmark_noise: list[float] = field(default_factory=lambda: [0.12, 0.25])
 
 
 # The ``model`` section is the network's own ModelConfig (handvis.models.config); its
@@ -191,6 +197,7 @@ CACHE_DTYPES = ("float16", "bfloat16", "float32")
 SELECT_METRICS = ("mAP", "f1", "precision", "recall", "accuracy", "roc_auc", "pr_auc")
 DATA_KINDS = ("hint", "coco", "jsonl")
 AUGMENT_PRESETS = ("hint", "coco", "none")
+LANDMARK_SOURCES = ("predicted", "true_3d")
 HEAD_KINDS = ("gau", "no_gau", "kim", "joint")  # the keys of models.heads.HEADS (tests check; no torch import here)
 
 
@@ -229,6 +236,13 @@ def validate(cfg: ExperimentConfig, *, source: str = "<config>") -> None:
     number("data.augment_copies", d.augment_copies, 0)
     number("data.num_workers", d.num_workers, 0)
     number("data.min_bbox_side", d.min_bbox_side, 0)
+    need(d.landmarks in LANDMARK_SOURCES, "data.landmarks", f"one of {', '.join(LANDMARK_SOURCES)}", d.landmarks)
+    need(len(d.landmark_noise) == 2 and all(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0
+                                            for v in d.landmark_noise),
+         "data.landmark_noise", "two numbers >= 0 (xy and z noise)", d.landmark_noise)
+    if d.landmarks == "true_3d" and not t.cache:
+        raise ConfigError("true landmarks are built into the feature cache: needs train.cache: true", path=source,
+                          field="data.landmarks")
     need(m.head in HEAD_KINDS, "model.head", f"one of {', '.join(HEAD_KINDS)}", m.head)
     number("model.hidden_dim", m.hidden_dim, 1)
     number("model.dropout", m.dropout, 0, high=0.99)

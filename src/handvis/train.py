@@ -22,7 +22,7 @@ import math
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -335,11 +335,14 @@ def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, devic
     copies = cfg.data.augment_copies if split == "train" else 0
     base = build_datasets(cfg, split, augment=False)
     ids = base.sample_ids()
+    true_landmarks = split == "train" and cfg.data.landmarks == "true_3d"
     settings = ExtractSettings(
         backbone=cfg.model.backbone, weights_fingerprint=module_fingerprint(net.backbone),
         dataset=f"{cfg.data.kind}:{Path(cfg.data.root).resolve()}:{split}", sample_ids_sha=ids_sha(ids),
         crop={"size": 256, "expand": 1.25}, augment=cfg.data.augment if copies else "none", copies=copies,
-        seed=init_seed(cfg), dtype=cfg.train.cache_dtype)
+        seed=init_seed(cfg), dtype=cfg.train.cache_dtype,
+        landmarks={"source": "true_3d", "noise": list(cfg.data.landmark_noise)} if true_landmarks else None)
+    batch_fn = true_landmark_features(net, cfg.data.landmark_noise, settings.seed, device) if true_landmarks else None
     if (folder / "manifest.json").exists():  # a complete cache is only read (it may be on read-only storage)
         try:
             return FeatureCache(folder, expect=settings)
@@ -356,7 +359,30 @@ def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, devic
     return extract_features(lambda x: net.features(x), dataset_for_copy, folder, settings, sample_ids=ids,
                             shard_size=shard_size, batch_size=min(cfg.train.batch_size, 64),
                             num_workers=cfg.data.num_workers,
-                            device=device, progress=progress)
+                            device=device, progress=progress, batch_fn=batch_fn)
+
+
+def true_landmark_features(net, noise: Sequence[float], seed: int, device):
+    """batch -> features built on the batch's true 3D joints, jittered (see ``data.landmarks``).
+
+    Why: on renders the landmark network's own joints are far off (median 0.45 of the
+    wrist-to-middle-knuckle length on the lite renders, 0.12-0.28 on real hands it finds), so a
+    head trained on them learns that geometry says little and leans on per-joint priors.  On
+    the true joints plus noise of the size of the network's error on real hands, it learns to
+    read the geometry that real images give it.
+    """
+    from .models.joint_tokens import jitter_landmarks
+
+    backbone = net.backbone
+    if not getattr(backbone, "accepts_landmarks", False):
+        raise ConfigError(f"data.landmarks: true_3d needs a joint-token backbone (mediapipe_joints), not "
+                          f"{type(backbone).__name__}", field="data.landmarks")
+
+    def features(batch: dict) -> torch.Tensor:
+        points = jitter_landmarks(batch["keypoints_3d"], batch["ids"], xy=noise[0], z=noise[1], seed=seed)
+        return backbone.features_and_landmarks(batch["image"].to(device), landmarks=points.to(device))[0]
+
+    return features
 
 
 def run_training(cfg: ExperimentConfig, *, seed: int | None = None, progress: bool = True,

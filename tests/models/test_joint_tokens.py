@@ -117,3 +117,35 @@ def test_integral_image_padding_equals_the_box_filter():
     box = F.avg_pool2d(mask, 15, stride=1, padding=7, count_include_pad=False)
     want = F.grid_sample(box, uv[:, :, None], mode="bilinear", padding_mode="zeros", align_corners=False)
     assert torch.allclose(JT.border_padding(img, uv), want.reshape(2, 21), atol=1e-5)
+
+
+def test_given_landmarks_replace_the_networks_own(backbone):
+    """Tokens built on given crop-pixel joints sit where those joints are; NaN rows keep the network's."""
+    x = C.to_tensor(np.random.default_rng(1).integers(0, 255, (2, 256, 256, 3), dtype=np.uint8))
+    rng = np.random.default_rng(2)
+    given = torch.tensor(np.concatenate([rng.uniform(40, 210, (2, 21, 2)), rng.normal(0, 20, (2, 21, 1))], -1),
+                         dtype=torch.float32)
+    given[1] = float("nan")
+    with torch.no_grad():
+        own, _ = backbone.features_and_landmarks(x)
+        t, heads = backbone.features_and_landmarks(x, landmarks=given)
+    uv = t[0, X_COL:X_COL + 2, :, 0].T                                    # (21, 2): 224-px landmarks / 112 - 1
+    at_224 = (given[0, :, :2] + 0.5) * 224 / 256 - 0.5                     # crop pixel centres -> network input's
+    assert torch.allclose(uv, at_224 / 112 - 1, atol=1e-5)
+    assert torch.allclose(heads["landmarks"][0, :, 2] * JT.Z_SCALE, given[0, :, 2] * 224 / 256, atol=1e-4)
+    assert torch.equal(t[1], own[1])
+    assert not torch.allclose(t[0], own[0])
+
+
+def test_jitter_is_per_sample_and_sized_by_the_hand():
+    pts = torch.zeros(2, 21, 3)
+    pts[:, 9, 1] = torch.tensor([100.0, 10.0])                           # hand scales 100 and 10 px
+    a = JT.jitter_landmarks(pts, ["a", "b"], xy=0.1, z=0.3, seed=0)
+    b = JT.jitter_landmarks(pts[[1, 0]], ["b", "a"], xy=0.1, z=0.3, seed=0)
+    assert torch.equal(a, b[[1, 0]])                                      # batching does not change a sample's noise
+    d = a - pts
+    assert 5 < d[0, :, :2].std() < 20 and 15 < d[0, :, 2].std() < 45      # about 0.1 and 0.3 of 100 px
+    assert d[1].abs().max() < d[0].abs().max()
+    assert not torch.equal(a, JT.jitter_landmarks(pts, ["a", "b"], xy=0.1, z=0.3, seed=1))
+    nan = JT.jitter_landmarks(torch.full((1, 21, 3), float("nan")), ["c"], xy=0.1, z=0.3)
+    assert torch.isnan(nan).all()

@@ -49,7 +49,8 @@ def stable_id(subset: str, name: str) -> str:
 
 @dataclass
 class HandRecord:
-    """One annotated hand. Arrays: box (4,) xyxy, target/mask/presence (21,), keypoints (21, 2) or None."""
+    """One annotated hand. Arrays: box (4,) xyxy, target/mask/presence (21,), keypoints (21, 2) or None,
+    depth (21,) image pixels relative to the hand (larger = farther) or None."""
 
     image_path: str
     box: np.ndarray
@@ -62,6 +63,7 @@ class HandRecord:
     name: str
     source: str
     id: str = ""
+    depth: np.ndarray | None = None
 
     def __post_init__(self):
         if not self.id:
@@ -245,10 +247,18 @@ class HandCropDataset(Dataset):
             kp = image_to_crop(rec.keypoints, window).astype(np.float32)
         else:
             kp = None
+        depth = None
+        if kp is not None and rec.depth is not None:
+            depth = rec.depth * (window.size / window.side)  # image pixels -> crop pixels
         if rng is not None:
+            before = kp
             crop, kp = augment_crop(crop, rng, self.augment, kp)
+            if depth is not None:  # rotations and flips keep depth; a zoom scales it like x and y
+                depth = depth * _spread(kp) / max(_spread(before), 1e-9)
         if kp is None:
             kp = np.full((NUM_JOINTS, 2), np.nan, np.float32)
+        # (21, 3) crop pixels, z = depth relative to the hand (NaN where the source has none)
+        kp3 = np.concatenate([kp, np.full((NUM_JOINTS, 1), np.nan) if depth is None else depth[:, None]], 1)
         img = to_tensor(crop)[0] if self.normalize else torch.from_numpy(np.ascontiguousarray(crop))
         return {
             "image": img,
@@ -256,12 +266,19 @@ class HandCropDataset(Dataset):
             "mask": torch.from_numpy(rec.mask.astype(np.float32)),
             "presence": torch.from_numpy(rec.presence.astype(np.float32)),
             "keypoints": torch.from_numpy(np.asarray(kp, np.float32)),
+            "keypoints_3d": torch.from_numpy(np.asarray(kp3, np.float32)),
             "meta": {
                 "id": rec.id, "subset": rec.subset, "index": int(index), "name": rec.name,
                 "image": rec.image_path, "source": rec.source, "is_right": bool(rec.is_right),
                 "box": [float(v) for v in rec.box],
             },
         }
+
+
+def _spread(points: np.ndarray) -> float:
+    """RMS distance of (21, 2) points from their mean: what a zoom scales and a rotation keeps."""
+    p = np.asarray(points, np.float64)
+    return float(np.sqrt(((p - p.mean(0)) ** 2).sum(1).mean()))
 
 
 class SkipUnreadable(Dataset):

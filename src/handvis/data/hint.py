@@ -8,7 +8,10 @@ One JSON per hand, either a dict or a list whose first element is used:
 - ``bbox``: xyxy, flat ``[x0, y0, x1, y1]`` or nested ``[[...]]``, with x1 > x0 and y1 > y0;
 - ``keypoints``: 21 x 2 image pixels (optional here; used for drawing);
 - ``occlusion``: 21 values, 1 = occluded;
-- ``existence``: 21 values, 0 = outside the image.
+- ``existence``: 21 values, 0 = outside the image;
+- ``joints_3d`` (21 x 3, camera frame) with ``K`` (3 x 3): optional (``handvis synth`` writes
+  them); read as each joint's depth relative to the hand (:func:`joint_depth_px`), which
+  ``data.landmarks: true_3d`` trains on.
 
 Labels as in the published recipe: ``target = (existence > .5) & (occlusion < .5)``,
 ``mask`` = all ones (out of frame counts as not visible), ``presence = existence > .5``.
@@ -72,12 +75,36 @@ def _per_joint(ann: dict, key: str, default: float, path: str, notes: list[str])
     return arr
 
 
+def joint_depth_px(joints_3d: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(21, 3) camera-frame joints and (3, 3) intrinsics -> (21,) depth in image pixels.
+
+    Each joint's depth behind the hand's mean depth, at the scale of the image's x and y
+    (weak perspective: metres times focal length over mean depth), larger = farther, the
+    convention of MediaPipe's landmark z.
+    """
+    z = joints_3d[:, 2]
+    focal = 0.5 * (K[0, 0] + K[1, 1])
+    return (z - z.mean()) * focal / z.mean()
+
+
+def _depth(ann: dict, path: str, notes: list[str]) -> np.ndarray | None:
+    if ann.get("joints_3d") is None or ann.get("K") is None:
+        return None
+    X = float_array(ann["joints_3d"], None, path=path, field_name="joints_3d")
+    K = float_array(ann["K"], None, path=path, field_name="K")
+    if X.shape != (NUM_JOINTS, 3) or K.shape != (3, 3) or np.any(X[:, 2] <= 0) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        notes.append("joints_3d_ignored")
+        return None
+    return joint_depth_px(X, K)
+
+
 def parse_hint_annotation(text: str | bytes, path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray,
-                                                                  np.ndarray | None, list[str]]:
+                                                                  np.ndarray | None, list[str], np.ndarray | None]:
     """Parse one HInt JSON.
 
     Returns box (4,) xyxy, occlusion (21,), existence (21,), keypoints (21, 2) or None,
-    and notes (labels that fell back to defaults). Raises AnnotationError naming path and field.
+    notes (labels that fell back to defaults) and depth (21,) image pixels or None (see
+    :func:`joint_depth_px`). Raises AnnotationError naming path and field.
     """
     try:
         ann: Any = json.loads(text)
@@ -104,7 +131,8 @@ def parse_hint_annotation(text: str | bytes, path: str) -> tuple[np.ndarray, np.
             keypoints = kp.reshape(NUM_JOINTS, 2)
         else:
             notes.append("keypoints_ignored")
-    return box, occlusion, existence, keypoints, notes
+    depth = _depth(ann, path, notes) if keypoints is not None else None
+    return box, occlusion, existence, keypoints, notes, depth
 
 
 def label_problem(occlusion: np.ndarray, existence: np.ndarray) -> str:
@@ -136,7 +164,7 @@ def scan_hint_subset(root: Path, subset: str, *, min_bbox_side: float = MIN_BBOX
             report.add(subset, "missing_image", path, f"no {base}.jpg")
             continue
         try:
-            box, occlusion, existence, keypoints, notes = parse_hint_annotation(path.read_bytes(), str(path))
+            box, occlusion, existence, keypoints, notes, depth = parse_hint_annotation(path.read_bytes(), str(path))
         except AnnotationError as e:
             if strict:
                 raise
@@ -159,7 +187,8 @@ def scan_hint_subset(root: Path, subset: str, *, min_bbox_side: float = MIN_BBOX
             target=(present & (occlusion < 0.5)).astype(np.float32),
             mask=np.ones(NUM_JOINTS, np.float32), presence=present.astype(np.float32),
             keypoints=None if keypoints is None else keypoints.astype(np.float32),
-            subset=subset, name=base, source=str(path)))
+            subset=subset, name=base, source=str(path),
+            depth=None if depth is None else depth.astype(np.float32)))
         report.add(subset, "kept")
     return records, report
 

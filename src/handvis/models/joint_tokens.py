@@ -23,6 +23,8 @@ frozen: there is nothing here to train.
 """
 from __future__ import annotations
 
+import zlib
+
 import torch
 import torch.nn.functional as F
 
@@ -82,6 +84,23 @@ def joint_tokens(img: torch.Tensor, heads: dict[str, torch.Tensor], maps: dict[s
     return torch.cat(parts, 1)                                         # (B, C, 21, 1)
 
 
+def jitter_landmarks(points: torch.Tensor, ids: list[str], *, xy: float, z: float, seed: int = 0) -> torch.Tensor:
+    """True joints plus the error of a landmark network: (B, 21, 3) -> (B, 21, 3).
+
+    Independent Gaussian noise per joint, with std ``xy`` (x and y) and ``z`` (depth) times the
+    hand's wrist-to-middle-knuckle length in the image.  Each sample's noise is drawn from its
+    own generator, seeded by its id and ``seed``, so a cache is the same however it is batched
+    or sharded.  Rows with NaN (no 3D joints) stay NaN.
+    """
+    out = points.detach().cpu().double().clone()
+    scale = (out[:, 9, :2] - out[:, 0, :2]).norm(dim=-1)                      # (B,)
+    std = torch.tensor([xy, xy, z], dtype=torch.float64)
+    for i, name in enumerate(ids):
+        g = torch.Generator().manual_seed(zlib.crc32(f"{seed}:{name}".encode()))
+        out[i] += torch.randn((NUM_JOINTS, 3), generator=g, dtype=torch.float64) * std * scale[i]
+    return out.to(points.dtype)
+
+
 def border_padding(img: torch.Tensor, uv: torch.Tensor, radius: int = 7) -> torch.Tensor:
     """How much black padding surrounds each joint: img (B, 3, H, W) in [0, 1], uv (B, J, 2) in [-1, 1].
 
@@ -118,4 +137,4 @@ def border_padding(img: torch.Tensor, uv: torch.Tensor, radius: int = 7) -> torc
     return torch.where((uv.abs() > 1).any(-1), torch.ones_like(out), out)
 
 
-__all__ = ["joint_tokens", "border_padding", "token_channels", "TAPS"]
+__all__ = ["joint_tokens", "border_padding", "jitter_landmarks", "token_channels", "TAPS"]

@@ -15,7 +15,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from handvis.models.joint_tokens import TAPS, joint_tokens, token_channels
+from handvis.models.joint_tokens import TAPS, Z_SCALE, joint_tokens, token_channels
 from handvis.models.backbones.registry import UNIT_MEAN, UNIT_STD, Backbone, check_crop, register_backbone
 
 INPUT_SIZE = (224, 224)
@@ -46,6 +46,17 @@ class _MediaPipeInput(Backbone):
         return self.normalise(x).clamp(0.0, 1.0)
 
 
+def replace_landmarks(predicted: torch.Tensor, crop_points: torch.Tensor, crop_size: int) -> torch.Tensor:
+    """Given crop-pixel joints (B, 21, 3) -> MediaPipe's landmark convention (224-px units, its z
+    scale), row by row where they are finite; the ``predicted`` landmarks elsewhere."""
+    k = INPUT_SIZE[0] / crop_size
+    xy = (crop_points[..., :2] + 0.5) * k - 0.5              # pixel centres, as the bilinear resize maps them
+    z = crop_points[..., 2:] * k / Z_SCALE                    # joint_tokens multiplies z back by Z_SCALE
+    given = torch.cat([xy, z], -1).to(predicted.dtype)
+    ok = torch.isfinite(given).all(-1).all(-1)[:, None, None]
+    return torch.where(ok, given, predicted)
+
+
 class MediaPipeHandWrapper(_MediaPipeInput):
     """Crops (B, 3, 256, 256) in 0..255 -> MediaPipe hand model -> (B, 1152, 7, 7)."""
 
@@ -64,6 +75,8 @@ class MediaPipeHandWrapper(_MediaPipeInput):
 class MediaPipeJointTokens(_MediaPipeInput):
     """Crops (B, 3, 256, 256) in 0..255 -> (B, C, 21, 1) per-joint tokens (handvis.models.joint_tokens)."""
 
+    accepts_landmarks = True  # features_and_landmarks(x, landmarks=...) builds tokens on given joints
+
     def __init__(self, model: nn.Module, local: bool = True):
         super().__init__(model)
         self.local = bool(local)
@@ -76,10 +89,18 @@ class MediaPipeJointTokens(_MediaPipeInput):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.features_and_landmarks(x)[0]
 
-    def features_and_landmarks(self, x: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Crops -> (tokens (B, C, 21, 1), MediaPipe's heads) from one network pass."""
+    def features_and_landmarks(self, x: torch.Tensor, landmarks: torch.Tensor | None = None
+                               ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Crops -> (tokens (B, C, 21, 1), MediaPipe's heads) from one network pass.
+
+        ``landmarks`` (B, 21, 3), crop pixels with z the depth relative to the hand (the
+        dataset's ``keypoints_3d``; NaN rows are ignored): build the tokens on these instead of
+        the network's own landmarks (training on the true hand, see ``data.landmarks``).
+        """
         img = self.network_input(x)
         heads, maps = self.model.forward_taps(img, TAPS if self.local else ())
+        if landmarks is not None:
+            heads = {**heads, "landmarks": replace_landmarks(heads["landmarks"], landmarks, x.shape[-1])}
         return joint_tokens(img, heads, maps, self.local), heads
 
 
