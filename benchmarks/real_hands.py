@@ -3,9 +3,10 @@
     python benchmarks/real_hands.py [--models lite,synth] [--shared ../shared/data] [--cache .cache/real_hands]
                                     [--frames 96] [--threads 1]
 
-Rows: each model given, and two baselines that carry no per-joint information: a constant
-("all visible") and MediaPipe's per-hand score (its hand flag on the crop, the same for
-every joint of a hand).
+Rows: each model given; the ray-cast geometry alone (1 - ``occlusion_geometry.hidden_score``
+on the landmark network's 3D joints, nothing learned); and two baselines that carry no
+per-joint information: a constant ("all visible") and MediaPipe's per-hand score (its hand
+flag on the crop, the same for every joint of a hand).
 
 1. ``real-hands/hands.jsonl`` (labelled COCO-WholeBody hands): mAP, within-hand ROC-AUC
    (mean over hands whose labelled joints have both classes; their number is printed),
@@ -50,6 +51,8 @@ OFFSETS = (0, 0, 4, 0)
 
 def load_scorers(names: list[str]):
     """name -> f(image_rgb, boxes (N, 4), is_right (N,)) -> (N, 21) visibility."""
+    import torch
+
     import handvis
     from handvis import crop as C
     from handvis.models.mediapipe_hand import crop_to_input, load_mediapipe_hand_backbone
@@ -62,12 +65,20 @@ def load_scorers(names: list[str]):
 
     def hand_flag(img, boxes, right):
         crops, _ = C.crop_hands(img, boxes, right)
-        import torch
-
         with torch.no_grad():
             flag = mp(crop_to_input(crops), return_landmarks=True)[1]["hand_flag"].numpy()
         return np.repeat(flag[:, None], 21, axis=1)
 
+    def geometry(img, boxes, right):
+        from handvis.models import occlusion_geometry as geo
+        from handvis.models.joint_tokens import Z_SCALE
+
+        crops, _ = C.crop_hands(img, boxes, right)
+        with torch.no_grad():
+            lm = mp(crop_to_input(crops), return_landmarks=True)[1]["landmarks"].float()
+        return 1 - geo.hidden_score(torch.cat([lm[..., :2], lm[..., 2:] * Z_SCALE], -1)).numpy()
+
+    scorers["geometry only (ray cast)"] = geometry
     scorers["MediaPipe hand score"] = hand_flag
     scorers["constant (all visible)"] = lambda img, boxes, right: np.ones((len(boxes), 21))
     return scorers

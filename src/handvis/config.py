@@ -37,9 +37,9 @@ class DataConfig:
     num_workers: int = 2
     # Joint-token backbones only: build the *training* features on the dataset's true 3D joints
     # ("true_3d", jittered by landmark_noise: xy and z std as fractions of the wrist-to-middle-knuckle
-    # length) instead of the landmark network's own ("predicted"). Validation and test stay on
-    # the predicted landmarks, the path a user's images take.
-    landmarks: str = "predicted"       # predicted | true_3d
+    # length) instead of the landmark network's own ("predicted"), or each training hand once on
+    # each ("both"). Validation and test stay on the predicted landmarks, the path a user's images take.
+    landmarks: str = "predicted"       # predicted | true_3d | both
     landmark_noise: list[float] = field(default_factory=lambda: [0.12, 0.25])
 
 
@@ -197,7 +197,7 @@ CACHE_DTYPES = ("float16", "bfloat16", "float32")
 SELECT_METRICS = ("mAP", "f1", "precision", "recall", "accuracy", "roc_auc", "pr_auc")
 DATA_KINDS = ("hint", "coco", "jsonl")
 AUGMENT_PRESETS = ("hint", "coco", "none")
-LANDMARK_SOURCES = ("predicted", "true_3d")
+LANDMARK_SOURCES = ("predicted", "true_3d", "both")
 HEAD_KINDS = ("gau", "no_gau", "kim", "joint")  # the keys of models.heads.HEADS (tests check; no torch import here)
 
 
@@ -240,7 +240,7 @@ def validate(cfg: ExperimentConfig, *, source: str = "<config>") -> None:
     need(len(d.landmark_noise) == 2 and all(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0
                                             for v in d.landmark_noise),
          "data.landmark_noise", "two numbers >= 0 (xy and z noise)", d.landmark_noise)
-    if d.landmarks == "true_3d" and not t.cache:
+    if d.landmarks != "predicted" and not t.cache:
         raise ConfigError("true landmarks are built into the feature cache: needs train.cache: true", path=source,
                           field="data.landmarks")
     need(m.head in HEAD_KINDS, "model.head", f"one of {', '.join(HEAD_KINDS)}", m.head)

@@ -129,7 +129,7 @@ def extract_features(
     num_workers: int = 0,
     device: str | torch.device = "cpu",
     progress: bool = True,
-    batch_fn: Callable[[dict[str, Any]], torch.Tensor] | None = None,
+    batch_fn: Callable[[dict[str, Any], int], torch.Tensor] | None = None,
 ) -> "FeatureCache":
     """Compute and store features for ``1 + settings.copies`` passes over a dataset; resumable.
 
@@ -138,7 +138,7 @@ def extract_features(
         dataset_for_copy: copy index -> dataset; copy 0 is un-augmented, copy k > 0 is augmented
             with a seed derived from (settings.seed, k) so a resumed run reproduces the same copies.
         sample_ids: the stable ids of the dataset's samples, in order.
-        batch_fn: instead of ``backbone_fn``, features from the whole collated batch (for
+        batch_fn: instead of ``backbone_fn``, ``(collated batch, copy index) -> features`` (for
             features that need more than the crops, e.g. the true landmarks).
     """
     folder = Path(folder)
@@ -179,7 +179,7 @@ def extract_features(
                 if not batch["ids"]:
                     continue
                 with torch.inference_mode():
-                    f = batch_fn(batch) if batch_fn is not None else backbone_fn(batch["image"].to(device))
+                    f = batch_fn(batch, copy) if batch_fn is not None else backbone_fn(batch["image"].to(device))
                 feats.append(_to_storage(f.float().cpu(), settings.dtype))
                 for key in ("target", "mask", "presence"):
                     labels[key].append(batch[key].numpy().astype(np.float32))

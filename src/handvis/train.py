@@ -332,17 +332,22 @@ def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, devic
     """Extract (or reuse) the feature cache of one split. Training splits get ``augment_copies`` copies."""
     from .features import ExtractSettings, FeatureCache, extract_features, ids_sha, module_fingerprint
 
-    copies = cfg.data.augment_copies if split == "train" else 0
+    augmented = cfg.data.augment_copies if split == "train" else 0
+    source = cfg.data.landmarks if split == "train" else "predicted"
+    # "both": one more copy of every training hand, unaugmented, on its true joints (the last copy)
+    copies = augmented + (source == "both")
     base = build_datasets(cfg, split, augment=False)
     ids = base.sample_ids()
-    true_landmarks = split == "train" and cfg.data.landmarks == "true_3d"
     settings = ExtractSettings(
         backbone=cfg.model.backbone, weights_fingerprint=module_fingerprint(net.backbone),
         dataset=f"{cfg.data.kind}:{Path(cfg.data.root).resolve()}:{split}", sample_ids_sha=ids_sha(ids),
-        crop={"size": 256, "expand": 1.25}, augment=cfg.data.augment if copies else "none", copies=copies,
+        crop={"size": 256, "expand": 1.25}, augment=cfg.data.augment if augmented else "none", copies=copies,
         seed=init_seed(cfg), dtype=cfg.train.cache_dtype,
-        landmarks={"source": "true_3d", "noise": list(cfg.data.landmark_noise)} if true_landmarks else None)
-    batch_fn = true_landmark_features(net, cfg.data.landmark_noise, settings.seed, device) if true_landmarks else None
+        landmarks=None if source == "predicted" else {"source": source, "noise": list(cfg.data.landmark_noise)})
+    batch_fn = None
+    if source != "predicted":
+        batch_fn = true_landmark_features(net, cfg.data.landmark_noise, settings.seed, device,
+                                          first_copy=0 if source == "true_3d" else copies)
     if (folder / "manifest.json").exists():  # a complete cache is only read (it may be on read-only storage)
         try:
             return FeatureCache(folder, expect=settings)
@@ -354,7 +359,9 @@ def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, devic
         remove_stale_temps(folder)  # shards of a killed extraction that never got their final name
 
     def dataset_for_copy(k: int):
-        return base if k == 0 else build_datasets(cfg, split, augment=True, copy=k, seed=settings.seed)
+        if k == 0 or k > augmented:  # the clean pass, and the true-landmark copy of "both"
+            return base
+        return build_datasets(cfg, split, augment=True, copy=k, seed=settings.seed)
 
     return extract_features(lambda x: net.features(x), dataset_for_copy, folder, settings, sample_ids=ids,
                             shard_size=shard_size, batch_size=min(cfg.train.batch_size, 64),
@@ -362,8 +369,9 @@ def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, devic
                             device=device, progress=progress, batch_fn=batch_fn)
 
 
-def true_landmark_features(net, noise: Sequence[float], seed: int, device):
-    """batch -> features built on the batch's true 3D joints, jittered (see ``data.landmarks``).
+def true_landmark_features(net, noise: Sequence[float], seed: int, device, *, first_copy: int = 0):
+    """(batch, copy) -> features built on the batch's true 3D joints, jittered (see ``data.landmarks``),
+    for copies from ``first_copy`` on; the earlier copies get the backbone's own features.
 
     Why: on renders the landmark network's own joints are far off (median 0.45 of the
     wrist-to-middle-knuckle length on the lite renders, 0.12-0.28 on real hands it finds), so a
@@ -378,7 +386,9 @@ def true_landmark_features(net, noise: Sequence[float], seed: int, device):
         raise ConfigError(f"data.landmarks: true_3d needs a joint-token backbone (mediapipe_joints), not "
                           f"{type(backbone).__name__}", field="data.landmarks")
 
-    def features(batch: dict) -> torch.Tensor:
+    def features(batch: dict, copy: int) -> torch.Tensor:
+        if copy < first_copy:
+            return net.features(batch["image"])
         points = jitter_landmarks(batch["keypoints_3d"], batch["ids"], xy=noise[0], z=noise[1], seed=seed)
         return backbone.features_and_landmarks(batch["image"].to(device), landmarks=points.to(device))[0]
 

@@ -149,3 +149,31 @@ def test_jitter_is_per_sample_and_sized_by_the_hand():
     assert not torch.equal(a, JT.jitter_landmarks(pts, ["a", "b"], xy=0.1, z=0.3, seed=1))
     nan = JT.jitter_landmarks(torch.full((1, 21, 3), float("nan")), ["c"], xy=0.1, z=0.3)
     assert torch.isnan(nan).all()
+
+
+def test_training_cache_of_both_holds_each_hand_on_predicted_and_on_true_joints(tmp_path):
+    """data.landmarks=both: copy 0 = the backbone's own tokens (as a plain cache), copy 1 = tokens on the truth."""
+    from handvis.config import load_config
+    from handvis.synth.writer import write_hint_dataset
+    from handvis.train import build_net, prepare_cache
+
+    write_hint_dataset(tmp_path / "data", 10, seed=4, val_frac=0.0, test_frac=0.0)
+    common = [f"data.root={tmp_path / 'data'}", "data.train_subsets=TRAIN_synth_img", "data.num_workers=0"]
+    net = build_net(load_config("lite", common)).eval()
+    plain = prepare_cache(net, load_config("lite", common), "train", tmp_path / "plain", device="cpu", progress=False)
+    both = prepare_cache(net, load_config("lite", common + ["data.landmarks=both"]), "train", tmp_path / "both",
+                         device="cpu", progress=False)
+    n = len(plain)
+    assert len(both) == 2 * n and list(both.copy) == [0] * n + [1] * n and list(both.ids[n:]) == list(plain.ids)
+    a, b = both.load_all()[..., 0], plain.load_all()[..., 0]
+    assert torch.equal(a[:n], b)
+    # The true copy's joints sit (within the jitter) where the renderer put them; the network's do not.
+    from handvis.train import build_datasets
+
+    ds = build_datasets(load_config("lite", common), "train", augment=False)
+    gt = torch.stack([ds[i]["keypoints"] for i in range(n)])                 # crop pixels
+    uv = lambda t: (t[:, X_COL:X_COL + 2].transpose(1, 2) + 1) * 112 * 256 / 224  # noqa: E731  (approx. crop px)
+    scale = (gt[:, 9] - gt[:, 0]).norm(dim=-1)[:, None]
+    err_true = ((uv(a[n:]) - gt).norm(dim=-1) / scale).median()
+    err_pred = ((uv(a[:n]) - gt).norm(dim=-1) / scale).median()
+    assert err_true < 0.25 and err_true < 0.5 * err_pred, (err_true, err_pred)
