@@ -346,6 +346,7 @@ def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, devic
         landmarks=None if source == "predicted" else {"source": source, "noise": list(cfg.data.landmark_noise)})
     batch_fn = None
     if source != "predicted":
+        check_true_joints(base, cfg.data.root)
         batch_fn = true_landmark_features(net, cfg.data.landmark_noise, settings.seed, device,
                                           first_copy=0 if source == "true_3d" else copies)
     if (folder / "manifest.json").exists():  # a complete cache is only read (it may be on read-only storage)
@@ -367,6 +368,22 @@ def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, devic
                             shard_size=shard_size, batch_size=min(cfg.train.batch_size, 64),
                             num_workers=cfg.data.num_workers,
                             device=device, progress=progress, batch_fn=batch_fn)
+
+
+def check_true_joints(dataset, root) -> None:
+    """Refuse true-landmark training on a dataset without 3D joints (it would silently train on the
+    predicted ones twice); warn when only some hands have them."""
+    records = getattr(dataset, "records", [])
+    have = sum(getattr(r, "depth", None) is not None for r in records)
+    if have == 0:
+        raise ConfigError(f"needs 3D joints (joints_3d and K in each annotation, which `handvis synth` writes); "
+                          f"none of the {len(records)} training hands under {root} has them: re-render, or set "
+                          "data.landmarks=predicted", field="data.landmarks")
+    if have < len(records):
+        import warnings
+
+        warnings.warn(f"data.landmarks: {len(records) - have} of {len(records)} training hands have no 3D joints; "
+                      "their true-landmark copy uses the predicted landmarks", stacklevel=2)
 
 
 def true_landmark_features(net, noise: Sequence[float], seed: int, device, *, first_copy: int = 0):

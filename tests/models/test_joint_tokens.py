@@ -177,3 +177,24 @@ def test_training_cache_of_both_holds_each_hand_on_predicted_and_on_true_joints(
     err_true = ((uv(a[n:]) - gt).norm(dim=-1) / scale).median()
     err_pred = ((uv(a[:n]) - gt).norm(dim=-1) / scale).median()
     assert err_true < 0.25 and err_true < 0.5 * err_pred, (err_true, err_pred)
+
+
+def test_true_landmarks_on_data_without_3d_joints_is_refused(tmp_path):
+    """Renders written before joints_3d existed would train on the predicted landmarks twice: say so."""
+    import json
+
+    from handvis.config import load_config
+    from handvis.errors import ConfigError
+    from handvis.synth.writer import write_hint_dataset
+    from handvis.train import build_net, prepare_cache
+
+    write_hint_dataset(tmp_path / "data", 4, seed=5, val_frac=0.0, test_frac=0.0)
+    for f in (tmp_path / "data" / "TRAIN_synth_img").glob("*.json"):
+        rec = json.loads(f.read_text())
+        del rec["joints_3d"], rec["K"]
+        f.write_text(json.dumps(rec))
+    cfg = load_config("lite", [f"data.root={tmp_path / 'data'}", "data.train_subsets=TRAIN_synth_img",
+                               "data.num_workers=0", "data.landmarks=both"])
+    with pytest.raises(ConfigError, match="joints_3d") as exc:
+        prepare_cache(build_net(cfg), cfg, "train", tmp_path / "cache", device="cpu", progress=False)
+    assert exc.value.field == "data.landmarks" and not (tmp_path / "cache").exists()

@@ -2,10 +2,14 @@
 # shipped in the package), frozen, read out as one token per joint (local features at the predicted
 # joint + self-occlusion geometry ray cast through a hand volume on its 3D landmarks), and a small
 # joint-token head with the GAU across joints, with a presence output.
+# Trained on both landmark sources: every training hand once on the landmark network's own joints
+# (what a user's image gives) and once on the render's true 3D joints plus noise the size of the
+# network's error on real hands (median 0.12-0.28 of the wrist-to-middle-knuckle length there), so
+# that the head learns to read the geometry, which on the renders' own landmarks (median error
+# 0.45) it could not.
 # Data (7,257 training hands: the 3,750 of the first render + 3,507 from a second seed; its VAL/TEST as before):
 #   handvis synth --out data/synth --n 5000 --seed 0 --val-frac 0.1 --test-frac 0.15
 #   handvis synth --out data/synth --n 3507 --seed 7 --val-frac 0 --test-frac 0 --name new   (TRAIN_new_img)
-# (on 3,750 hands alone, `data.train_subsets=[TRAIN_synth_img]`, the test mAP was 0.837 instead of 0.861)
 # Train: `handvis train lite`  (then `handvis evaluate runs/lite/seed0 --root data/synth --subsets TEST_synth_img`)
 name: lite
 out: runs/lite
@@ -28,6 +32,8 @@ data:
   augment: hint
   augment_copies: 0
   num_workers: 0
+  landmarks: both
+  landmark_noise: [0.15, 0.3]
 train:
   epochs: 60
   batch_size: 256
