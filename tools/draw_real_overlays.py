@@ -1,6 +1,6 @@
 """The README's before/after picture: real hands coloured by two models' visibility, side by side.
 
-    python tools/draw_real_overlays.py [--models lite,synth] [--shared ../shared/data]
+    python tools/draw_real_overlays.py [--models lite,synth] [--labels ...] [--shared ../shared/data]
                                        [--images panoptic/005880453_01_l.jpg,...] [--out docs/images/real_before_after.jpg]
 
 Each hand of ``real-hands/hands.jsonl`` whose image is named is drawn once per model, with the
@@ -64,6 +64,7 @@ def main(argv=None) -> int:
     ap.add_argument("--models", default="lite,synth", help="two (or more) model names or folders, left to right")
     ap.add_argument("--shared", type=Path, default=DEFAULT_SHARED, help="folder holding real-hands/")
     ap.add_argument("--images", default=",".join(DEFAULT_IMAGES), help="images (relative to real-hands/images)")
+    ap.add_argument("--labels", default=None, help="what to write under each model's tiles (default: --models)")
     ap.add_argument("--out", type=Path, default=HERE.parent / "docs" / "images" / "real_before_after.jpg")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -74,6 +75,9 @@ def main(argv=None) -> int:
     rows = {json.loads(line)["image"]: json.loads(line)
             for line in (root / "hands.jsonl").read_text().splitlines() if line.strip()}
     models = [m.strip() for m in args.models.split(",") if m.strip()]
+    labels = [x.strip() for x in args.labels.split(",")] if args.labels else models
+    if len(labels) != len(models):
+        raise SystemExit(f"--labels names {len(labels)} models, --models {len(models)}")
     pipes = {m: HandVisibilityPipeline(model=m, detector=None, keypoints="none") for m in models}
     import handvis
 
@@ -87,10 +91,10 @@ def main(argv=None) -> int:
         box, right = np.asarray(row["box_xyxy"], float), row.get("side") != "left"
         keypoints = landmarks_in_image(landmark_backbone, image, box, right)
         views = []
-        for m, pipe in pipes.items():
+        for (m, pipe), label in zip(pipes.items(), labels):
             (hand,) = pipe.predict_boxes(image, box[None], [right])
             hand.keypoints = keypoints
-            views.append(tile(image, hand, m))
+            views.append(tile(image, hand, label))
         pairs.append(np.concatenate(views, axis=1))
     rows_of_two = [np.concatenate(pairs[i:i + 2], axis=1) for i in range(0, len(pairs) - 1, 2)]
     picture = np.concatenate(rows_of_two or pairs, axis=0)

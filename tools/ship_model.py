@@ -70,11 +70,20 @@ def main() -> None:
         "trained_with": f"handvis train {args.name} (see tools/ship_model.py)",
         "data": {"generator": "handvis synth", "n": args.n, "seed": args.seed, "val_frac": args.val_frac,
                  "test_frac": args.test_frac, "size": 256},
+        "train_data": _run_data_section(Path(args.run)),
         "epoch": prov.get("epoch"), "best_val_mAP": prov.get("best_mAP"),
         "test_metrics": test,
     }
     write_json(ASSET / "config.json", config)
     print(json.dumps(test, indent=1))
+
+
+def _run_data_section(run: Path) -> dict:
+    """The run's training data settings (subsets, landmark source and noise), from its config.yaml."""
+    import yaml
+
+    data = (yaml.safe_load((run / "config.yaml").read_text()) or {}).get("data", {})
+    return {k: data[k] for k in ("train_subsets", "landmarks", "landmark_noise", "augment_copies") if k in data}
 
 
 if __name__ == "__main__":
