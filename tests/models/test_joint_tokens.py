@@ -160,7 +160,8 @@ def test_training_cache_of_both_holds_each_hand_on_predicted_and_on_true_joints(
     write_hint_dataset(tmp_path / "data", 10, seed=4, val_frac=0.0, test_frac=0.0)
     common = [f"data.root={tmp_path / 'data'}", "data.train_subsets=TRAIN_synth_img", "data.num_workers=0"]
     net = build_net(load_config("lite", common)).eval()
-    plain = prepare_cache(net, load_config("lite", common), "train", tmp_path / "plain", device="cpu", progress=False)
+    plain = prepare_cache(net, load_config("lite", common + ["data.landmarks=predicted"]), "train", tmp_path / "plain",
+                          device="cpu", progress=False)
     both = prepare_cache(net, load_config("lite", common + ["data.landmarks=both"]), "train", tmp_path / "both",
                          device="cpu", progress=False)
     n = len(plain)
