@@ -156,8 +156,10 @@ def test_two_rank_training_matches_one_process(world, mode):
         for key in ("train_loss", "val_loss", "val_mAP"):
             assert r2[key] == pytest.approx(r1[key], abs=1e-5), (key, r1, r2)
     w1, w2 = load_file(one / "last" / "model.safetensors"), load_file(two / "last" / "model.safetensors")
+    # atol 1e-4: where a gradient is ~0, Adam's normalised step turns the summation order's rounding
+    # into up to a few 1e-5 (seen with OMP_NUM_THREADS=1); a wrong loss scale moves every weight by ~lr.
     for k in w1:
-        torch.testing.assert_close(w2[k], w1[k], rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(w2[k], w1[k], rtol=1e-4, atol=1e-4)
     # One writer: the same files as one process, and no leftovers of a second one.
     assert cache_files(two).keys() == cache_files(one).keys()
     provenance = json.loads((two / "last" / "config.json").read_text())["provenance"]

@@ -22,7 +22,7 @@ import math
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
@@ -346,6 +346,8 @@ def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, devic
         landmarks=None if source == "predicted" else {"source": source, "noise": list(cfg.data.landmark_noise)})
     batch_fn = None
     if source != "predicted":
+        from .true_landmarks import check_true_joints, true_landmark_features
+
         check_true_joints(base, cfg.data.root)
         batch_fn = true_landmark_features(net, cfg.data.landmark_noise, settings.seed, device,
                                           first_copy=0 if source == "true_3d" else copies)
@@ -368,48 +370,6 @@ def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, devic
                             shard_size=shard_size, batch_size=min(cfg.train.batch_size, 64),
                             num_workers=cfg.data.num_workers,
                             device=device, progress=progress, batch_fn=batch_fn)
-
-
-def check_true_joints(dataset, root) -> None:
-    """Refuse true-landmark training on a dataset without 3D joints (it would silently train on the
-    predicted ones twice); warn when only some hands have them."""
-    records = getattr(dataset, "records", [])
-    have = sum(getattr(r, "depth", None) is not None for r in records)
-    if have == 0:
-        raise ConfigError(f"needs 3D joints (joints_3d and K in each annotation, which `handvis synth` writes); "
-                          f"none of the {len(records)} training hands under {root} has them: re-render, or set "
-                          "data.landmarks=predicted", field="data.landmarks")
-    if have < len(records):
-        import warnings
-
-        warnings.warn(f"data.landmarks: {len(records) - have} of {len(records)} training hands have no 3D joints; "
-                      "their true-landmark copy uses the predicted landmarks", stacklevel=2)
-
-
-def true_landmark_features(net, noise: Sequence[float], seed: int, device, *, first_copy: int = 0):
-    """(batch, copy) -> features built on the batch's true 3D joints, jittered (see ``data.landmarks``),
-    for copies from ``first_copy`` on; the earlier copies get the backbone's own features.
-
-    Why: on renders the landmark network's own joints are far off (median 0.45 of the
-    wrist-to-middle-knuckle length on the lite renders, 0.12-0.28 on real hands it finds), so a
-    head trained on them learns that geometry says little and leans on per-joint priors.  On
-    the true joints plus noise of the size of the network's error on real hands, it learns to
-    read the geometry that real images give it.
-    """
-    from .models.joint_tokens import jitter_landmarks
-
-    backbone = net.backbone
-    if not getattr(backbone, "accepts_landmarks", False):
-        raise ConfigError(f"data.landmarks: true_3d needs a joint-token backbone (mediapipe_joints), not "
-                          f"{type(backbone).__name__}", field="data.landmarks")
-
-    def features(batch: dict, copy: int) -> torch.Tensor:
-        if copy < first_copy:
-            return net.features(batch["image"])
-        points = jitter_landmarks(batch["keypoints_3d"], batch["ids"], xy=noise[0], z=noise[1], seed=seed)
-        return backbone.features_and_landmarks(batch["image"].to(device), landmarks=points.to(device))[0]
-
-    return features
 
 
 def run_training(cfg: ExperimentConfig, *, seed: int | None = None, progress: bool = True,
