@@ -335,11 +335,12 @@ def test_hint_depth_from_joints_3d(tmp_path):
     uv = X[:, :2] / X[:, 2:] * 500 + 64
     ann = {"keypoints": uv.tolist(), "bbox": [40, 40, 110, 110], "occlusion": [0] * 21, "existence": [1] * 21}
     for name, extra in (("a_r", {"joints_3d": X.tolist(), "K": K}), ("b_r", {}),
-                        ("c_r", {"joints_3d": X[:20].tolist(), "K": K})):
+                        ("c_r", {"joints_3d": X[:20].tolist(), "K": K}), ("d_r", {"joints_3d": "broken", "K": K})):
         (sub / f"{name}.json").write_text(json.dumps({**ann, **extra}))
         cv2.imwrite(str(sub / f"{name}.jpg"), np.full((128, 128, 3), 90, np.uint8))
     ds = HIntDataset(tmp_path, ["TRAIN_synth_img"], warn=False)
-    assert ds.report.counts["TRAIN_synth_img"].get("joints_3d_ignored") == 1   # 20 joints: ignored, named
+    counts = ds.report.counts["TRAIN_synth_img"]
+    assert counts.get("joints_3d_ignored") == 2 and counts["kept"] == 4   # 20 joints, or not numbers: depth dropped
     items = {it["meta"]["name"]: it for it in (ds[i] for i in range(len(ds)))}
     kp3 = items["a_r"]["keypoints_3d"].numpy()
     assert np.allclose(kp3[:, :2], items["a_r"]["keypoints"].numpy())
@@ -348,4 +349,5 @@ def test_hint_depth_from_joints_3d(tmp_path):
     image_span = uv[20, 0] - uv[0, 0]
     assert np.allclose(kp3[:, 2], rel * 500 / X[:, 2].mean() * scale / image_span, rtol=1e-3, atol=1e-3)
     assert np.all(np.diff(kp3[:, 2]) > 0)                             # larger = farther, as MediaPipe's z
-    assert torch.isnan(items["b_r"]["keypoints_3d"][:, 2]).all() and torch.isnan(items["c_r"]["keypoints_3d"][:, 2]).all()
+    for name in ("b_r", "c_r", "d_r"):
+        assert torch.isnan(items[name]["keypoints_3d"][:, 2]).all() and items[name]["target"].sum() == 21

@@ -90,8 +90,12 @@ def joint_depth_px(joints_3d: np.ndarray, K: np.ndarray) -> np.ndarray:
 def _depth(ann: dict, path: str, notes: list[str]) -> np.ndarray | None:
     if ann.get("joints_3d") is None or ann.get("K") is None:
         return None
-    X = float_array(ann["joints_3d"], None, path=path, field_name="joints_3d")
-    K = float_array(ann["K"], None, path=path, field_name="K")
+    try:  # optional extras: a broken one loses the depth, not the hand's visibility labels
+        X = float_array(ann["joints_3d"], None, path=path, field_name="joints_3d")
+        K = float_array(ann["K"], None, path=path, field_name="K")
+    except AnnotationError:
+        notes.append("joints_3d_ignored")
+        return None
     if X.shape != (NUM_JOINTS, 3) or K.shape != (3, 3) or np.any(X[:, 2] <= 0) or K[0, 0] <= 0 or K[1, 1] <= 0:
         notes.append("joints_3d_ignored")
         return None
