@@ -93,7 +93,7 @@ def jitter_landmarks(points: torch.Tensor, ids: list[str], *, xy: float, z: floa
     or sharded.  Rows with NaN (no 3D joints) stay NaN.
     """
     out = points.detach().cpu().double().clone()
-    scale = (out[:, 9, :2] - out[:, 0, :2]).norm(dim=-1)                      # (B,)
+    scale = geo.hand_scale(out[..., :2])                                      # (B,) in the image plane
     std = torch.tensor([xy, xy, z], dtype=torch.float64)
     for i, name in enumerate(ids):
         g = torch.Generator().manual_seed(zlib.crc32(f"{seed}:{name}".encode()))
