@@ -33,6 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--name", default="synth",
                         help="subset folders TRAIN/VAL/TEST_<name>_img, e.g. a second seed's images beside the first")
     parser.add_argument("--quality", type=int, default=92, help="JPEG quality")
+    parser.add_argument("--look", choices=("plain", "photo"), default="plain",
+                        help="'photo' adds skin texture, ambient occlusion and camera effects (blur, "
+                             "lost resolution, JPEG) to the renders")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -60,12 +63,13 @@ def run(args: argparse.Namespace) -> int:
 
     if args.n:
         new = synth_writer.write_hint_dataset(args.out, args.n, args.seed, args.size, workers,
-                                              args.val_frac, args.test_frac, args.quality, name=args.name)
+                                              args.val_frac, args.test_frac, args.quality, name=args.name,
+                                              look=args.look)
         print(f"images: {new} written, {args.n - new} already there -> {args.out}")
     if args.multiview_scenes:
         w, h = args.mv_size
         new = synth_writer.write_multiview_dataset(args.out, args.multiview_scenes, args.views, args.seed,
-                                                   w, h, workers, args.quality)
+                                                   w, h, workers, args.quality, look=args.look)
         print(f"multi-view scenes: {new} written, {args.multiview_scenes - new} already there "
               f"-> {os.path.join(args.out, synth_writer.MULTIVIEW_DIR)}")
     return 0

@@ -154,8 +154,23 @@ def finish_image(rgb: np.ndarray, part: np.ndarray, rng: np.random.Generator) ->
 
 
 def render(scene: Scene, camera: Camera, light: Lighting, background: np.ndarray,
-           rng: np.random.Generator, cull: bool = True) -> Render:
-    """Render a scene: image (H, W, 3) uint8, depth (H, W) float32, part ids (H, W) int16."""
+           rng: np.random.Generator, cull: bool = True, look: str = "plain") -> Render:
+    """Render a scene: image (H, W, 3) uint8, depth (H, W) float32, part ids (H, W) int16.
+
+    look: "plain" (smooth shading, the renders of handvis <= 0.4) or "photo" (skin texture,
+    ambient occlusion and camera effects, ``handvis.synth.photo``).
+    """
+    if look not in ("plain", "photo"):
+        raise ValueError(f"look must be 'plain' or 'photo', got {look!r}")
     depth, part, normal, albedo, spec, shin = rasterize(scene, camera, cull)
-    rgb = shade(normal, albedo, spec, shin, part, camera.K, light, background)
-    return Render(finish_image(rgb, part, rng), depth.astype(np.float32), part)
+    if look == "plain":
+        rgb = shade(normal, albedo, spec, shin, part, camera.K, light, background)
+        return Render(finish_image(rgb, part, rng), depth.astype(np.float32), part)
+    from handvis.synth import photo
+
+    # The photo look draws from its own generator, seeded from this one.
+    prng = np.random.default_rng(int(rng.integers(2 ** 63)))
+    rgb = shade(normal, albedo, spec, shin, part, camera.K, light, photo.clutter(background, prng))
+    rgb = photo.ambient_occlusion(photo.skin_texture(rgb, part, prng), depth, part, float(camera.K[0, 0]), prng)
+    image = photo.camera_effects(finish_image(rgb, part, rng), prng)
+    return Render(image, depth.astype(np.float32), part)

@@ -101,13 +101,13 @@ def render_posed_hand(pose: hm.HandPose, R: np.ndarray, T: np.ndarray, camera: C
 
 def render_hand_sample(rng: np.random.Generator, size: int = 256, is_right: bool | None = None,
                        pose: hm.HandPose | None = None, occluders: bool | None = None,
-                       max_tries: int = 8) -> Sample:
+                       max_tries: int = 8, look: str = "plain") -> Sample:
     """Render one random hand image (size x size) with its keypoints, labels and box.
 
     The hand usually fills 35-85% of the image; sometimes it is small or truncated by the
     border. occluders: None = random (about half the images), True/False force them.
     Retries (up to max_tries) until the hand box is at least 24 px wide and high and 6
-    joints lie inside the image.
+    joints lie inside the image.  look: "plain" or "photo" (``handvis.synth.render.render``).
     """
     if is_right is None:
         is_right = bool(rng.random() < 0.5)
@@ -133,7 +133,7 @@ def render_hand_sample(rng: np.random.Generator, size: int = 256, is_right: bool
         if occluders or (occluders is None and rng.random() < 0.45):
             scene.prims += random_occluders(rng, joints_cam, OBJECT_BASE + n_obj, is_right, skin)
         bg = random_background(rng, size, size)
-        out = render(scene, cam, random_light(rng), bg, rng)
+        out = render(scene, cam, random_light(rng), bg, rng, look=look)
         sample = _labelled(out, skel, R, T, cam, p.name)
         box = sample.box
         if min(box[2] - box[0], box[3] - box[1]) >= 24 and (sample.labels != "outside").sum() >= 6:
@@ -157,7 +157,8 @@ class MultiviewSample:
 
 
 def sample_multiview(rng: np.random.Generator, n_views: int = 4, width: int = 320, height: int = 240,
-                     is_right: bool | None = None, pose: hm.HandPose | None = None) -> MultiviewSample:
+                     is_right: bool | None = None, pose: hm.HandPose | None = None,
+                     look: str = "plain") -> MultiviewSample:
     """A hand (with objects around it) in world coordinates, seen by a ring of ``n_views`` cameras.
 
     World frame: z up, hand near the origin. Cameras sit on a ring 0.4-0.8 m from the hand at
@@ -204,7 +205,7 @@ def sample_multiview(rng: np.random.Generator, n_views: int = 4, width: int = 32
         L[2] = -abs(L[2]) - 0.3
         light = random_light(rng)
         light.direction = L
-        out = render(scene, cam, light, random_background(rng, height, width), rng)
+        out = render(scene, cam, light, random_background(rng, height, width), rng, look=look)
         kp = cam.project(joints_w)
         codes = label_joints(kp, cam.world_to_camera(centres_w), radii, cam.K, out.depth, out.part_ids)
         visibility, labels = _codes_to_fields(codes)

@@ -84,13 +84,13 @@ def encode_jpeg(rgb: np.ndarray, quality: int = 92) -> bytes:
 
 
 def write_hint_sample(out: str | Path, seed: int, index: int, size: int = 256, val_frac: float = 0.1,
-                      test_frac: float = 0.1, quality: int = 92, name: str = "synth") -> bool:
+                      test_frac: float = 0.1, quality: int = 92, name: str = "synth", look: str = "plain") -> bool:
     """Render and write sample ``index``; False (and no work) if its jpg and json both exist."""
     jpg, js = hint_paths(out, seed, index, val_frac, test_frac, name)
     if jpg.exists() and js.exists():
         return False
     _, is_right = sample_spec(seed, index, val_frac, test_frac)
-    sample = render_hand_sample(sample_rng(seed, index, _STREAM_HINT), size=size, is_right=is_right)
+    sample = render_hand_sample(sample_rng(seed, index, _STREAM_HINT), size=size, is_right=is_right, look=look)
     atomic.write_bytes(jpg, encode_jpeg(sample.image, quality))
     atomic.write_json(js, hint_record(sample))
     return True
@@ -116,12 +116,12 @@ def multiview_record(mv: MultiviewSample, image_names: list[str], frame_index: i
 
 
 def write_multiview_scene(out: str | Path, seed: int, index: int, n_views: int = 4, width: int = 320,
-                          height: int = 240, quality: int = 92) -> bool:
+                          height: int = 240, quality: int = 92, look: str = "plain") -> bool:
     """Render and write multi-view scene ``index``; False if its scene.json exists already."""
     folder = Path(out) / MULTIVIEW_DIR / f"scene_{index:05d}"
     if (folder / "scene.json").exists():
         return False
-    mv = sample_multiview(sample_rng(seed, index, _STREAM_MULTIVIEW), n_views, width, height)
+    mv = sample_multiview(sample_rng(seed, index, _STREAM_MULTIVIEW), n_views, width, height, look=look)
     names = [f"images/000000_cam{i}.jpg" for i in range(n_views)]
     for name, view in zip(names, mv.views):
         atomic.write_bytes(folder / name, encode_jpeg(view["image"], quality))
@@ -161,17 +161,19 @@ def run_parallel(fn: Callable[[int], bool], indices: Iterable[int], workers: int
 
 
 def write_hint_dataset(out: str | Path, n: int, seed: int = 0, size: int = 256, workers: int = 1,
-                       val_frac: float = 0.1, test_frac: float = 0.1, quality: int = 92, name: str = "synth") -> int:
+                       val_frac: float = 0.1, test_frac: float = 0.1, quality: int = 92, name: str = "synth",
+                       look: str = "plain") -> int:
     """Write ``n`` single-hand images in the HInt layout (subsets ``<SPLIT>_<name>_img``); returns how many
-    were newly written. The name changes only the folders, never the renders."""
+    were newly written. The name changes only the folders, never the renders; ``look`` is
+    "plain" or "photo" (``handvis.synth.photo``)."""
     fn = functools.partial(write_hint_sample, str(out), seed, size=size, val_frac=val_frac,
-                           test_frac=test_frac, quality=quality, name=name)
+                           test_frac=test_frac, quality=quality, name=name, look=look)
     return run_parallel(fn, range(n), workers, "synth images")
 
 
 def write_multiview_dataset(out: str | Path, n_scenes: int, n_views: int = 4, seed: int = 0, width: int = 320,
-                            height: int = 240, workers: int = 1, quality: int = 92) -> int:
+                            height: int = 240, workers: int = 1, quality: int = 92, look: str = "plain") -> int:
     """Write ``n_scenes`` multi-view scenes; returns how many were newly written."""
     fn = functools.partial(write_multiview_scene, str(out), seed, n_views=n_views, width=width,
-                           height=height, quality=quality)
+                           height=height, quality=quality, look=look)
     return run_parallel(fn, range(n_scenes), workers, "synth scenes")
