@@ -4,7 +4,9 @@
                                     [--frames 96] [--threads 1]
 
 Rows: each model given; the ray-cast geometry alone (1 - ``occlusion_geometry.hidden_score``
-on the landmark network's 3D joints, nothing learned); and two baselines that carry no
+on the landmark network's 3D joints, nothing learned); the landmark network's instability
+(how far each joint's 2D landmark moves when the crop box is jittered: the "uncertainty"
+signal, label-free, 8 forwards per hand); and two baselines that carry no
 per-joint information: a constant ("all visible") and MediaPipe's per-hand score (its hand
 flag on the crop, the same for every joint of a hand).
 
@@ -78,7 +80,30 @@ def load_scorers(names: list[str]):
             lm = mp(crop_to_input(crops), return_landmarks=True)[1]["landmarks"].float()
         return 1 - geo.hidden_score(torch.cat([lm[..., :2], lm[..., 2:] * Z_SCALE], -1)).numpy()
 
+    def instability(img, boxes, right, jitters: int = 8):
+        """exp(-spread / 3 %): the spread (in box diagonals) of each joint's 2D landmark, in image
+        pixels, over crops whose box is shifted by up to 8 % and scaled by up to 10 %."""
+        rng = np.random.default_rng(0)
+        out = []
+        for box, r in zip(np.asarray(boxes, float).reshape(-1, 4), np.broadcast_to(right, len(boxes))):
+            centre, size = (box[:2] + box[2:]) / 2, box[2:] - box[:2]
+            shift = rng.uniform(-0.08, 0.08, (jitters, 2)) * size.max()
+            scale = np.exp(rng.uniform(-0.1, 0.1, (jitters, 1)))
+            moved = np.concatenate([centre + shift - size * scale / 2, centre + shift + size * scale / 2], 1)
+            crops, windows = C.crop_hands(img, moved, np.repeat(r, jitters))
+            with torch.no_grad():
+                lm = mp(crop_to_input(crops), return_landmarks=True)[1]["landmarks"][..., :2].float().numpy() / 224
+            if not r:
+                lm[..., 0] = 1 - lm[..., 0]                          # crops of left hands are mirrored
+            origin = np.array([[w.origin_x, w.origin_y] for w in windows], float)[:, None]
+            side = np.array([w.side for w in windows], float)[:, None, None]
+            xy = origin + lm * side                                  # (jitters, 21, 2) image pixels
+            spread = np.linalg.norm(xy.std(0), axis=-1) / np.linalg.norm(size)
+            out.append(np.exp(-spread / 0.03))
+        return np.array(out)
+
     scorers["geometry only (ray cast)"] = geometry
+    scorers["landmark instability (8 jitters)"] = instability
     scorers["MediaPipe hand score"] = hand_flag
     scorers["constant (all visible)"] = lambda img, boxes, right: np.ones((len(boxes), 21))
     return scorers

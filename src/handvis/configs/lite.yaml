@@ -7,11 +7,13 @@
 # network's error on real hands (median 0.12-0.28 of the wrist-to-middle-knuckle length there), so
 # that the head learns to read the geometry, which on the renders' own landmarks (median error
 # 0.45) it could not.
-# Data (12,257 training hands: the 3,750 of the first render + 3,507 and 5,000 from two more seeds; VAL/TEST
-# are the first render's):
+# Data (24,257 training hands, half of them in the photo look: the 3,750 of the first render, 3,507
+# and 5,000 plain ones from two more seeds, 2 x 6,000 in the photo look; VAL/TEST are the first render's):
 #   handvis synth --out data/synth --n 5000 --seed 0 --val-frac 0.1 --test-frac 0.15
 #   handvis synth --out data/synth --n 3507 --seed 7 --val-frac 0 --test-frac 0 --name new    (TRAIN_new_img)
 #   handvis synth --out data/synth --n 5000 --seed 11 --val-frac 0 --test-frac 0 --name more  (TRAIN_more_img)
+#   handvis synth --out data/synth --n 6000 --seed 31 --val-frac 0 --test-frac 0 --look photo --name photo   (TRAIN_photo_img)
+#   handvis synth --out data/synth --n 6000 --seed 37 --val-frac 0 --test-frac 0 --look photo --name photob  (TRAIN_photob_img)
 # Train: `handvis train lite`  (then `handvis evaluate runs/lite/seed0 --root data/synth --subsets TEST_synth_img`)
 name: lite
 out: runs/lite
@@ -27,7 +29,7 @@ model:
 data:
   kind: hint
   root: data/synth
-  train_subsets: [TRAIN_synth_img, TRAIN_new_img, TRAIN_more_img]
+  train_subsets: [TRAIN_synth_img, TRAIN_new_img, TRAIN_more_img, TRAIN_photo_img, TRAIN_photob_img]
   val_subsets: [VAL_synth_img]
   test_subsets: [TEST_synth_img]
   min_bbox_side: 20
