@@ -6,7 +6,11 @@ metric can be recomputed independently; then metrics per subset and overall
 ("overall" concatenates the subsets, as the paper does), per joint, and the
 F1-versus-threshold sweep are written as CSV, JSON and Markdown, aggregated
 over models as mean +- std, plus PR/ROC curves, the threshold figure,
-per-joint AP bars, a calibration diagram and example crops.
+per-joint AP bars, a calibration diagram and example crops.  On rendered data
+(``handvis synth`` writes each joint's finer label: visible / self_occluded /
+object_occluded / outside) the tables also say how often each kind of joint is
+called visible, because one mAP hides whether the misses are hands hidden behind
+the palm or behind an object.
 
 Models that share a frozen backbone share its features: the backbone runs once
 per subset, each head once more on the stored features.
@@ -103,15 +107,59 @@ def _concat(preds: Sequence[SubsetPredictions]) -> SubsetPredictions:
         np.concatenate([p.presence_target for p in preds]) if has_q else None)
 
 
-def metrics_table(result: dict[str, dict[str, SubsetPredictions]], *, threshold: float = VISIBLE_THRESHOLD
-                  ) -> dict[str, Any]:
-    """Metrics per model x subset (+ overall), and their mean/std over models."""
+RENDER_LABELS = ("visible", "self_occluded", "object_occluded", "outside")
+
+
+def renderer_labels(dataset) -> dict[str, np.ndarray] | None:
+    """id -> (21,) finer labels (RENDER_LABELS) from each annotation's ``labels`` field.
+
+    Only ``handvis synth`` writes that field; a dataset where any kept annotation lacks it (real
+    data) gives None, and so does one whose labels are not 21 known names (then the field is not
+    ours to read)."""
+    import json
+
+    out: dict[str, np.ndarray] = {}
+    for rec in getattr(dataset, "records", []):
+        try:
+            obj = json.loads(Path(rec.source).read_text())
+        except (OSError, ValueError):
+            return None
+        obj = obj[0] if isinstance(obj, list) and obj else obj
+        labels = obj.get("labels") if isinstance(obj, dict) else None
+        if not isinstance(labels, list) or len(labels) != len(rec.target) or not set(labels) <= set(RENDER_LABELS):
+            return None
+        out[rec.id] = np.array(labels)
+    return out or None
+
+
+def called_visible_by_label(probs: np.ndarray, kinds: np.ndarray, threshold: float) -> dict[str, dict[str, float]]:
+    """probs (N, J), kinds (N, J) renderer labels -> for each label present: the share of its joints
+    called visible (p >= threshold) and their count.
+
+    For "visible" this is the recall of visible joints; for the hidden kinds, one minus their recall."""
+    called = probs >= threshold
+    return {k: {"called_visible": float(called[kinds == k].mean()), "n": int((kinds == k).sum())}
+            for k in RENDER_LABELS if (kinds == k).any()}
+
+
+def metrics_table(result: dict[str, dict[str, SubsetPredictions]], *, threshold: float = VISIBLE_THRESHOLD,
+                  labels: dict[str, dict[str, np.ndarray]] | None = None) -> dict[str, Any]:
+    """Metrics per model x subset (+ overall), and their mean/std over models.
+
+    labels: subset -> renderer_labels(dataset) (None or missing for subsets without them); where
+    every subset has them, each row gets ``called_visible_by_label``."""
     from .metrics import aggregate_seeds, threshold_sweep, visibility_metrics
 
     per_model: dict[str, dict[str, dict[str, Any]]] = {}
     sweeps: dict[str, dict[str, Any]] = {}
+    labels = labels or {}
     for model, subsets in result.items():
         rows = {}
+        # (N, J) renderer labels aligned with each subset's predictions; the overall row concatenates them.
+        kinds = ({s: np.stack([labels[s][str(i)] for i in p.ids]) for s, p in subsets.items()}
+                 if all(labels.get(s) for s in subsets) else None)
+        if kinds is not None:
+            kinds["overall"] = np.concatenate(list(kinds.values()))
         for subset, p in list(subsets.items()) + [("overall", _concat(list(subsets.values())))]:
             m = visibility_metrics(p.probs, p.target, p.mask, threshold=threshold)
             row = {k: float(m[k]) for k in METRIC_KEYS}
@@ -120,6 +168,8 @@ def metrics_table(result: dict[str, dict[str, SubsetPredictions]], *, threshold:
             if p.presence is not None:
                 pm = visibility_metrics(p.presence, p.presence_target, p.mask, threshold=threshold)
                 row["presence_mAP"], row["presence_f1"] = float(pm["mAP"]), float(pm["f1"])
+            if kinds is not None:
+                row["called_visible_by_label"] = called_visible_by_label(p.probs, kinds[subset], threshold)
             rows[subset] = row
         per_model[model] = rows
         allp = _concat(list(subsets.values()))
@@ -160,8 +210,29 @@ def write_tables(table: dict[str, Any], out: Path, name: str = "metrics") -> lis
         lines.append(f"| {subset} | {agg['n_samples']} | " +
                      " | ".join(_fmt(agg[k]["mean"], agg[k]["std"], len(table["models"]) > 1)
                                 for k in METRIC_KEYS) + " |")
+    lines += _called_visible_lines(table)
     write_text(out / f"{name}.md", "\n".join(lines) + "\n")
     return [out / f"{name}.{ext}" for ext in ("json", "csv", "md")]
+
+
+def _called_visible_lines(table: dict[str, Any]) -> list[str]:
+    """Markdown rows: per subset, the share of each renderer label's joints called visible (mean over models)."""
+    first = next(iter(table["per_model"].values()))
+    if not all("called_visible_by_label" in row for row in first.values()):
+        return []
+    shown = [k for k in RENDER_LABELS if any(k in row["called_visible_by_label"] for row in first.values())]
+    lines = ["", f"Called visible (p >= {table['threshold']}) by the renderer's label: for `visible` the recall, "
+                 "for the hidden kinds one minus it (the number of joints in brackets).", "",
+             "| subset | " + " | ".join(shown) + " |", "|---" * (len(shown) + 1) + "|"]
+    for subset, row in first.items():
+        cells = []
+        for k in shown:
+            rates = [rows[subset]["called_visible_by_label"].get(k) for rows in table["per_model"].values()]
+            rates = [r["called_visible"] for r in rates if r is not None]
+            n = row["called_visible_by_label"].get(k, {}).get("n", 0)
+            cells.append(f"{100 * float(np.mean(rates)):.1f} % ({n})" if rates else "-")
+        lines.append(f"| {subset} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def save_predictions(result: dict[str, dict[str, SubsetPredictions]], out: Path) -> None:

@@ -76,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
     import sys
 
     from handvis.data import build_dataset
-    from handvis.evaluate import metrics_table, predict_subsets, save_predictions, write_plots, write_tables
+    from handvis.evaluate import (metrics_table, predict_subsets, renderer_labels, save_predictions, write_plots,
+                                  write_tables)
     from handvis.models.net import load_model
 
     from handvis.atomic import ensure_writable_dir
@@ -103,7 +104,8 @@ def run(args: argparse.Namespace) -> int:
         datasets[s or "all"] = build_dataset(args.data, args.root, subsets=[s] if s else None, augment="none")
     result = predict_subsets(names, datasets, batch_size=args.batch_size, num_workers=args.workers,
                              device=args.device, progress=not args.quiet)
-    table = metrics_table(result, threshold=args.threshold)
+    table = metrics_table(result, threshold=args.threshold,
+                          labels={s: renderer_labels(ds) for s, ds in datasets.items()})
     save_predictions(result, out)
     paths = write_tables(table, out)
     paths += write_plots(result, table, out, datasets, num_examples=args.examples)
