@@ -7,8 +7,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from handvis.synth.primitives import Material
-from handvis.synth.render import Lighting
+from handvis.synth.primitives import Lighting, Material
 
 __all__ = ["random_skin", "random_color", "object_material", "random_background", "random_light"]
 

@@ -1,4 +1,4 @@
-"""Analytic scene primitives (tapered capsule, ellipsoid, box, capped cylinder) and their ray casts.
+"""Analytic scene primitives (tapered capsule, ellipsoid, box, capped cylinder), their ray casts, and the light.
 
 Every primitive owns its geometry: ``bounds()`` (axis-aligned box), ``intersect(d)`` (ray
 cast from the origin), ``local_coords(X)`` (its own frame, for surface patterns) and
@@ -16,6 +16,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 __all__ = ["Material", "Primitive", "Cone", "Ellipsoid", "Box", "Cylinder", "Scene"]
+
+
+@dataclass
+class Lighting:
+    """Key light direction (3,) in camera frame (towards the light), colours and ambient."""
+
+    direction: np.ndarray
+    color: np.ndarray = field(default_factory=lambda: np.ones(3))
+    ambient: float = 0.35
+    diffuse: float = 0.75
 
 
 @dataclass

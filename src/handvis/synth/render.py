@@ -6,27 +6,17 @@ Depth is the camera z in metres (+inf = background).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from handvis.camera import Camera
-from handvis.synth.primitives import Primitive, Scene
+from handvis.synth.primitives import Lighting, Primitive, Scene  # Lighting: re-exported here
 
 __all__ = ["NEAR", "Lighting", "Render", "window_rays", "rasterize", "shade", "finish_image", "render"]
 
 NEAR = 0.02  # metres: nothing may come closer to a camera than this
-
-
-@dataclass
-class Lighting:
-    """Key light direction (3,) in camera frame (towards the light), colours and ambient."""
-
-    direction: np.ndarray
-    color: np.ndarray = field(default_factory=lambda: np.ones(3))
-    ambient: float = 0.35
-    diffuse: float = 0.75
 
 
 @dataclass
