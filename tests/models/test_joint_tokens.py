@@ -75,6 +75,32 @@ def test_head_mixes_joints_and_gives_21_logits():
         head(torch.randn(2, 40, 7, 7))
 
 
+def _kernel_positive_share(head: JointTokenHead, feat: torch.Tensor) -> float:
+    """Share of token pairs whose GAU kernel ReLU(q.k)^2 is alive (q.k > 0), on ``feat``."""
+    g = head.gau
+    with torch.no_grad():
+        tokens = head.proj(head.norm_in(feat[..., 0]).transpose(1, 2))
+        base = torch.split(g.uv_proj(g.norm(tokens)), [g.e, g.e, g.s], dim=-1)[2]
+        qk = (base * g.gamma[0] + g.beta[0]) @ (base * g.gamma[1] + g.beta[1]).transpose(-1, -2)
+    return float((qk > 0).float().mean())
+
+
+def test_attention_across_joints_is_alive_at_init_for_every_seed():
+    # With independent signs for the query and key scales, some seeds start with q.k < 0 for most
+    # pairs, where ReLU^2 has no gradient: the attention never learns (a seed of the embedded
+    # recipe trained 0.03 mAP lower that way). Tokens that share structure, as real ones do:
+    feat = torch.randn(64, 40, 21, 1) + torch.randn(1, 40, 1, 1)
+    shares = []
+    for seed in range(10):
+        torch.manual_seed(seed)
+        shares.append(_kernel_positive_share(JointTokenHead(40, hidden_dim=32, presence=True), feat))
+    assert min(shares) > 0.75, shares
+    # The published GAU (VisibilityHead, bit-exact with the authors' code) keeps its own init.
+    from handvis.models.heads import VisibilityHead
+    torch.manual_seed(1)
+    assert (VisibilityHead(40, hidden_dim=32).gau.gamma < 0).any()
+
+
 def test_built_model_trains_on_tokens():
     net = build_model({"backbone": "mediapipe_joints", "head": "joint", "hidden_dim": 32, "presence": True})
     assert net.feat_dim == JT.token_channels()

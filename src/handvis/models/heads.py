@@ -141,6 +141,13 @@ class JointTokenHead(_Head):
         self.norm_in = nn.BatchNorm1d(in_channels)
         self.proj = nn.Sequential(nn.Linear(in_channels, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim))
         self.gau = GAU(hidden_dim, expansion=2, s=gau_s)
+        # The published init draws the query and key scales (gamma) with independent signs, so for
+        # some seeds q.k starts negative for almost every pair of tokens; ReLU(q.k)^2 is then zero
+        # with zero gradient and the attention across joints never comes alive (measured: seed 1 of
+        # the embedded recipe kept 4 % of its kernel above zero and ended 0.03 mAP lower). Same-sign
+        # scales make each token's q.k with itself, and with tokens like it, start positive.
+        with torch.no_grad():
+            self.gau.gamma.abs_()
         self.out = nn.Linear(hidden_dim, 1)
         if presence:
             self.out_presence = nn.Linear(hidden_dim, 1)
