@@ -50,7 +50,19 @@ def wrap(net: torch.nn.Module, forward: Callable) -> Callable:
     frozen = [f"net.{name}" for name, p in net.named_parameters() if not p.requires_grad]
     DDP._set_params_and_buffers_to_ignore_for_model(module, frozen)
     device = next(p for p in net.parameters() if p.requires_grad).device
-    return DDP(module, device_ids=[device.index] if device.type == "cuda" else None, broadcast_buffers=False)
+    return DDP(module, device_ids=[device.index] if device.type == "cuda" else None, **_no_buffer_sync(DDP))
+
+
+def _no_buffer_sync(ddp_class) -> dict:
+    """DDP keyword that keeps each rank's BatchNorm statistics its own during training.
+
+    torch 2.13 deprecates ``broadcast_buffers`` for ``forward_sync_buffers`` (which, unlike it, still
+    syncs buffers once at construction: harmless, every rank built the same network); older torch
+    only has the first."""
+    import inspect
+
+    params = inspect.signature(ddp_class.__init__).parameters
+    return {"forward_sync_buffers": False} if "forward_sync_buffers" in params else {"broadcast_buffers": False}
 
 
 class RankBatches(torch.utils.data.Sampler):
