@@ -48,8 +48,7 @@ def real_tokens(net, shared: Path, cache: Path) -> np.ndarray:
     from handvis import crop as C
 
     def crop(img, box, right):
-        out = C.crop_hands(img, np.asarray(box, float).reshape(1, 4), np.asarray([right]))
-        return C.to_tensor(out[0] if isinstance(out, tuple) else out)
+        return C.to_tensor(C.crop_hands(img, np.asarray(box, float).reshape(1, 4), np.asarray([right]))[0])
 
     rows = []
     det = real_hands.detect_all(shared, 96, cache)

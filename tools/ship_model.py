@@ -22,6 +22,7 @@ import torch
 import handvis
 from handvis.atomic import write_json
 from handvis.data import build_dataset
+from handvis.evaluate import called_visible_by_label, renderer_labels
 from handvis.metrics import visibility_metrics
 
 ASSETS = Path(handvis.__file__).parent / "assets"
@@ -53,10 +54,13 @@ def main() -> None:
     m = visibility_metrics(vis, labels["target"], labels["mask"])
     pm = visibility_metrics(pres, labels["presence"], labels["mask"])
     # Finer labels from the renderer: how often each kind of joint is called visible (p >= 0.5).
-    kinds = np.array([json.loads(Path(r.source).read_text())["labels"] for r in ds.records])
-    called_visible = {k: float((vis[kinds == k] >= 0.5).mean()) for k in
-                      ("visible", "self_occluded", "object_occluded", "outside") if (kinds == k).any()}
-    fraction = {k: float((kinds == k).mean()) for k in called_visible}
+    by_id = renderer_labels(ds)
+    if by_id is None:
+        raise SystemExit(f"{args.data}: TEST_synth_img has no renderer labels (not written by handvis synth?)")
+    kinds = np.stack([by_id[r.id] for r in ds.records])
+    rates = called_visible_by_label(vis, kinds, 0.5)
+    called_visible = {k: v["called_visible"] for k, v in rates.items()}
+    fraction = {k: v["n"] / kinds.size for k, v in rates.items()}
     test = {"n_samples": len(ds), **{k: float(m[k]) for k in ("mAP", "f1", "precision", "recall", "accuracy",
                                                                "roc_auc", "pr_auc", "within_hand_auc")},
             "per_joint_ap": [float(a) for a in m["per_joint_ap"]], "presence_mAP": float(pm["mAP"]),

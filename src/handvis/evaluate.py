@@ -33,6 +33,7 @@ from .errors import HandvisError
 from .features import module_fingerprint
 from .joints import VISIBLE_THRESHOLD
 from .metrics import METRIC_KEYS  # the one list of headline metrics
+from .synth.labels import LABELS as RENDER_LABELS  # the renderer's finer per-joint labels
 
 
 @dataclass
@@ -105,9 +106,6 @@ def _concat(preds: Sequence[SubsetPredictions]) -> SubsetPredictions:
         np.concatenate([p.mask for p in preds]), np.concatenate([p.ids for p in preds]),
         np.concatenate([p.presence for p in preds]) if has_q else None,
         np.concatenate([p.presence_target for p in preds]) if has_q else None)
-
-
-RENDER_LABELS = ("visible", "self_occluded", "object_occluded", "outside")
 
 
 def renderer_labels(dataset) -> dict[str, np.ndarray] | None:
