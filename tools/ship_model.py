@@ -2,10 +2,12 @@
 
     handvis synth --out data/synth --n 5000 --seed 0 --val-frac 0.1 --test-frac 0.15
     handvis train lite data.root=data/synth          # or: handvis train synth ...
-    python tools/ship_model.py runs/lite/seed0 --data data/synth --name lite
+    python tools/ship_model.py runs/lite/ensemble --data data/synth --name lite    # or runs/<name>/seed0
 
-Evaluates the run's best checkpoint on the held-out TEST_synth_img split (never used for
-training or selection), breaks the errors down by the renderer's finer labels, and copies
+Takes a run folder (``<out>/seed<k>``: its best checkpoint) or a model folder (``<out>/ensemble``,
+the seeds' heads averaged). Evaluates it on the validation split and on the held-out
+TEST_synth_img split (never used for training or selection), breaks the errors down by the
+renderer's finer labels, and copies
 model.safetensors + config.json into src/handvis/assets/<name>/ with the figures in
 config.json's provenance (tests/models/test_embedded_model.py checks them against fresh renders).
 """
@@ -30,7 +32,7 @@ ASSETS = Path(handvis.__file__).parent / "assets"
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("run", help="run folder (<out>/seed<k>)")
+    ap.add_argument("run", help="run folder (<out>/seed<k>) or model folder (<out>/ensemble)")
     ap.add_argument("--data", required=True, help="the synthetic HInt-layout folder the run was trained on")
     ap.add_argument("--n", type=int, default=5000)
     ap.add_argument("--seed", type=int, default=0)
@@ -39,17 +41,15 @@ def main() -> None:
     ap.add_argument("--name", default="lite", choices=["lite", "synth"], help="which embedded model to replace")
     args = ap.parse_args()
     ASSET = ASSETS / args.name
-    best = Path(args.run) / "best"
+    run = Path(args.run)
+    best = run if (run / "config.json").is_file() else run / "best"
     net = handvis.load_model(best)
+    val_ds = build_dataset("hint", args.data, subsets=["VAL_synth_img"], augment="none")
+    val_vis, _ = _predict(net, val_ds)
+    val_labels = val_ds.labels()
+    val = visibility_metrics(val_vis, val_labels["target"], val_labels["mask"])
     ds = build_dataset("hint", args.data, subsets=["TEST_synth_img"], augment="none")
-    vis, pres = [], []
-    with torch.inference_mode():
-        for i in range(0, len(ds), 64):
-            x = torch.stack([torch.as_tensor(ds[j]["image"]) for j in range(i, min(i + 64, len(ds)))])
-            out = net.forward_outputs(x)
-            vis.append(torch.sigmoid(out["visible"]).numpy())
-            pres.append(torch.sigmoid(out["presence"]).numpy())
-    vis, pres = np.concatenate(vis), np.concatenate(pres)
+    vis, pres = _predict(net, ds)
     labels = ds.labels()
     m = visibility_metrics(vis, labels["target"], labels["mask"])
     pm = visibility_metrics(pres, labels["presence"], labels["mask"])
@@ -74,19 +74,31 @@ def main() -> None:
         "trained_with": f"handvis train {args.name} (see tools/ship_model.py)",
         "data": {"generator": "handvis synth", "n": args.n, "seed": args.seed, "val_frac": args.val_frac,
                  "test_frac": args.test_frac, "size": 256},
-        "train_data": _run_data_section(Path(args.run)),
-        "epoch": prov.get("epoch"), "best_val_mAP": prov.get("best_mAP"),
+        "train_data": _data_section(prov),
+        **({"ensemble_of": [{k: m[k] for k in ("seed", "epoch", "best_mAP") if k in m} for m in prov["ensemble_of"]]}
+           if "ensemble_of" in prov else {"epoch": prov.get("epoch"), "best_val_mAP": prov.get("best_mAP")}),
+        "val_metrics": {"n_samples": len(val_ds), "mAP": float(val["mAP"]), "within_hand_auc": float(val["within_hand_auc"])},
         "test_metrics": test,
     }
     write_json(ASSET / "config.json", config)
     print(json.dumps(test, indent=1))
 
 
-def _run_data_section(run: Path) -> dict:
-    """The run's training data settings (subsets, landmark source and noise), from its config.yaml."""
-    import yaml
+def _predict(net, ds) -> tuple[np.ndarray, np.ndarray]:
+    """Visibility and presence probabilities (N, 21) each, for every hand of ``ds``."""
+    vis, pres = [], []
+    with torch.inference_mode():
+        for i in range(0, len(ds), 64):
+            x = torch.stack([torch.as_tensor(ds[j]["image"]) for j in range(i, min(i + 64, len(ds)))])
+            out = net.forward_outputs(x)
+            vis.append(torch.sigmoid(out["visible"]).numpy())
+            pres.append(torch.sigmoid(out["presence"]).numpy())
+    return np.concatenate(vis), np.concatenate(pres)
 
-    data = (yaml.safe_load((run / "config.yaml").read_text()) or {}).get("data", {})
+
+def _data_section(prov: dict) -> dict:
+    """The training data settings (subsets, landmark source and noise), from the experiment the model records."""
+    data = (prov.get("experiment") or {}).get("data", {})
     return {k: data[k] for k in ("train_subsets", "landmarks", "landmark_noise", "augment_copies") if k in data}
 
 

@@ -75,6 +75,7 @@ class ExperimentConfig:
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainSection = field(default_factory=TrainSection)
     seeds: list[int] = field(default_factory=lambda: [0])
+    ensemble: bool = False   # after training, also write <out>/ensemble: the seeds' best heads averaged
 
 
 def from_dict(cls, data: dict[str, Any], *, source: str = "<config>", prefix: str = ""):
@@ -198,7 +199,7 @@ SELECT_METRICS = ("mAP", "f1", "precision", "recall", "accuracy", "roc_auc", "pr
 DATA_KINDS = ("hint", "coco", "jsonl")
 AUGMENT_PRESETS = ("hint", "coco", "none")
 LANDMARK_SOURCES = ("predicted", "true_3d", "both")
-HEAD_KINDS = ("gau", "no_gau", "kim", "joint")  # the keys of models.heads.HEADS (tests check; no torch import here)
+HEAD_KINDS = ("gau", "no_gau", "kim", "joint", "joint_relative")  # the keys of models.heads.HEADS (tests check; no torch import here)
 
 
 def validate(cfg: ExperimentConfig, *, source: str = "<config>") -> None:
@@ -247,6 +248,9 @@ def validate(cfg: ExperimentConfig, *, source: str = "<config>") -> None:
     number("model.hidden_dim", m.hidden_dim, 1)
     number("model.dropout", m.dropout, 0, high=0.99)
     need(bool(cfg.seeds) and all(s >= 0 for s in cfg.seeds), "seeds", "a non-empty list of integers >= 0", cfg.seeds)
+    need(m.members == 1, "model.members", "1 for training (an ensemble is assembled from the trained seeds: "
+         "set ensemble: true)", m.members)
+    need(not cfg.ensemble or len(set(cfg.seeds)) >= 2, "ensemble", "used with at least 2 seeds", cfg.seeds)
     from .models.backbones import canonical_name
 
     try:

@@ -252,6 +252,32 @@ def test_multiple_seeds_train_and_evaluate_as_mean_and_std(trained, tmp_path):
             assert cell == f"{values.mean():.3f} ± {values.std():.3f}", (subset, key, cell)
 
 
+def test_ensemble_true_writes_the_seeds_average_once_all_are_trained(trained, tmp_path):
+    w = trained
+    # Asked for before the other seed exists: says so and writes nothing.
+    proc = run_cli("train", w["config"], "ensemble=true", "seeds=[0,7]", "--seeds", "0", "--quiet", cwd=w["base"])
+    assert "seed7 not trained" in proc.stdout and not (w["out"] / "ensemble").exists()
+    proc = run_cli("train", w["config"], "ensemble=true", "seeds=[0,1]", "--quiet", cwd=w["base"])
+    assert f"ensemble of seeds 0, 1: {w['out'] / 'ensemble'}" in proc.stdout
+    cfg = json.loads((w["out"] / "ensemble" / "config.json").read_text())
+    assert cfg["model"]["members"] == 2 and [m["seed"] for m in cfg["provenance"]["ensemble_of"]] == [0, 1]
+    # Evaluated like any model: its probabilities are the sigmoid of the seeds' mean logit.
+    evaldir = tmp_path / "eval_ens"
+    run_cli("evaluate", w["out"] / "seed0", w["out"] / "seed1", w["out"] / "ensemble", "--root", w["root"],
+            "--subsets", "TEST_gen_img", "--out", evaldir, "--workers", "0", "--examples", "0", "--quiet",
+            cwd=w["base"])
+    p = {m: load_predictions(evaldir / "predictions" / m / "TEST_gen_img.npz") for m in ("seed0", "seed1", "ensemble")}
+    logit = lambda q: np.log(q.astype(np.float64)) - np.log1p(-q.astype(np.float64))
+    assert (p["ensemble"]["ids"] == p["seed0"]["ids"]).all()
+    want = 1 / (1 + np.exp(-(logit(p["seed0"]["probs"]) + logit(p["seed1"]["probs"])) / 2))
+    assert np.abs(p["ensemble"]["probs"] - want).max() < 1e-4
+    assert np.abs(p["seed0"]["probs"] - p["seed1"]["probs"]).max() > 1e-3      # not trivially equal
+    # Training configs keep one head per seed; the ensemble needs two seeds.
+    assert_clean_error(run_cli("train", w["config"], "model.members=2", cwd=w["base"], expect=None), "model.members")
+    assert_clean_error(run_cli("train", w["config"], "ensemble=true", "seeds=[0]", cwd=w["base"], expect=None),
+                       "ensemble")
+
+
 def test_bad_inputs_give_one_line_errors(world, tmp_path):
     w = world
     bad = yaml.safe_load(w["config"].read_text())

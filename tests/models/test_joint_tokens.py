@@ -225,3 +225,33 @@ def test_true_landmarks_on_data_without_3d_joints_is_refused(tmp_path):
     with pytest.raises(ConfigError, match="joints_3d") as exc:
         prepare_cache(build_net(cfg), cfg, "train", tmp_path / "cache", device="cpu", progress=False)
     assert exc.value.field == "data.landmarks" and not (tmp_path / "cache").exists()
+
+
+def test_hand_relative_head_ignores_hand_wide_changes_of_the_local_features():
+    # What differs between renders and photos is mostly hand-wide (light, skin, blur): the
+    # relative head must not see a shift or scaling common to all 21 joints of a hand, yet must
+    # still see a change at one joint (an occluder) and any change of the geometry channels.
+    from handvis.models.heads import HandRelativeJointTokenHead
+
+    torch.manual_seed(0)
+    rel = HandRelativeJointTokenHead(40, hidden_dim=32, presence=True, local_channels=30).eval()
+    plain = JointTokenHead(40, hidden_dim=32, presence=True).eval()
+    feat = torch.randn(4, 40, 21, 1)
+    hand_wide = feat.clone()
+    hand_wide[:, :30] = hand_wide[:, :30] * 3.0 + torch.randn(4, 30, 1, 1) * 2
+    with torch.no_grad():
+        assert torch.allclose(rel(hand_wide), rel(feat), atol=2e-3)     # up to the eps of the std
+        assert (plain(hand_wide) - plain(feat)).abs().max() > 1e-2       # the plain head does see it
+        one_joint = feat.clone()
+        one_joint[:, :30, 7] += 3.0
+        assert (rel(one_joint) - rel(feat)).abs().max() > 1e-2
+        geometry = feat.clone()
+        geometry[:, 30:] += 1.0
+        assert (rel(geometry) - rel(feat)).abs().max() > 1e-2
+    with pytest.raises(ValueError, match="local_channels"):
+        HandRelativeJointTokenHead(40, local_channels=40)
+
+
+def test_hand_relative_head_builds_on_the_embedded_tokens():
+    net = build_model({"backbone": "mediapipe_joints", "head": "joint_relative", "hidden_dim": 32, "presence": True})
+    assert net.head.local_channels == JT.TAP_CHANNELS < net.feat_dim

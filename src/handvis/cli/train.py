@@ -48,4 +48,22 @@ def run(args: argparse.Namespace) -> int:
         shown = f"{value:.3f}" if isinstance(value, (int, float)) else "n/a (no epoch improved it)"
         if distributed.is_main():  # under torchrun every rank trains; one reports
             print(f"seed {seed}: {out} (best {metric} = {shown})")
+    if cfg.ensemble and distributed.is_main():
+        write_ensemble(cfg)
     return 0
+
+
+def write_ensemble(cfg) -> None:
+    """<out>/ensemble from the best checkpoints of all the config's seeds, once they all exist."""
+    from pathlib import Path
+
+    from handvis.models.ensemble import assemble_ensemble
+
+    root = Path(cfg.out)
+    folders = [root / f"seed{s}" / "best" for s in cfg.seeds]
+    missing = [str(f.parent.name) for f in folders if not (f / "config.json").is_file()]
+    if missing:
+        print(f"ensemble: not written yet; {', '.join(missing)} not trained (run the remaining seeds)")
+        return
+    out = assemble_ensemble(folders, root / "ensemble")
+    print(f"ensemble of seeds {', '.join(map(str, cfg.seeds))}: {out}")

@@ -21,10 +21,11 @@ class ModelConfig:
     """
 
     backbone: str = "wilor"
-    head: str = "gau"            # "gau" (published), "no_gau", "kim", "joint"
+    head: str = "gau"            # "gau" (published), "no_gau", "kim", "joint", "joint_relative"
     hidden_dim: int = 256
     dropout: float = 0.1         # Dropout2d on the feature map, training only
     presence: bool = False       # second output: is the joint inside the image?
+    members: int = 1             # > 1: that many heads, logits averaged (an ensemble of trained seeds)
     freeze_backbone: bool = True
     backbone_kwargs: dict = field(default_factory=dict)
     backbone_weights: str | None = None
@@ -40,6 +41,8 @@ class ModelConfig:
             raise ConfigError(str(e), field="backbone") from None
         if self.head not in HEADS:
             raise ConfigError(f"unknown head {self.head!r}; choose one of {sorted(HEADS)}", field="head")
+        if isinstance(self.members, bool) or not isinstance(self.members, int) or self.members < 1:
+            raise ConfigError(f"members must be an integer >= 1, got {self.members!r}", field="members")
         if not 0.0 <= float(self.dropout) < 1.0:
             raise ConfigError(f"dropout must be in [0, 1), got {self.dropout}", field="dropout")
 

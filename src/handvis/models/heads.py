@@ -9,6 +9,11 @@
   features (ablation, table 3).
 * ``JointTokenHead`` ("joint"): one token per joint (B, C, 21, 1), from the
   ``mediapipe_joints`` backbone; the embedded ``lite`` model's head.
+* ``HandRelativeJointTokenHead`` ("joint_relative"): the same, reading each
+  joint's local features relative to the rest of its hand (the render gap is
+  mostly hand-wide).
+* ``HeadEnsemble``: several trained heads of one kind, logits averaged (the
+  model config's ``members``).
 
 Every head can optionally add a second output, 21 "presence" logits (is the
 joint inside the image?), from its own small layer. It is off by default so
@@ -163,14 +168,76 @@ class JointTokenHead(_Head):
         return out
 
 
+class HandRelativeJointTokenHead(JointTokenHead):
+    """JointTokenHead that reads each joint's local features relative to the rest of its hand.
+
+    The first ``local_channels`` channels of a token (the landmark network's activations sampled
+    at the joint) are standardised over the hand's 21 joints before the head sees them: (x -
+    mean_j x) / (std_j x + eps).  What renders and real photos differ in most is hand-wide
+    (skin, light, blur, noise: a probe on per-joint local features tells them apart with
+    ROC-AUC 0.96, and 0.87 after this standardisation, ``benchmarks/render_gap.py --relative``),
+    whereas an occluder changes a joint against its neighbours, which survives.  The geometry,
+    context and identity channels pass unchanged.
+    """
+
+    def __init__(self, in_channels: int, hidden_dim: int = 128, num_joints: int = NUM_JOINTS,
+                 gau_s: int = 64, presence: bool = False, local_channels: int | None = None):
+        if local_channels is None:
+            from handvis.models.joint_tokens import TAP_CHANNELS
+
+            local_channels = TAP_CHANNELS
+        if not 0 < local_channels < in_channels:
+            raise ValueError(f"local_channels must be in (0, {in_channels}), got {local_channels}")
+        super().__init__(in_channels, hidden_dim, num_joints, gau_s, presence)
+        self.local_channels = local_channels
+
+    def forward_outputs(self, feat: torch.Tensor) -> dict[str, torch.Tensor]:
+        if feat.ndim != 4 or feat.shape[-1] != 1:
+            raise ValueError(f"JointTokenHead needs (B, C, J, 1) joint tokens, got {tuple(feat.shape)}")
+        local, rest = feat[:, :self.local_channels].float(), feat[:, self.local_channels:]
+        local = (local - local.mean(2, keepdim=True)) / (local.std(2, keepdim=True) + 1e-3)
+        return super().forward_outputs(torch.cat([local.to(feat.dtype), rest], 1))
+
+
+class HeadEnsemble(_Head):
+    """Several independently trained heads on one backbone pass: their logits averaged.
+
+    The heads of one recipe trained from different seeds disagree on real hands about as much
+    as two different recipes do (the renders cannot pin down what a head reads on a photo);
+    averaging them removes that seed noise at the cost of one extra head pass each (0.4 ms,
+    against 20-30 ms for the landmark network).  Averaging logits, not probabilities, keeps
+    one member's confident call from being diluted into "unsure" by the ``presence`` output's
+    and the visibility's sigmoid alike.  Built by :func:`build_head` when the model config
+    asks for ``members`` > 1; assembled from trained seeds by :mod:`handvis.models.ensemble`.
+    """
+
+    def __init__(self, members: list[_Head]):
+        super().__init__()
+        if len(members) < 2:
+            raise ValueError(f"an ensemble needs at least 2 heads, got {len(members)}")
+        kinds = {(type(m), m.presence) for m in members}
+        if len(kinds) != 1:
+            raise ValueError(f"the heads of an ensemble must be of one kind, got {sorted(str(k) for k in kinds)}")
+        self.members = nn.ModuleList(members)
+        self.presence = members[0].presence
+
+    def forward_outputs(self, feat: torch.Tensor) -> dict[str, torch.Tensor]:
+        outs = [m.forward_outputs(feat) for m in self.members]
+        return {k: torch.stack([o[k] for o in outs]).mean(0) for k in outs[0]}
+
+
 HEADS: dict[str, type[_Head]] = {"gau": VisibilityHead, "no_gau": NoGAUHead, "kim": KimHead,
-                                 "joint": JointTokenHead}
+                                 "joint": JointTokenHead, "joint_relative": HandRelativeJointTokenHead}
 
 
-def build_head(kind: str, in_channels: int, hidden_dim: int = 256, presence: bool = False) -> _Head:
-    """Build a head by name ("gau", "no_gau", "kim")."""
+def build_head(kind: str, in_channels: int, hidden_dim: int = 256, presence: bool = False,
+               members: int = 1) -> _Head:
+    """Build a head by name (a key of :data:`HEADS`); ``members`` > 1 builds a :class:`HeadEnsemble` of them."""
     try:
         cls = HEADS[kind]
     except KeyError:
         raise ValueError(f"unknown head {kind!r}; choose one of {sorted(HEADS)}") from None
+    if members > 1:
+        return HeadEnsemble([cls(in_channels=in_channels, hidden_dim=hidden_dim, presence=presence)
+                             for _ in range(members)])
     return cls(in_channels=in_channels, hidden_dim=hidden_dim, presence=presence)

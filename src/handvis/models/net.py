@@ -164,7 +164,8 @@ def build_model(config: ModelConfig | dict, *, pretrained: bool | None = None,
     if trust_checkpoint:
         kwargs["trust_checkpoint"] = True
     bb = build_backbone(config.backbone, pretrained=pretrained, weights=weights, **kwargs)
-    head = build_head(config.head, in_channels=bb.feat_dim, hidden_dim=config.hidden_dim, presence=config.presence)
+    head = build_head(config.head, in_channels=bb.feat_dim, hidden_dim=config.hidden_dim, presence=config.presence,
+                      members=config.members)
     return VisibilityNet(bb, head, config)
 
 
