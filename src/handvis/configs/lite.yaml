@@ -14,10 +14,11 @@
 #   handvis synth --out data/synth --n 5000 --seed 11 --val-frac 0 --test-frac 0 --name more  (TRAIN_more_img)
 #   handvis synth --out data/synth --n 6000 --seed 31 --val-frac 0 --test-frac 0 --look photo --name photo   (TRAIN_photo_img)
 #   handvis synth --out data/synth --n 6000 --seed 37 --val-frac 0 --test-frac 0 --look photo --name photob  (TRAIN_photob_img)
-# Train: `handvis train lite`  (then `handvis evaluate runs/lite/seed1 --root data/synth --subsets TEST_synth_img`)
+# Train: `handvis train lite`  (then `handvis evaluate runs/lite/ensemble --root data/synth --subsets TEST_synth_img`)
 name: lite
 out: runs/lite
-seeds: [0, 1]   # both trained; the better on validation is shipped (seed 1)
+seeds: [0, 1, 2, 3]
+ensemble: true   # then runs/lite/ensemble: the four seeds' heads, logits averaged (what is shipped)
 model:
   backbone: mediapipe_joints
   backbone_weights: null
