@@ -15,7 +15,11 @@ Per render set (the first one is the baseline of the ratios):
   joint-averaged tokens (0.5 = indistinguishable, 1 = always told apart);
 - Frechet distance of the joint-averaged tokens in a 32-dimensional PCA basis fitted on the
   real crops only (so render sets are compared in the same basis), for all channels, the
-  local features alone and the geometry/context channels alone.
+  local features alone and the geometry/context channels alone;
+- per joint: a gradient-boosted probe (5 folds grouped by hand) on each joint's local
+  features, as they are and standardised over the hand's 21 joints (what the
+  ``joint_relative`` head reads).  The drop between the two is the part of the gap that is
+  hand-wide (light, skin, blur).
 """
 from __future__ import annotations
 
@@ -35,16 +39,16 @@ sys.path.insert(0, str(HERE))
 import real_hands  # noqa: E402  (detections and video reading are shared with the real-data benchmark)
 
 
-def _pooled_tokens(net, crops) -> np.ndarray:
-    """crops (B, 3, 256, 256) tensor -> (B, C) tokens averaged over the 21 joints."""
+def _tokens(net, crops) -> np.ndarray:
+    """crops (B, 3, 256, 256) tensor -> (B, C, 21) joint tokens."""
     import torch
 
     with torch.no_grad():
-        t = net.features(crops).float()          # (B, C, 21, 1)
-    return t.mean(dim=(2, 3)).numpy()
+        return net.features(crops).float()[..., 0].numpy()       # (B, C, 21, 1) -> (B, C, 21)
 
 
 def real_tokens(net, shared: Path, cache: Path) -> np.ndarray:
+    """(N, C, 21) joint tokens of the real crops."""
     from handvis import crop as C
 
     def crop(img, box, right):
@@ -57,23 +61,24 @@ def real_tokens(net, shared: Path, cache: Path) -> np.ndarray:
         for f in range(0, len(frames), 2):
             for k in range(det["box"].shape[2]):
                 if np.isfinite(det["box"][v, f, k, 0]):
-                    rows.append(_pooled_tokens(net, crop(frames[f], det["box"][v, f, k], det["right"][v, f, k]))[0])
+                    rows.append(_tokens(net, crop(frames[f], det["box"][v, f, k], det["right"][v, f, k]))[0])
     root = shared / "real-hands"
     for line in (root / "hands.jsonl").read_text().splitlines():
         if line.strip():
             r = json.loads(line)
             img = cv2.cvtColor(cv2.imread(str(root / r["image"])), cv2.COLOR_BGR2RGB)
-            rows.append(_pooled_tokens(net, crop(img, r["box_xyxy"], r.get("side") != "left"))[0])
+            rows.append(_tokens(net, crop(img, r["box_xyxy"], r.get("side") != "left"))[0])
     return np.array(rows)
 
 
 def render_tokens(net, spec: str, n: int) -> np.ndarray:
+    """(n, C, 21) joint tokens of n random hands of a ROOT:SUBSET render set."""
     from handvis.data import build_dataset
 
     root, _, subset = spec.rpartition(":")
     ds = build_dataset("hint", root, subsets=[subset], min_bbox_side=20, augment="none")
     idx = np.random.default_rng(1).choice(len(ds), min(n, len(ds)), replace=False)
-    return np.concatenate([_pooled_tokens(net, ds[int(i)]["image"][None]) for i in idx])
+    return np.concatenate([_tokens(net, ds[int(i)]["image"][None]) for i in idx])
 
 
 def probe_auc(real: np.ndarray, render: np.ndarray, folds: int = 5) -> float:
@@ -92,6 +97,28 @@ def probe_auc(real: np.ndarray, render: np.ndarray, folds: int = 5) -> float:
         clf = LogisticRegression(C=0.05, max_iter=3000).fit(sc.transform(X[tr]), y[tr])
         score[te] = clf.decision_function(sc.transform(X[te]))
     return float(roc_auc_score(y, score))
+
+
+def hand_relative(local: np.ndarray) -> np.ndarray:
+    """(N, C, 21) -> the same standardised over each hand's joints (as the joint_relative head does)."""
+    return (local - local.mean(2, keepdims=True)) / (local.std(2, keepdims=True, ddof=1) + 1e-3)
+
+
+def joint_probe_auc(real: np.ndarray, render: np.ndarray, folds: int = 5) -> float:
+    """Real vs render told apart from single joints' features: (N, C, 21) each -> cross-validated
+    ROC-AUC of a gradient-boosted probe, folds grouped by hand (a hand's joints never sit on
+    both sides of a split)."""
+    from sklearn.ensemble import HistGradientBoostingClassifier
+    from sklearn.metrics import roc_auc_score
+    from sklearn.model_selection import GroupKFold, cross_val_predict
+
+    rows = [x.transpose(0, 2, 1).reshape(-1, x.shape[1]) for x in (real, render)]
+    X = np.concatenate(rows)
+    y = np.r_[np.ones(len(rows[0])), np.zeros(len(rows[1]))]
+    hand = np.r_[np.repeat(np.arange(len(real)), 21), len(real) + np.repeat(np.arange(len(render)), 21)]
+    p = cross_val_predict(HistGradientBoostingClassifier(max_iter=100, random_state=0), X, y, groups=hand,
+                          cv=GroupKFold(folds), method="predict_proba")[:, 1]
+    return float(roc_auc_score(y, p))
 
 
 def frechet(real: np.ndarray, render: np.ndarray, dims: int = 32) -> float:
@@ -125,20 +152,25 @@ def main(argv=None) -> int:
         return 2
     t0 = time.time()
     net = handvis.load_model(args.model).eval()
-    real = real_tokens(net, args.shared, args.cache)
+    real_joints = real_tokens(net, args.shared, args.cache)                 # (N, C, 21)
+    real = real_joints.mean(2)
     local, context = slice(0, TAP_CHANNELS), slice(TAP_CHANNELS, TAP_CHANNELS + CONTEXT_CHANNELS)
     rows = []
     for spec in args.renders.split(","):
-        r = render_tokens(net, spec, args.n)
+        r_joints = render_tokens(net, spec, args.n)
+        r = r_joints.mean(2)
         rows.append((spec, len(r), probe_auc(real, r), frechet(real, r), frechet(real[:, local], r[:, local]),
-                     frechet(real[:, context], r[:, context], 8)))
+                     frechet(real[:, context], r[:, context], 8),
+                     joint_probe_auc(real_joints[:, local], r_joints[:, local]),
+                     joint_probe_auc(hand_relative(real_joints[:, local]), hand_relative(r_joints[:, local]))))
     print(f"\nreal crops: {len(real)} (pose2sim-demo every 2nd frame + real-hands); tokens of '{args.model}'")
     width = max(len(r[0]) for r in rows)
     print(f"{'render set':>{width}}  {'hands':>5}  {'probe AUC':>9}  {'FD all':>8}  {'ratio':>5}  "
-          f"{'FD local':>8}  {'FD geometry':>11}")
+          f"{'FD local':>8}  {'FD geometry':>11}  {'joint probe':>11}  {'hand-relative':>13}")
     base = rows[0][3]
-    for spec, n, auc, fd, fd_local, fd_ctx in rows:
-        print(f"{spec:>{width}}  {n:5d}  {auc:9.3f}  {fd:8.1f}  {fd / base:5.2f}  {fd_local:8.1f}  {fd_ctx:11.2f}")
+    for spec, n, auc, fd, fd_local, fd_ctx, joint_auc, rel_auc in rows:
+        print(f"{spec:>{width}}  {n:5d}  {auc:9.3f}  {fd:8.1f}  {fd / base:5.2f}  {fd_local:8.1f}  {fd_ctx:11.2f}"
+              f"  {joint_auc:11.3f}  {rel_auc:13.3f}")
     print(f"\n{time.time() - t0:.0f} s, torch threads 1, load {os.getloadavg()[0]:.1f}")
     return 0
 

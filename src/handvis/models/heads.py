@@ -174,10 +174,12 @@ class HandRelativeJointTokenHead(JointTokenHead):
     The first ``local_channels`` channels of a token (the landmark network's activations sampled
     at the joint) are standardised over the hand's 21 joints before the head sees them: (x -
     mean_j x) / (std_j x + eps).  What renders and real photos differ in most is hand-wide
-    (skin, light, blur, noise: a probe on per-joint local features tells them apart with
-    ROC-AUC 0.96, and 0.87 after this standardisation, ``benchmarks/render_gap.py --relative``),
-    whereas an occluder changes a joint against its neighbours, which survives.  The geometry,
-    context and identity channels pass unchanged.
+    (skin, light, blur, noise): a probe on single joints' local features tells photo-look
+    renders from real crops with ROC-AUC 0.95, and with 0.87 after this standardisation
+    (``benchmarks/render_gap.py``), whereas an occluder changes a joint against its neighbours,
+    which survives.  The geometry, context and identity channels pass unchanged.  Measured
+    against ``joint`` on the embedded recipe it was not better (README, model card), so ``lite``
+    does not use it.
     """
 
     def __init__(self, in_channels: int, hidden_dim: int = 128, num_joints: int = NUM_JOINTS,
