@@ -4,6 +4,8 @@
 base: hint.yaml
 name: lite-hint
 out: runs/lite-hint
+seeds: [0, 1, 2, 3]
+ensemble: true   # runs/lite-hint/ensemble: the four seeds' heads averaged, the form `lite` ships in
 model:
   backbone: mediapipe_joints
   backbone_weights: null
