@@ -209,7 +209,7 @@ def test_experiment_model_section_is_the_model_config(tmp_path):
     # a saved model keeps the architecture only: how a fresh backbone was initialised is not part of it
     net = build_model(ModelConfig("tiny_cnn", backbone_kwargs={"feat_dim": 8}, pretrained=False))
     assert set(net.config.to_dict()) == {"backbone", "head", "hidden_dim", "dropout", "presence",
-                                         "freeze_backbone", "backbone_kwargs"}
+                                         "freeze_backbone", "backbone_kwargs", "members"}
     with pytest.raises(ConfigError) as exc:
         load_config("hint", ["model.backbone=resnet9"])
     assert "field 'model.backbone'" in str(exc.value) and "hint.yaml" in str(exc.value)
