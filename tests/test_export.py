@@ -27,3 +27,13 @@ def test_export_round_trip(net, tmp_path, fmt):
 def test_unknown_format_is_a_clear_error(net, tmp_path):
     with pytest.raises(ConfigError, match="format"):
         export_model(net, tmp_path / "m.x", "tflite")
+
+
+def test_exports_are_checked_on_probabilities():
+    from handvis.export import probability_difference
+
+    logits = torch.tensor([[8.0, 0.0, -6.0]])
+    # A kernel's rounding on a confident logit moves the probability by almost nothing: accepted.
+    assert probability_difference(logits, logits + torch.tensor([[3e-4, 0, -3e-4]])) < 1e-4
+    # A real disagreement at p = 0.5 is caught, in any output of a tuple.
+    assert probability_difference((logits, logits), (logits, logits + torch.tensor([[0, 0.05, 0]]))) > 1e-2
