@@ -54,7 +54,10 @@ def tile(image: np.ndarray, hand, label: str):
     hand.box = to_view(box).reshape(4)
     hand.keypoints = to_view(hand.keypoints)
     out = draw_hands(view, [hand], legend=False)
-    cv2.putText(out, label, (6, TILE - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3, cv2.LINE_AA)
+    # White text on a dark band: an outline alone smears small text over light backgrounds.
+    (w, h), base = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.5, 1)
+    band = out[TILE - 14 - h:TILE - 2, 2:10 + w]
+    band[:] = (band * 0.35).astype(out.dtype)
     cv2.putText(out, label, (6, TILE - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
     return out
 
