@@ -75,7 +75,8 @@ def main() -> None:
         "data": {"generator": "handvis synth", "n": args.n, "seed": args.seed, "val_frac": args.val_frac,
                  "test_frac": args.test_frac, "size": 256},
         "train_data": _data_section(prov),
-        **({"ensemble_of": [{k: m[k] for k in ("seed", "epoch", "best_mAP") if k in m} for m in prov["ensemble_of"]]}
+        **({"ensemble_of": [{k: member[k] for k in ("seed", "epoch", "best_mAP") if k in member}
+                            for member in prov["ensemble_of"]]}
            if "ensemble_of" in prov else {"epoch": prov.get("epoch"), "best_val_mAP": prov.get("best_mAP")}),
         "val_metrics": {"n_samples": len(val_ds), "mAP": float(val["mAP"]), "within_hand_auc": float(val["within_hand_auc"])},
         "test_metrics": test,

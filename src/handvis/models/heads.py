@@ -207,10 +207,10 @@ class HeadEnsemble(_Head):
     The heads of one recipe trained from different seeds disagree on real hands about as much
     as two different recipes do (the renders cannot pin down what a head reads on a photo);
     averaging them removes that seed noise at the cost of one extra head pass each (0.4 ms,
-    against 20-30 ms for the landmark network).  Averaging logits, not probabilities, keeps
-    one member's confident call from being diluted into "unsure" by the ``presence`` output's
-    and the visibility's sigmoid alike.  Built by :func:`build_head` when the model config
-    asks for ``members`` > 1; assembled from trained seeds by :mod:`handvis.models.ensemble`.
+    against 20-30 ms for the landmark network).  The logits are averaged (the geometric mean
+    of the members' odds), so the ensemble gives logits like any head, for the visibility and
+    the presence outputs alike.  Built by :func:`build_head` when the model config asks for
+    ``members`` > 1; assembled from trained seeds by :mod:`handvis.models.ensemble`.
     """
 
     def __init__(self, members: list[_Head]):
