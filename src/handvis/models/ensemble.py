@@ -10,6 +10,7 @@ config.json), loaded by ``load_model`` like any other.
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import torch
@@ -17,9 +18,11 @@ import torch
 from handvis.errors import CheckpointError
 
 
-
 def assemble_ensemble(folders: list[str | Path], out: str | Path, *, provenance: dict | None = None) -> Path:
     """Write ``out``: a model folder whose head is the logit average of the heads in ``folders``.
+
+    Only the first folder's network is built; the others give their heads (a WiLoR backbone is
+    2.5 GB: loading it once per member would cost that much memory again each time).
 
     Args:
         folders: two or more model folders (e.g. ``<run>/seed<k>/best``) of one architecture.
@@ -28,50 +31,71 @@ def assemble_ensemble(folders: list[str | Path], out: str | Path, *, provenance:
     Returns:
         ``out`` as a Path.
     """
-    from handvis.models.heads import HeadEnsemble
+    from handvis import weights as W
+    from handvis.models.heads import HeadEnsemble, build_head
     from handvis.models.net import load_model
 
     folders = [Path(f) for f in folders]
     if len(folders) < 2:
         raise CheckpointError(f"an ensemble needs at least 2 model folders, got {len(folders)}",
                               path=folders[0] if folders else None)
-    nets = [load_model(f) for f in folders]
-    first = nets[0]
-    for f, net in zip(folders[1:], nets[1:]):
-        if net.config.to_dict() != first.config.to_dict():
-            raise CheckpointError(f"another architecture than {folders[0]} ({net.config.to_dict()} vs "
-                                  f"{first.config.to_dict()})", path=f / "config.json", field="model")
-        if getattr(net, "backbone_weights", None) != getattr(first, "backbone_weights", None):
-            raise CheckpointError(f"trained on other backbone weights than {folders[0]}", path=f / "config.json",
-                                  field="backbone_weights")
-    # A member that stores its backbone (trained end to end, or one nothing could resolve again)
-    # must store the same one as the others: one backbone pass serves all the heads.
-    stored = [bool(_saved_config(f).get("include_backbone")) for f in folders]
-    if any(stored):
-        ref = first.backbone.state_dict()
-        for f, net in zip(folders[1:], nets[1:]):
-            state = net.backbone.state_dict()
-            if state.keys() != ref.keys() or any(not torch.equal(state[k], ref[k]) for k in ref):
-                raise CheckpointError(f"has other backbone weights than {folders[0]}; an ensemble shares one backbone",
-                                      path=f / "model.safetensors")
-    if first.config.members != 1:
-        raise CheckpointError("is an ensemble already; pass the single-head folders it was made of",
-                              path=folders[0] / "config.json", field="model.members")
-    members = [_member_summary(f, getattr(net, "provenance", None) or {}) for f, net in zip(folders, nets)]
+    first = load_model(folders[0])          # the one backbone all the heads will share
+    cfg = first.config
+    if cfg.members != 1:
+        raise _already_an_ensemble(folders[0])
+    saved0 = json.loads((folders[0] / W.CONFIG_FILE).read_text())   # load_model has checked it
+    backbone0 = ({f"backbone.{k}": v for k, v in first.backbone.state_dict().items()}
+                 if saved0.get("include_backbone") else {})
+    heads = [first.head]
+    members = [_member_summary(folders[0], first.provenance)]
+    for f in folders[1:]:
+        saved, state = W.read_pretrained(f)
+        other = _model_config(saved, f)
+        if other.members != 1:
+            raise _already_an_ensemble(f)
+        if other.to_dict() != cfg.to_dict():
+            raise CheckpointError(f"another architecture than {folders[0]} ({other.to_dict()} vs "
+                                  f"{cfg.to_dict()})", path=f / W.CONFIG_FILE, field="model")
+        # One backbone pass serves all the heads: the same referenced file, or the same stored tensors.
+        if saved.get("backbone_weights") != saved0.get("backbone_weights") or not _same_backbone(state, backbone0):
+            raise CheckpointError(f"has other backbone weights than {folders[0]}; an ensemble shares one backbone",
+                                  path=f / W.WEIGHTS_FILE, field="backbone_weights")
+        head = build_head(cfg.head, in_channels=first.feat_dim, hidden_dim=cfg.hidden_dim, presence=cfg.presence)
+        W.load_strict(head, {k[5:]: v for k, v in state.items() if k.startswith("head.")},
+                      path=f / W.WEIGHTS_FILE, what=f"the '{cfg.head}' head")
+        heads.append(head.eval())
+        members.append(_member_summary(f, saved.get("provenance") or {}))
     base = {}
-    experiment = (getattr(first, "provenance", None) or {}).get("experiment")
+    experiment = first.provenance.get("experiment")
     if isinstance(experiment, dict):   # the recipe, with the seeds that were averaged
         base["experiment"] = {**experiment, "seeds": [m["seed"] for m in members if "seed" in m]}
-    first.head = HeadEnsemble([net.head for net in nets])
-    first.config = dataclasses.replace(first.config, members=len(nets))
-    return Path(first.save_pretrained(out, include_backbone=any(stored),
+    first.head = HeadEnsemble(heads)
+    first.config = dataclasses.replace(cfg, members=len(heads))
+    return Path(first.save_pretrained(out, include_backbone=bool(saved0.get("include_backbone")),
                                       provenance={**base, **(provenance or {}), "ensemble_of": members}))
 
 
-def _saved_config(folder: Path) -> dict:
-    import json
+def _already_an_ensemble(folder: Path) -> CheckpointError:
+    return CheckpointError("is an ensemble already; pass the single-head folders it was made of",
+                           path=folder / "config.json", field="model.members")
 
-    return json.loads((folder / "config.json").read_text())
+
+def _model_config(saved: dict, folder: Path):
+    """The architecture a folder's config.json describes (normalised: defaults filled in)."""
+    from handvis import weights as W
+    from handvis.errors import ConfigError
+    from handvis.models.config import ModelConfig
+
+    try:
+        return ModelConfig.from_dict(dict(W.check_model_config(saved["model"], folder / W.CONFIG_FILE)))
+    except (ConfigError, TypeError, ValueError) as e:
+        raise CheckpointError(f"bad model config ({e})", path=folder / W.CONFIG_FILE, field="model") from None
+
+
+def _same_backbone(state: dict, ref: dict) -> bool:
+    """Whether a folder's stored backbone tensors (none when referenced by file) equal ``ref``'s."""
+    a = {k: v for k, v in state.items() if k.startswith("backbone.")}
+    return a.keys() == ref.keys() and all(torch.equal(a[k], ref[k]) for k in a)
 
 
 def _member_summary(folder: Path, prov: dict) -> dict:
