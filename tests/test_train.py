@@ -142,3 +142,39 @@ def test_on_the_fly_training_updates_and_saves_the_backbone(task, tmp_path):
     assert any(not torch.equal(bb[k], before[k]) for k in bb), "the backbone did not train"
     assert not (tmp_path / "ft" / "features").exists()
     assert not handvis.load_model(run / "last").config.freeze_backbone
+
+
+def test_split_of_several_subsets_caches_each_subset_once(tmp_path):
+    from handvis.features import CacheUnion, FeatureCache
+    from handvis.train import build_datasets, build_net, prepare_cache
+
+    root = tmp_path / "data"
+    for name, n, seed in (("TRAIN_a_img", 20, 3), ("TRAIN_b_img", 12, 4), ("TRAIN_c_img", 8, 5), ("VAL_gen_img", 6, 6)):
+        write_task(root, name, n, seed)
+    copies = ("data.augment=hint", "data.augment_copies=1")
+    cfg = config(root, tmp_path / "o", "data.train_subsets=[TRAIN_a_img,TRAIN_b_img]", *copies)
+    torch.manual_seed(0)
+    net = build_net(cfg).eval()
+    cache = tmp_path / "cache"
+    union = prepare_cache(net, cfg, "train", cache, device="cpu", progress=False)
+    a, b = FeatureCache(cache / "TRAIN_a_img"), FeatureCache(cache / "TRAIN_b_img")
+    assert (len(a), len(b), len(union)) == (40, 24, 64)
+    # Copy-major over the subsets in order, as one cache of both would be.
+    assert list(union.ids[:32]) == build_datasets(cfg, "train", augment=False).sample_ids()
+    assert list(union.copy) == [0] * 32 + [1] * 32
+    assert list(union.ids[32:52]) == list(a.ids[20:]) and list(union.ids[52:]) == list(b.ids[12:])
+    every = union.load_all()
+    assert torch.equal(every[:20], a.load_all()[:20]) and torch.equal(every[52:], b.load_all()[12:])
+    np.testing.assert_array_equal(union.target[20:32], b.target[:12])
+    pick = np.array([63, 0, 33, 21, 52])
+    assert torch.equal(union.features(pick), every[torch.as_tensor(pick)])
+    # Adding a subset extracts that subset only.
+    written = {p: p.stat().st_mtime_ns for p in cache.rglob("shard_*")}
+    more = config(root, tmp_path / "o", "data.train_subsets=[TRAIN_a_img,TRAIN_b_img,TRAIN_c_img]", *copies)
+    bigger = prepare_cache(net, more, "train", cache, device="cpu", progress=False)
+    assert len(bigger) == 80 and torch.equal(bigger.load_all()[:20], every[:20])
+    assert {p: p.stat().st_mtime_ns for p in written} == written
+    # Parts that do not fit together are refused, naming the folder.
+    val = prepare_cache(net, cfg, "val", tmp_path / "val", device="cpu", progress=False)
+    with pytest.raises(CacheMismatchError, match="copies per sample"):
+        CacheUnion(cache, [a, val])

@@ -17,6 +17,9 @@ settings, so features from different backbones or crops are never mixed.
 Shard ``s`` always holds rows ``[s * shard_size, (s + 1) * shard_size)``; under
 torchrun the ranks only take different shards (docs/distributed.md), so the
 cache does not depend on the world size (the manifest records it).
+
+A split made of several data subsets gets one cache per subset (``<split>/<subset>/``,
+joined by :class:`CacheUnion`), so adding a subset extracts only that subset.
 """
 from __future__ import annotations
 
@@ -284,3 +287,62 @@ class FeatureCache:
     def load_all(self) -> torch.Tensor:
         """Every feature row in memory (for small caches: fastest training)."""
         return _from_storage(np.concatenate([np.asarray(f) for f in self._feats]), self.dtype)
+
+
+class CacheUnion:
+    """Several caches of one split (one per data subset) read as one cache.
+
+    Each part is laid out copy-major (row ``k * n + i`` is copy k of its sample i), and so is
+    the union: row ``k * N + i`` is copy k of sample i of the subsets taken in order (N samples
+    in all), the order one cache of all the subsets would have. Adding a subset to a config
+    then extracts only that subset.
+    """
+
+    def __init__(self, folder: str | Path, parts: Sequence[FeatureCache]):
+        self.folder, self.parts = Path(folder), list(parts)
+        if not self.parts:
+            raise HandvisError("no feature caches to join", path=self.folder)
+        first = self.parts[0]
+        copies = [int(p.copy.max()) + 1 if len(p) else 1 for p in self.parts]
+        for p, k in zip(self.parts, copies):
+            for what, mine, theirs in (("copies per sample", k, copies[0]), ("feature shape", p.feature_shape,
+                                       first.feature_shape), ("dtype", p.dtype, first.dtype)):
+                if mine != theirs:
+                    raise CacheMismatchError(f"cache has {what} {mine!r}, {first.folder} has {theirs!r}; "
+                                             "cannot join them", path=p.folder)
+        self.dtype, self.feature_shape = first.dtype, first.feature_shape
+        # Row r of the union is row _row[r] of part _part[r].
+        part, row = [], []
+        for k in range(copies[0]):
+            for s, p in enumerate(self.parts):
+                n = len(p) // copies[0]
+                part.append(np.full(n, s))
+                row.append(k * n + np.arange(n))
+        self._part, self._row = np.concatenate(part), np.concatenate(row)
+        for key in ("target", "mask", "presence", "ids", "copy"):
+            setattr(self, key, np.concatenate([getattr(p, key)[self._row[self._part == s]]
+                                               for s, p in enumerate(self.parts)])[self._order()])
+        self.skipped = [x for p in self.parts for x in p.skipped]
+
+    def _order(self) -> np.ndarray:
+        """Permutation from the parts' rows stacked part after part to the union's row order."""
+        stacked = np.concatenate([np.flatnonzero(self._part == s) for s in range(len(self.parts))])
+        inverse = np.empty_like(stacked)
+        inverse[stacked] = np.arange(len(stacked))
+        return inverse
+
+    def __len__(self) -> int:
+        return len(self._part)
+
+    def features(self, index: np.ndarray) -> torch.Tensor:
+        """Rows ``index`` as a float32 tensor (n, C, h, w)."""
+        index = np.asarray(index)
+        out = torch.empty((len(index),) + self.feature_shape)
+        for s, p in enumerate(self.parts):
+            sel = np.flatnonzero(self._part[index] == s)
+            if len(sel):
+                out[torch.as_tensor(sel)] = p.features(self._row[index[sel]])
+        return out
+
+    def load_all(self) -> torch.Tensor:
+        return self.features(np.arange(len(self)))

@@ -95,3 +95,16 @@ def test_a_subset_name_changes_the_folders_not_the_renders(tmp_path):
     assert [p.name for p in a] == [p.name for p in b] and len(a) == 6
     assert all(p.read_bytes() == q.read_bytes() for p, q in zip(a, b))
     assert cli.main(["synth", "--out", str(tmp_path / "c"), "--n", "1", "--name", "../x"]) == 2
+
+
+def test_cli_occluders_all_puts_objects_in_front_of_every_hand(tmp_path):
+    from handvis.cli import main
+
+    counts = {}
+    for choice in ("all", "none"):
+        assert main(["synth", "--out", str(tmp_path / choice), "--n", "8", "--size", "96", "--seed", "3",
+                     "--val-frac", "0", "--test-frac", "0", "--occluders", choice]) == 0
+        labels = [json.loads(p.read_text())["labels"] for p in (tmp_path / choice / "TRAIN_synth_img").glob("*.json")]
+        counts[choice] = sum(lab.count("object_occluded") for lab in labels)
+    # Held objects (grasp and pinch poses) can hide joints either way; occluders add many more.
+    assert counts["all"] > 3 * max(counts["none"], 5), counts

@@ -19,6 +19,10 @@ def _size(text: str) -> tuple[int, int]:
     return int(m.group(1)), int(m.group(2))
 
 
+# --occluders -> write_hint_dataset's occluders (None: random, about half the images)
+OCCLUDERS = {"some": None, "all": True, "none": False}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output folder (created; existing samples are kept)")
     parser.add_argument("--n", type=int, default=0, help="single-hand images in the HInt layout")
@@ -36,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--look", choices=("plain", "photo"), default="plain",
                         help="'photo' adds skin texture, ambient occlusion and camera effects (blur, "
                              "lost resolution, JPEG) to the renders")
+    parser.add_argument("--occluders", choices=tuple(OCCLUDERS), default="some",
+                        help="objects (or the other hand) in front of the hand: in about half the images "
+                             "('some'), in every image ('all', for data rich in object occlusion) or in none")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -64,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     if args.n:
         new = synth_writer.write_hint_dataset(args.out, args.n, args.seed, args.size, workers,
                                               args.val_frac, args.test_frac, args.quality, name=args.name,
-                                              look=args.look)
+                                              look=args.look, occluders=OCCLUDERS[args.occluders])
         print(f"images: {new} written, {args.n - new} already there -> {args.out}")
     if args.multiview_scenes:
         w, h = args.mv_size

@@ -84,13 +84,18 @@ def encode_jpeg(rgb: np.ndarray, quality: int = 92) -> bytes:
 
 
 def write_hint_sample(out: str | Path, seed: int, index: int, size: int = 256, val_frac: float = 0.1,
-                      test_frac: float = 0.1, quality: int = 92, name: str = "synth", look: str = "plain") -> bool:
-    """Render and write sample ``index``; False (and no work) if its jpg and json both exist."""
+                      test_frac: float = 0.1, quality: int = 92, name: str = "synth", look: str = "plain",
+                      occluders: bool | None = None) -> bool:
+    """Render and write sample ``index``; False (and no work) if its jpg and json both exist.
+
+    occluders: None puts objects in front of the hand in about half the images; True in all, False in none.
+    """
     jpg, js = hint_paths(out, seed, index, val_frac, test_frac, name)
     if jpg.exists() and js.exists():
         return False
     _, is_right = sample_spec(seed, index, val_frac, test_frac)
-    sample = render_hand_sample(sample_rng(seed, index, _STREAM_HINT), size=size, is_right=is_right, look=look)
+    sample = render_hand_sample(sample_rng(seed, index, _STREAM_HINT), size=size, is_right=is_right, look=look,
+                                occluders=occluders)
     atomic.write_bytes(jpg, encode_jpeg(sample.image, quality))
     atomic.write_json(js, hint_record(sample))
     return True
@@ -162,12 +167,12 @@ def run_parallel(fn: Callable[[int], bool], indices: Iterable[int], workers: int
 
 def write_hint_dataset(out: str | Path, n: int, seed: int = 0, size: int = 256, workers: int = 1,
                        val_frac: float = 0.1, test_frac: float = 0.1, quality: int = 92, name: str = "synth",
-                       look: str = "plain") -> int:
+                       look: str = "plain", occluders: bool | None = None) -> int:
     """Write ``n`` single-hand images in the HInt layout (subsets ``<SPLIT>_<name>_img``); returns how many
     were newly written. The name changes only the folders, never the renders; ``look`` is
-    "plain" or "photo" (``handvis.synth.photo``)."""
+    "plain" or "photo" (``handvis.synth.photo``); ``occluders`` as in :func:`write_hint_sample`."""
     fn = functools.partial(write_hint_sample, str(out), seed, size=size, val_frac=val_frac,
-                           test_frac=test_frac, quality=quality, name=name, look=look)
+                           test_frac=test_frac, quality=quality, name=name, look=look, occluders=occluders)
     return run_parallel(fn, range(n), workers, "synth images")
 
 
