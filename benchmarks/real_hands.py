@@ -1,7 +1,10 @@
 """Visibility on real data: labelled real hands and real 4-camera footage, one table per data set.
 
     python benchmarks/real_hands.py [--models lite,synth] [--shared ../shared/data] [--cache .cache/real_hands]
-                                    [--frames 96] [--threads 1]
+                                    [--frames N] [--threads 1]
+    # other real data: labelled hands in the same JSON-lines format, a calibrated multi-view recording
+    python benchmarks/real_hands.py --labelled my/hands.jsonl --footage my/rig --calibration my/rig/calib.toml \
+                                    --offsets 0,2,0
 
 Rows: each model given; the ray-cast geometry alone (1 - ``occlusion_geometry.hidden_score``
 on the landmark network's 3D joints, nothing learned); the landmark network's instability
@@ -16,7 +19,8 @@ flag on the crop, the same for every joint of a hand).
    the figures check a model, they cannot select one.
 
 2. ``pose2sim-demo`` (4 synchronised real cameras, offsets (0, 0, 4, 0), no hand ground
-   truth).  In every view MediaPipe Pose finds the person and MediaPipe Hands the hand in a
+   truth), or any calibrated recording given by ``--footage`` (one video per camera, matched
+   to the calibration's cameras by name or in order, as ``handvis capture`` does).  In every view MediaPipe Pose finds the person and MediaPipe Hands the hand in a
    crop around each wrist (the usual route of multi-view rigs); detections are grouped into hands
    across views by geometry (a pair of views is triangulated and the others must reproject
    within a gate; what joins no group, such as the other hand or a swapped label, is dropped);
@@ -46,7 +50,8 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_SHARED = HERE.parent.parent / "shared" / "data"
-OFFSETS = (0, 0, 4, 0)
+OFFSETS = (0, 0, 4, 0)  # pose2sim-demo's (README of ../shared/data)
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm")
 
 
 # ----------------------------------------------------------------------------- models
@@ -111,17 +116,36 @@ def load_scorers(names: list[str]):
 
 # ------------------------------------------------------------------------ real hands
 
-def real_hands_table(shared: Path, scorers: dict) -> list[dict]:
+def real_hands_table(labelled: Path, scorers: dict) -> list[dict]:
+    """labelled: a JSON-lines file, one hand per line: ``image`` (relative to the file), ``box_xyxy``,
+    ``side``, ``visible`` (21 of 1 / 0 / null, or null for a hand without labels)."""
     from handvis import metrics as M
 
-    root = shared / "real-hands"
-    rows = [json.loads(line) for line in (root / "hands.jsonl").read_text().splitlines() if line.strip()]
+    root = labelled.parent
+    rows = []
+    for n, line in enumerate(labelled.read_text().splitlines(), 1):
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError as exc:
+                raise SystemExit(f"{labelled}: line {n}: not JSON ({exc})") from None
     rows = [r for r in rows if r.get("visible") is not None]
+    for n, r in enumerate(rows, 1):
+        for key in ("image", "box_xyxy"):
+            if key not in r:
+                raise SystemExit(f"{labelled}: labelled hand {n}: no field {key!r}")
+        if len(r["visible"]) != 21:
+            raise SystemExit(f"{labelled}: labelled hand {n}: field 'visible' has {len(r['visible'])} entries, not 21")
+    if not rows:
+        raise SystemExit(f"{labelled}: no hand with visibility labels")
     out = []
     for name, score in scorers.items():
         probs, target, mask = [], [], []
         for r in rows:
-            img = cv2.cvtColor(cv2.imread(str(root / r["image"])), cv2.COLOR_BGR2RGB)
+            bgr = cv2.imread(str(root / r["image"]))
+            if bgr is None:
+                raise SystemExit(f"{labelled}: field 'image': cannot read {root / r['image']}")
+            img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
             right = r.get("side") != "left"
             probs.append(score(img, np.array([r["box_xyxy"]]), np.array([right]))[0])
             target.append([0 if v is None else v for v in r["visible"]])
@@ -135,7 +159,51 @@ def real_hands_table(shared: Path, scorers: dict) -> list[dict]:
     return out
 
 
-# ---------------------------------------------------------------------- pose2sim-demo
+# ---------------------------------------------------------------------- footage
+
+class Footage:
+    """A calibrated recording: videos[v] is seen by camera rig[v]; frame k of the capture is frame
+    k + offsets[v] of video v; ``frames`` common frames are used."""
+
+    def __init__(self, folder: Path, calibration: Path | None, offsets: str | None, frames: int | None):
+        from handvis.capture.run import match_cameras
+        from handvis.capture.sync import parse_offsets
+        from handvis.triangulation.calibration import load_calibration
+
+        self.folder = folder
+        self.videos = sorted(p for p in folder.iterdir() if p.suffix.lower() in VIDEO_SUFFIXES)
+        if len(self.videos) < 3:
+            raise SystemExit(f"{folder}: {len(self.videos)} videos ({', '.join(VIDEO_SUFFIXES)}); "
+                             "the agreement metric needs at least 3 views")
+        if calibration is None:
+            found = [p for p in folder.iterdir() if p.name.endswith((".qca.txt", ".toml", ".yml", ".yaml"))]
+            if len(found) != 1:
+                raise SystemExit(f"{folder}: pass --calibration (found {len(found)} calibration files)")
+            calibration = found[0]
+        rig = load_calibration(calibration)
+        self.rig = rig.subset(match_cameras(self.videos, rig))
+        if offsets is None:
+            if folder.name != "pose2sim-demo":
+                raise SystemExit("pass --offsets (one frame offset per video, 0 for synchronised videos; "
+                                 "`handvis capture ... --offsets auto` estimates them)")
+            offsets = ",".join(map(str, OFFSETS))
+        try:
+            self.offsets = parse_offsets(offsets, len(self.videos))
+        except Exception as exc:  # ConfigError naming --offsets
+            raise SystemExit(str(exc)) from None
+        if self.offsets is None:
+            raise SystemExit("--offsets auto is not supported here; give the offsets `handvis capture` found")
+        lengths = [int(cv2.VideoCapture(str(v)).get(cv2.CAP_PROP_FRAME_COUNT)) for v in self.videos]
+        common = min(n - int(o) for n, o in zip(lengths, self.offsets))
+        self.frames = common if frames is None else min(frames, common)
+        if self.frames <= 0:
+            raise SystemExit(f"the offsets {self.offsets.tolist()} leave no common frame (lengths {lengths})")
+        # Names cached detections: the recording, its offsets and the frames used.
+        self.key = f"{folder.name}_{'-'.join(map(str, self.offsets))}_{self.frames}"
+
+    def read(self, v: int) -> list[np.ndarray]:
+        return read_frames(self.videos[v], int(self.offsets[v]), self.frames)
+
 
 def read_frames(video: Path, start: int, count: int) -> list[np.ndarray]:
     cap = cv2.VideoCapture(str(video))
@@ -160,14 +228,15 @@ def _hand_window(pose_xy: np.ndarray, side: str) -> tuple[np.ndarray, float]:
     return centre, float(size)
 
 
-def detect_all(shared: Path, n_frames: int, cache: Path) -> dict:
+def detect_all(footage: Footage, cache: Path) -> dict:
     """Hands in every view and frame, found as users of multi-view rigs do: MediaPipe Pose finds
     the person, each wrist gives a crop, MediaPipe Hands finds the hand's 21 landmarks in it.
 
     Returns keypoints (V, F, 2, 21, 2) NaN where not found, boxes (V, F, 2, 4), is_right
     (V, F, 2) (slot 0 = the body's left wrist, 1 = right; the association does not trust it).
     """
-    f = cache / f"pose2sim_detections_{n_frames}.npz"
+    f = cache / f"{footage.key}_detections.npz"
+    n_frames = footage.frames
     if f.is_file():
         d = np.load(f)
         return {k: d[k] for k in d.files}
@@ -175,7 +244,7 @@ def detect_all(shared: Path, n_frames: int, cache: Path) -> dict:
 
     from handvis.detectors.mediapipe_hands import detection_from_landmarks
 
-    V, D = 4, 2
+    V, D = len(footage.videos), 2
     kp = np.full((V, n_frames, D, 21, 2), np.nan)
     box = np.full((V, n_frames, D, 4), np.nan)
     right = np.zeros((V, n_frames, D), bool)
@@ -183,7 +252,7 @@ def detect_all(shared: Path, n_frames: int, cache: Path) -> dict:
         pose = mp.solutions.pose.Pose(static_image_mode=False, model_complexity=1)
         hands = mp.solutions.hands.Hands(static_image_mode=True, max_num_hands=1, model_complexity=1,
                                          min_detection_confidence=0.3)
-        frames = read_frames(shared / "pose2sim-demo" / f"cam0{v + 1}.mp4", OFFSETS[v], n_frames)
+        frames = footage.read(v)
         for i, img in enumerate(frames):
             h, w = img.shape[:2]
             res = pose.process(img)
@@ -206,7 +275,7 @@ def detect_all(shared: Path, n_frames: int, cache: Path) -> dict:
                 kp[v, i, k], box[v, i, k], right[v, i, k] = xy, d.box, d.is_right
         pose.close()
         hands.close()
-        print(f"  detected cam0{v + 1}: {np.isfinite(box[v, :, :, 0]).sum()} hands in {len(frames)} frames",
+        print(f"  detected {footage.videos[v].name}: {np.isfinite(box[v, :, :, 0]).sum()} hands in {len(frames)} frames",
               file=sys.stderr)
     cache.mkdir(parents=True, exist_ok=True)
     np.savez(f, kp=kp, box=box, right=right)
@@ -273,13 +342,11 @@ def associate(rig, kp: np.ndarray, gate: float = 0.35) -> list[np.ndarray]:
                 used[v, member[v]] = True
 
 
-def pose2sim_instances(shared: Path, n_frames: int, cache: Path):
+def footage_instances(footage: Footage, cache: Path):
     """Hands seen by >= 3 views: list of (frame, member (V,)) plus the detections and the rig."""
-    from handvis.triangulation.calibration import read_qualisys
-
-    rig = read_qualisys(shared / "pose2sim-demo" / "Calib.qca.txt")
-    det = detect_all(shared, n_frames, cache)
-    f = cache / f"pose2sim_groups_{n_frames}.json"
+    rig, n_frames = footage.rig, footage.frames
+    det = detect_all(footage, cache)
+    f = cache / f"{footage.key}_groups.json"
     if f.is_file():
         groups = [(g["frame"], np.array(g["member"])) for g in json.loads(f.read_text())]
     else:
@@ -311,12 +378,12 @@ def lovo(rig, pts: np.ndarray, w: np.ndarray) -> np.ndarray:
     return err
 
 
-def pose2sim_table(shared: Path, scorers: dict, n_frames: int, cache: Path) -> tuple[list[dict], dict]:
+def footage_table(footage: Footage, scorers: dict, cache: Path) -> tuple[list[dict], dict]:
     from handvis import metrics as M
 
-    rig, det, kept = pose2sim_instances(shared, n_frames, cache)
+    rig, det, kept = footage_instances(footage, cache)
     V = len(rig)
-    frames = {v: read_frames(shared / "pose2sim-demo" / f"cam0{v + 1}.mp4", OFFSETS[v], n_frames) for v in range(V)}
+    frames = {v: footage.read(v) for v in range(V)}
     # Geometry first: which (hand, view, joint) agree with the other views (unweighted).
     inst = []
     for i, member in kept:
@@ -380,22 +447,32 @@ def main(argv=None) -> int:
     ap.add_argument("--models", default="lite,synth", help="comma-separated model names or folders")
     ap.add_argument("--shared", type=Path, default=DEFAULT_SHARED, help="folder holding real-hands/ and pose2sim-demo/")
     ap.add_argument("--cache", type=Path, default=HERE.parent / ".cache" / "real_hands")
-    ap.add_argument("--frames", type=int, default=96, help="frames of pose2sim-demo (96 = all, after the offsets)")
+    ap.add_argument("--labelled", type=Path, help="labelled real hands, JSON lines (default: <shared>/real-hands/hands.jsonl)")
+    ap.add_argument("--footage", type=Path, help="a folder of one video per camera (default: <shared>/pose2sim-demo)")
+    ap.add_argument("--calibration", type=Path, help="the footage's calibration (Qualisys .qca.txt, .toml, OpenCV "
+                                                      ".yml; default: the one such file in --footage)")
+    ap.add_argument("--offsets", help="frame offset of each video, e.g. 0,0,4,0 (pose2sim-demo's by default)")
+    ap.add_argument("--frames", type=int, help="frames of the footage (default: all common frames after the offsets)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--skip-footage", action="store_true")
     args = ap.parse_args(argv)
     import torch
 
     torch.set_num_threads(args.threads)
-    if not (args.shared / "real-hands").is_dir():
-        print(f"real data not found under {args.shared} (pass --shared)", file=sys.stderr)
-        return 2
+    labelled = args.labelled or args.shared / "real-hands" / "hands.jsonl"
+    footage_dir = args.footage or args.shared / "pose2sim-demo"
+    for path in (labelled, footage_dir) if not args.skip_footage else (labelled,):
+        if not path.exists():
+            print(f"real data not found: {path} (pass --shared, --labelled or --footage)", file=sys.stderr)
+            return 2
+    footage = None if args.skip_footage else Footage(footage_dir, args.calibration, args.offsets, args.frames)
     t0 = time.time()
     scorers = load_scorers([m for m in args.models.split(",") if m])
-    _print(real_hands_table(args.shared, scorers), "real labelled hands (real-hands/hands.jsonl, COCO-WholeBody)")
-    if not args.skip_footage:
-        rows, info = pose2sim_table(args.shared, scorers, args.frames, args.cache)
-        _print(rows, f"real 4-camera footage (pose2sim-demo, {args.frames} frames): {info['hands']} hands seen by >= 3 "
+    _print(real_hands_table(labelled, scorers), f"real labelled hands ({labelled})")
+    if footage is not None:
+        rows, info = footage_table(footage, scorers, args.cache)
+        _print(rows, f"real {len(footage.videos)}-camera footage ({footage.folder.name}, {footage.frames} frames): "
+                     f"{info['hands']} hands seen by >= 3 "
                      f"views, {info['hand_views']} hand views, {100 * info['agree_rate']:.1f} % of joints agree")
     print(f"\n{time.time() - t0:.0f} s, torch threads {args.threads}, load {os.getloadavg()[0]:.1f}")
     return 0
