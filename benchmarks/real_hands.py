@@ -20,7 +20,8 @@ flag on the crop, the same for every joint of a hand).
 
 2. ``pose2sim-demo`` (4 synchronised real cameras, offsets (0, 0, 4, 0), no hand ground
    truth), or any calibrated recording given by ``--footage`` (one video per camera, matched
-   to the calibration's cameras by name or in order, as ``handvis capture`` does).  In every view MediaPipe Pose finds the person and MediaPipe Hands the hand in a
+   to the calibration's cameras by name or in order, as ``handvis capture`` does).
+   In every view MediaPipe Pose finds the person and MediaPipe Hands the hand in a
    crop around each wrist (the usual route of multi-view rigs); detections are grouped into hands
    across views by geometry (a pair of views is triangulated and the others must reproject
    within a gate; what joins no group, such as the other hand or a swapped label, is dropped);
@@ -134,8 +135,8 @@ def real_hands_table(labelled: Path, scorers: dict) -> list[dict]:
         for key in ("image", "box_xyxy"):
             if key not in r:
                 raise SystemExit(f"{labelled}: labelled hand {n}: no field {key!r}")
-        if len(r["visible"]) != 21:
-            raise SystemExit(f"{labelled}: labelled hand {n}: field 'visible' has {len(r['visible'])} entries, not 21")
+        if not isinstance(r["visible"], list) or len(r["visible"]) != 21:
+            raise SystemExit(f"{labelled}: labelled hand {n}: field 'visible' must be a list of 21 (1, 0 or null)")
     if not rows:
         raise SystemExit(f"{labelled}: no hand with visibility labels")
     out = []
@@ -168,8 +169,11 @@ class Footage:
     def __init__(self, folder: Path, calibration: Path | None, offsets: str | None, frames: int | None):
         from handvis.capture.run import match_cameras
         from handvis.capture.sync import parse_offsets
+        from handvis.errors import HandvisError
         from handvis.triangulation.calibration import load_calibration
 
+        if not folder.is_dir():
+            raise SystemExit(f"{folder}: not a folder (--footage wants a folder of one video per camera)")
         self.folder = folder
         self.videos = sorted(p for p in folder.iterdir() if p.suffix.lower() in VIDEO_SUFFIXES)
         if len(self.videos) < 3:
@@ -180,8 +184,11 @@ class Footage:
             if len(found) != 1:
                 raise SystemExit(f"{folder}: pass --calibration (found {len(found)} calibration files)")
             calibration = found[0]
-        rig = load_calibration(calibration)
-        self.rig = rig.subset(match_cameras(self.videos, rig))
+        try:
+            rig = load_calibration(calibration)
+            self.rig = rig.subset(match_cameras(self.videos, rig))
+        except HandvisError as exc:  # names the file and the field
+            raise SystemExit(str(exc) if str(calibration) in str(exc) else f"{calibration}: {exc}") from None
         if offsets is None:
             if folder.name != "pose2sim-demo":
                 raise SystemExit("pass --offsets (one frame offset per video, 0 for synchronised videos; "
@@ -189,11 +196,11 @@ class Footage:
             offsets = ",".join(map(str, OFFSETS))
         try:
             self.offsets = parse_offsets(offsets, len(self.videos))
-        except Exception as exc:  # ConfigError naming --offsets
+        except HandvisError as exc:  # a ConfigError naming --offsets
             raise SystemExit(str(exc)) from None
         if self.offsets is None:
             raise SystemExit("--offsets auto is not supported here; give the offsets `handvis capture` found")
-        lengths = [int(cv2.VideoCapture(str(v)).get(cv2.CAP_PROP_FRAME_COUNT)) for v in self.videos]
+        lengths = [_frame_count(v) for v in self.videos]
         common = min(n - int(o) for n, o in zip(lengths, self.offsets))
         self.frames = common if frames is None else min(frames, common)
         if self.frames <= 0:
@@ -203,6 +210,15 @@ class Footage:
 
     def read(self, v: int) -> list[np.ndarray]:
         return read_frames(self.videos[v], int(self.offsets[v]), self.frames)
+
+
+def _frame_count(video: Path) -> int:
+    cap = cv2.VideoCapture(str(video))
+    n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
+    cap.release()
+    if n <= 0:
+        raise SystemExit(f"{video}: cannot read this video (no frames)")
+    return n
 
 
 def read_frames(video: Path, start: int, count: int) -> list[np.ndarray]:
