@@ -317,3 +317,28 @@ def test_unclear_sync_refined_by_leave_one_out(world):
     logs = []
     off = _refine_unclear(dets, rig, unclear, unclear.offsets, radius=2, log=logs.append)
     assert off.tolist() == [0, 2, 0, 0] and logs and "cam02" in logs[0]     # only the unclear view moved
+
+
+FREIHAND = Path("/work/shared/data/real-hands/images/freihand")
+
+
+@pytest.mark.skipif(not FREIHAND.is_dir(), reason="real-hands images not in /work/shared/data")
+def test_close_up_hands_are_found_without_a_body(tmp_path):
+    """Close-up footage (no person for MediaPipe Pose): hands come from the whole frame."""
+    pytest.importorskip("mediapipe")
+    import cv2
+
+    from handvis.capture.detect import detect_view
+
+    image = cv2.imread(str(sorted(FREIHAND.glob("*.jpg"))[1]))           # a 224 x 224 close-up hand
+    frame = cv2.resize(image, (448, 448), interpolation=cv2.INTER_CUBIC)
+    video = tmp_path / "close.mp4"
+    out = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 30, (448, 448))
+    for _ in range(4):
+        out.write(frame)
+    out.release()
+    d = detect_view(video, max_frames=4, progress=False)
+    assert not np.isfinite(d.body).any()                                  # no body in these frames
+    assert (d.num_candidates >= 1).sum() >= 3
+    found = d.hand_score > 0
+    assert (d.hands[found] >= 0).all() and (d.hands[found] <= 448).all()  # in frame pixels

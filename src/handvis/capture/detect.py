@@ -9,6 +9,9 @@ MediaPipe's palm detector on the whole frame. So each frame of a view goes throu
    through the pipeline's MediaPipe Hands detector (static mode) -> hand candidates with 21
    keypoints. Every hand found in a crop is kept, whatever side the crop was for: which
    hand it is gets decided later across views, by geometry (:mod:`handvis.capture.associate`);
+   When the body gives no wrist crop (no person found, or the arms are off the frame: close-up
+   footage of hands at a table), MediaPipe Hands runs on the whole frame instead (up to two
+   hands), where close-up hands are large enough for its palm detector;
 3. the visibility model (the pipeline's default model, so a new embedded default is picked up
    without a change here) -> P(visible) of the 21 joints of every candidate.
 
@@ -151,7 +154,7 @@ def _settings(crop_size: int = 256, min_crop: float = 96.0, pose_scale: float = 
               min_detection: float = 0.2, min_tracking: float = 0.3) -> dict:
     """What the cached detections depend on (besides the video)."""
     return {"crop": crop_size, "min_crop": min_crop, "pose_scale": pose_scale, "max_frames": max_frames,
-            "min_detection": min_detection, "min_tracking": min_tracking, "version": 2}
+            "min_detection": min_detection, "min_tracking": min_tracking, "version": 3}
 
 
 def load_cached(video: str | Path, cache_dir: str | Path, max_frames: int | None = None) -> "ViewDetections | None":
@@ -162,11 +165,11 @@ def load_cached(video: str | Path, cache_dir: str | Path, max_frames: int | None
 
 
 class _TrackingHands:
-    """MediaPipe Hands (tracking mode, one hand) -> [Detection] through the pipeline detector's own
-    conversion (``detection_from_landmarks``), with MediaPipe's tracking threshold exposed."""
+    """MediaPipe Hands (tracking mode, ``max_hands`` hands) -> [Detection] through the pipeline
+    detector's own conversion (``detection_from_landmarks``), with MediaPipe's tracking threshold exposed."""
 
-    def __init__(self, mp, min_detection: float, min_tracking: float):
-        self._hands = mp.solutions.hands.Hands(static_image_mode=False, max_num_hands=1, model_complexity=1,
+    def __init__(self, mp, min_detection: float, min_tracking: float, max_hands: int = 1):
+        self._hands = mp.solutions.hands.Hands(static_image_mode=False, max_num_hands=max_hands, model_complexity=1,
                                                min_detection_confidence=min_detection,
                                                min_tracking_confidence=min_tracking)
 
@@ -231,6 +234,7 @@ def detect_view(video: str | Path, *, cache_dir: str | Path | None = None, crop_
     # detection: faster, and it keeps motion-blurred hands the palm detector misses).
     # Low thresholds: a false or wrong hand is rejected later by geometry, a missed one is lost.
     hands_det = {side: _TrackingHands(mp, min_detection, min_tracking) for side in ("left", "right")}
+    whole_frame = _TrackingHands(mp, min_detection, min_tracking, max_hands=2)  # frames with no wrist crop
     total = info.frame_count if max_frames is None else min(info.frame_count or max_frames, max_frames)
     body, body_vis, hands, scores, rights = [], [], [], [], []
     crops, crop_index = [], []
@@ -248,13 +252,17 @@ def detect_view(video: str | Path, *, cache_dir: str | Path | None = None, crop_
                 b = np.array([[p.x * w, p.y * h] for p in lm], float)
                 bv = np.array([p.visibility for p in lm], float)
             found: list[tuple[np.ndarray, float, bool]] = []
+            cropped = False
             for side in ("left", "right"):
                 box = _hand_crop(b, bv, side, (h, w), min_crop)
                 if box is None:
                     continue
+                cropped = True
                 crop, scale, corner = _crop_image(frame, box, crop_size)
                 for det in hands_det[side](crop):
                     found.append((det.keypoints / scale + corner, det.score, det.is_right))
+            if not cropped:
+                found.extend((det.keypoints, det.score, det.is_right) for det in whole_frame(frame))
             found = _dedupe(found)
             kp = np.full((MAX_CANDIDATES, 21, 2), np.nan)
             sc = np.zeros(MAX_CANDIDATES)
@@ -280,7 +288,7 @@ def detect_view(video: str | Path, *, cache_dir: str | Path | None = None, crop_
     finally:
         bar.close()
         pose.close()
-        for det in hands_det.values():
+        for det in (*hands_det.values(), whole_frame):
             det.close()
     if not body:
         raise ImageReadError("no frames could be decoded", path=video)
