@@ -268,11 +268,19 @@ def detect_all(footage: Footage, cache: Path) -> dict:
         pose = mp.solutions.pose.Pose(static_image_mode=False, model_complexity=1)
         hands = mp.solutions.hands.Hands(static_image_mode=True, max_num_hands=1, model_complexity=1,
                                          min_detection_confidence=0.3)
+        # no person found (close-up footage of hands): the whole frame, up to two hands
+        whole = mp.solutions.hands.Hands(static_image_mode=True, max_num_hands=D, model_complexity=1,
+                                         min_detection_confidence=0.3)
         frames = footage.read(v)
         for i, img in enumerate(frames):
             h, w = img.shape[:2]
             res = pose.process(img)
             if not res.pose_landmarks:
+                out = whole.process(img)
+                for k, (lms, hd) in enumerate(zip(out.multi_hand_landmarks or [], out.multi_handedness or [])):
+                    xy = np.array([[lm.x * w, lm.y * h] for lm in lms.landmark])
+                    d = detection_from_landmarks(xy, hd.classification[0].label, 1.0)
+                    kp[v, i, k], box[v, i, k], right[v, i, k] = xy, d.box, d.is_right
                 continue
             body = np.array([[lm.x * w, lm.y * h] for lm in res.pose_landmarks.landmark])
             for k, side in enumerate(("left", "right")):
@@ -291,6 +299,7 @@ def detect_all(footage: Footage, cache: Path) -> dict:
                 kp[v, i, k], box[v, i, k], right[v, i, k] = xy, d.box, d.is_right
         pose.close()
         hands.close()
+        whole.close()
         print(f"  detected {footage.videos[v].name}: {np.isfinite(box[v, :, :, 0]).sum()} hands in {len(frames)} frames",
               file=sys.stderr)
     cache.mkdir(parents=True, exist_ok=True)
@@ -398,6 +407,9 @@ def footage_table(footage: Footage, scorers: dict, cache: Path) -> tuple[list[di
     from handvis import metrics as M
 
     rig, det, kept = footage_instances(footage, cache)
+    if not kept:
+        raise SystemExit(f"{footage.folder}: no hand is seen by 3 or more views in {footage.frames} frames "
+                         "(detections cached in --cache)")
     V = len(rig)
     frames = {v: footage.read(v) for v in range(V)}
     # Geometry first: which (hand, view, joint) agree with the other views (unweighted).
