@@ -174,6 +174,11 @@ def test_split_of_several_subsets_caches_each_subset_once(tmp_path):
     bigger = prepare_cache(net, more, "train", cache, device="cpu", progress=False)
     assert len(bigger) == 80 and torch.equal(bigger.load_all()[:20], every[:20])
     assert {p: p.stat().st_mtime_ns for p in written} == written
+    # A cache of both subsets in one folder (the layout before caches per subset) is named, not used.
+    (cache / "manifest.json").write_text("{}")
+    with pytest.warns(UserWarning, match="not used"):
+        again = prepare_cache(net, cfg, "train", cache, device="cpu", progress=False)
+    assert torch.equal(again.load_all(), every)
     # Parts that do not fit together are refused, naming the folder.
     val = prepare_cache(net, cfg, "val", tmp_path / "val", device="cpu", progress=False)
     with pytest.raises(CacheMismatchError, match="copies per sample"):

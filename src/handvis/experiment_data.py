@@ -7,6 +7,7 @@ them), so adding a subset to a config extracts only that subset.
 from __future__ import annotations
 
 import re
+import warnings
 from pathlib import Path
 from typing import Sequence
 
@@ -62,6 +63,11 @@ def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, devic
         return _prepare_part(net, cfg, split, None, folder, device=device, progress=progress, shard_size=shard_size)
     if len(set(subsets)) < len(subsets):
         raise ConfigError(f"a subset is listed twice: {subsets}", field=f"data.{split}_subsets")
+    if distributed.is_main() and (folder / "manifest.json").is_file():
+        size = sum(f.stat().st_size for f in folder.glob("shard_*")) / 1e9
+        warnings.warn(f"{folder} holds a cache of all {len(subsets)} subsets in one folder, the layout before "
+                      f"caches per subset; it is not used (delete its manifest.json and shard_* files to free "
+                      f"{size:.1f} GB)", stacklevel=2)
     parts = [_prepare_part(net, cfg, split, [name], folder / re.sub(r"[^A-Za-z0-9._-]", "_", name),
                            device=device, progress=progress, shard_size=shard_size) for name in subsets]
     return CacheUnion(folder, parts)
