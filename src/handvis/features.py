@@ -319,17 +319,12 @@ class CacheUnion:
                 part.append(np.full(n, s))
                 row.append(k * n + np.arange(n))
         self._part, self._row = np.concatenate(part), np.concatenate(row)
+        # The union's rows among the parts' rows stacked one part after another.
+        start = np.cumsum([0] + [len(p) for p in self.parts[:-1]])
+        stacked = start[self._part] + self._row
         for key in ("target", "mask", "presence", "ids", "copy"):
-            setattr(self, key, np.concatenate([getattr(p, key)[self._row[self._part == s]]
-                                               for s, p in enumerate(self.parts)])[self._order()])
+            setattr(self, key, np.concatenate([getattr(p, key) for p in self.parts])[stacked])
         self.skipped = [x for p in self.parts for x in p.skipped]
-
-    def _order(self) -> np.ndarray:
-        """Permutation from the parts' rows stacked part after part to the union's row order."""
-        stacked = np.concatenate([np.flatnonzero(self._part == s) for s in range(len(self.parts))])
-        inverse = np.empty_like(stacked)
-        inverse[stacked] = np.arange(len(stacked))
-        return inverse
 
     def __len__(self) -> int:
         return len(self._part)
