@@ -21,6 +21,28 @@ def test_photo_look_changes_the_image_not_the_hand():
         assert np.abs(plain.image.astype(int) - look.image.astype(int)).mean() > 1.0
 
 
+def _detail(img: np.ndarray) -> float:
+    """Mean absolute difference between neighbouring pixels: what a loss of resolution removes."""
+    g = img.astype(np.float64).mean(-1)
+    return float(np.abs(np.diff(g, axis=0)).mean() + np.abs(np.diff(g, axis=1)).mean())
+
+
+def test_small_look_is_the_photo_hand_with_far_less_detail():
+    """The small look (a far-away hand): the same hand and labels as the photo look, with far less
+    detail: every image loses at least 3x of its resolution, the photo look only sometimes."""
+    detail_photo, detail_small = [], []
+    for i in range(6):
+        look = render_hand_sample(np.random.default_rng([5, i]), size=128, look="photo")
+        small = render_hand_sample(np.random.default_rng([5, i]), size=128, look="small")
+        assert np.array_equal(look.keypoints_2d, small.keypoints_2d) and np.array_equal(look.labels, small.labels)
+        assert small.image.shape == look.image.shape and small.image.dtype == np.uint8
+        detail_photo.append(_detail(look.image))
+        detail_small.append(_detail(small.image))
+        sharp = render_hand_sample(np.random.default_rng([5, i]), size=128).image
+        assert _detail(photo.camera_effects(sharp, np.random.default_rng(i), small=True)) < 0.6 * _detail(sharp)
+    assert np.mean(detail_small) < 0.7 * np.mean(detail_photo)
+
+
 def test_unknown_look_is_refused():
     with pytest.raises(ValueError, match="look"):
         render_hand_sample(np.random.default_rng(0), size=64, look="cartoon")

@@ -37,9 +37,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--name", default="synth",
                         help="subset folders TRAIN/VAL/TEST_<name>_img, e.g. a second seed's images beside the first")
     parser.add_argument("--quality", type=int, default=92, help="JPEG quality")
-    parser.add_argument("--look", choices=("plain", "photo"), default="plain",
+    parser.add_argument("--look", choices=("plain", "photo", "small"), default="plain",
                         help="'photo' adds skin texture, ambient occlusion and camera effects (blur, "
-                             "lost resolution, JPEG) to the renders")
+                             "lost resolution, JPEG) to the renders; 'small' is the photo look of hands "
+                             "seen from far away (3-12x less resolution: hands of about 10-40 px)")
     parser.add_argument("--occluders", choices=tuple(OCCLUDERS), default="some",
                         help="objects (or the other hand) in front of the hand: in about half the images "
                              "('some'), in every image ('all', for data rich in object occlusion) or in none")

@@ -15,6 +15,12 @@ in this order:
    a loss of resolution and JPEG compression at a random quality, each with its own
    probability.
 
+The "small" look is the photo look of a hand photographed from far away: the finished image
+always loses 3-12x of its resolution (a hand of median 116 px in a 256 px render is then seen
+at about 10-40 px, the size of most COCO-WholeBody hands), is compressed at that size, as a
+photo's small hand is, and is scaled back up, as a crop of it would be.  The photo look's
+renders leave 24 px and up; without this, hands under about 30 px lie outside the training data.
+
 All draws come from the generator given, so a seed fixes the look.  The plain look never
 calls this module, so its renders stay bit for bit what they were.
 """
@@ -27,7 +33,7 @@ from handvis.synth.hand_model import HAND_PART_MAX
 
 __all__ = ["LOOKS", "clutter", "skin_texture", "ambient_occlusion", "camera_effects"]
 
-LOOKS = ("plain", "photo")
+LOOKS = ("plain", "photo", "small")
 
 
 def _smooth_noise(rng: np.random.Generator, height: int, width: int, cells: int) -> np.ndarray:
@@ -127,8 +133,11 @@ def _motion_kernel(rng: np.random.Generator) -> np.ndarray:
     return k / max(float(k.sum()), 1e-6)
 
 
-def camera_effects(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """uint8 RGB (H, W, 3) -> the same image as a consumer camera might have delivered it."""
+def camera_effects(image: np.ndarray, rng: np.random.Generator, small: bool = False) -> np.ndarray:
+    """uint8 RGB (H, W, 3) -> the same image as a consumer camera might have delivered it.
+
+    small: the hand was far away (the "small" look): always 3-12x less resolution, compressed
+    at that size, then scaled back up."""
     h, w = image.shape[:2]
     x = image.astype(np.float32)
     x *= np.clip(1.0 + rng.normal(0, 0.06, 3), 0.85, 1.15).astype(np.float32)     # white balance
@@ -139,6 +148,8 @@ def camera_effects(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     if rng.random() < 0.15:                                                         # hand or camera moved
         x = cv2.filter2D(x, -1, _motion_kernel(rng))
     out = np.clip(x + 0.5, 0, 255).astype(np.uint8)
+    if small:
+        return _far_away(out, rng)
     if rng.random() < 0.5:                                                          # a small, upscaled hand
         f = float(rng.uniform(1.5, 5.0))
         small = cv2.resize(out, (max(8, int(w / f)), max(8, int(h / f))), interpolation=cv2.INTER_AREA)
@@ -149,3 +160,14 @@ def camera_effects(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         if ok:
             out = np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
     return out
+
+
+def _far_away(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The image at 3-12x less resolution, JPEG-compressed at that size, scaled back up."""
+    h, w = image.shape[:2]
+    f = float(np.exp(rng.uniform(np.log(3.0), np.log(12.0))))       # as many 4x as 10x losses
+    small = cv2.resize(image, (max(8, round(w / f)), max(8, round(h / f))), interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".jpg", small[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(50, 93))])
+    if ok:
+        small = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]
+    return np.ascontiguousarray(cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR))

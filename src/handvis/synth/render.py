@@ -147,11 +147,12 @@ def render(scene: Scene, camera: Camera, light: Lighting, background: np.ndarray
            rng: np.random.Generator, cull: bool = True, look: str = "plain") -> Render:
     """Render a scene: image (H, W, 3) uint8, depth (H, W) float32, part ids (H, W) int16.
 
-    look: "plain" (smooth shading, the renders of handvis <= 0.4) or "photo" (skin texture,
-    ambient occlusion and camera effects, ``handvis.synth.photo``).
+    look: "plain" (smooth shading, the renders of handvis <= 0.4), "photo" (skin texture,
+    ambient occlusion and camera effects, ``handvis.synth.photo``) or "small" (the photo look
+    of a hand seen from far away: 3-12x less resolution).
     """
-    if look not in ("plain", "photo"):
-        raise ValueError(f"look must be 'plain' or 'photo', got {look!r}")
+    if look not in ("plain", "photo", "small"):
+        raise ValueError(f"look must be 'plain', 'photo' or 'small', got {look!r}")
     depth, part, normal, albedo, spec, shin = rasterize(scene, camera, cull)
     if look == "plain":
         rgb = shade(normal, albedo, spec, shin, part, camera.K, light, background)
@@ -162,5 +163,5 @@ def render(scene: Scene, camera: Camera, light: Lighting, background: np.ndarray
     prng = np.random.default_rng(int(rng.integers(2 ** 63)))
     rgb = shade(normal, albedo, spec, shin, part, camera.K, light, photo.clutter(background, prng))
     rgb = photo.ambient_occlusion(photo.skin_texture(rgb, part, prng), depth, part, float(camera.K[0, 0]), prng)
-    image = photo.camera_effects(finish_image(rgb, part, rng), prng)
+    image = photo.camera_effects(finish_image(rgb, part, rng), prng, small=look == "small")
     return Render(image, depth.astype(np.float32), part)

@@ -107,7 +107,7 @@ def render_hand_sample(rng: np.random.Generator, size: int = 256, is_right: bool
     The hand usually fills 35-85% of the image; sometimes it is small or truncated by the
     border. occluders: None = random (about half the images), True/False force them.
     Retries (up to max_tries) until the hand box is at least 24 px wide and high and 6
-    joints lie inside the image.  look: "plain" or "photo" (``handvis.synth.render.render``).
+    joints lie inside the image.  look: "plain", "photo" or "small" (``handvis.synth.render.render``).
     """
     if is_right is None:
         is_right = bool(rng.random() < 0.5)

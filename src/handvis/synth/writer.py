@@ -170,7 +170,7 @@ def write_hint_dataset(out: str | Path, n: int, seed: int = 0, size: int = 256, 
                        look: str = "plain", occluders: bool | None = None) -> int:
     """Write ``n`` single-hand images in the HInt layout (subsets ``<SPLIT>_<name>_img``); returns how many
     were newly written. The name changes only the folders, never the renders; ``look`` is
-    "plain" or "photo" (``handvis.synth.photo``); ``occluders`` as in :func:`write_hint_sample`."""
+    "plain", "photo" or "small" (``handvis.synth.photo``); ``occluders`` as in :func:`write_hint_sample`."""
     fn = functools.partial(write_hint_sample, str(out), seed, size=size, val_frac=val_frac,
                            test_frac=test_frac, quality=quality, name=name, look=look, occluders=occluders)
     return run_parallel(fn, range(n), workers, "synth images")
