@@ -39,7 +39,7 @@ def test_small_look_is_the_photo_hand_with_far_less_detail():
         detail_photo.append(_detail(look.image))
         detail_small.append(_detail(small.image))
         sharp = render_hand_sample(np.random.default_rng([5, i]), size=128).image
-        assert _detail(photo.camera_effects(sharp, np.random.default_rng(i), small=True)) < 0.6 * _detail(sharp)
+        assert _detail(photo.camera_effects(sharp, np.random.default_rng(i), far_away=True)) < 0.6 * _detail(sharp)
     assert np.mean(detail_small) < 0.7 * np.mean(detail_photo)
 
 

@@ -19,7 +19,7 @@ The "small" look is the photo look of a hand photographed from far away: the fin
 always loses 3-12x of its resolution (a hand of median 116 px in a 256 px render is then seen
 at about 10-40 px, the size of most COCO-WholeBody hands), is compressed at that size, as a
 photo's small hand is, and is scaled back up, as a crop of it would be.  The photo look's
-renders leave 24 px and up; without this, hands under about 30 px lie outside the training data.
+renders leave 24 px and up (the README's model card says what training on the small look did).
 
 All draws come from the generator given, so a seed fixes the look.  The plain look never
 calls this module, so its renders stay bit for bit what they were.
@@ -133,10 +133,10 @@ def _motion_kernel(rng: np.random.Generator) -> np.ndarray:
     return k / max(float(k.sum()), 1e-6)
 
 
-def camera_effects(image: np.ndarray, rng: np.random.Generator, small: bool = False) -> np.ndarray:
+def camera_effects(image: np.ndarray, rng: np.random.Generator, far_away: bool = False) -> np.ndarray:
     """uint8 RGB (H, W, 3) -> the same image as a consumer camera might have delivered it.
 
-    small: the hand was far away (the "small" look): always 3-12x less resolution, compressed
+    far_away: the "small" look: always 3-12x less resolution, compressed
     at that size, then scaled back up."""
     h, w = image.shape[:2]
     x = image.astype(np.float32)
@@ -148,7 +148,7 @@ def camera_effects(image: np.ndarray, rng: np.random.Generator, small: bool = Fa
     if rng.random() < 0.15:                                                         # hand or camera moved
         x = cv2.filter2D(x, -1, _motion_kernel(rng))
     out = np.clip(x + 0.5, 0, 255).astype(np.uint8)
-    if small:
+    if far_away:
         return _far_away(out, rng)
     if rng.random() < 0.5:                                                          # a small, upscaled hand
         f = float(rng.uniform(1.5, 5.0))
@@ -165,7 +165,7 @@ def camera_effects(image: np.ndarray, rng: np.random.Generator, small: bool = Fa
 def _far_away(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """The image at 3-12x less resolution, JPEG-compressed at that size, scaled back up."""
     h, w = image.shape[:2]
-    f = float(np.exp(rng.uniform(np.log(3.0), np.log(12.0))))       # as many 4x as 10x losses
+    f = float(np.exp(rng.uniform(np.log(3.0), np.log(12.0))))       # log-uniform: as many 3-6x as 6-12x losses
     small = cv2.resize(image, (max(8, round(w / f)), max(8, round(h / f))), interpolation=cv2.INTER_AREA)
     ok, buf = cv2.imencode(".jpg", small[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(50, 93))])
     if ok:

@@ -163,5 +163,5 @@ def render(scene: Scene, camera: Camera, light: Lighting, background: np.ndarray
     prng = np.random.default_rng(int(rng.integers(2 ** 63)))
     rgb = shade(normal, albedo, spec, shin, part, camera.K, light, photo.clutter(background, prng))
     rgb = photo.ambient_occlusion(photo.skin_texture(rgb, part, prng), depth, part, float(camera.K[0, 0]), prng)
-    image = photo.camera_effects(finish_image(rgb, part, rng), prng, small=look == "small")
+    image = photo.camera_effects(finish_image(rgb, part, rng), prng, far_away=look == "small")
     return Render(image, depth.astype(np.float32), part)
