@@ -1,7 +1,7 @@
 """Visibility on real data: labelled real hands and real 4-camera footage, one table per data set.
 
     python benchmarks/real_hands.py [--models lite,synth] [--shared ../shared/data] [--cache .cache/real_hands]
-                                    [--frames N] [--threads 1]
+                                    [--frames N] [--threads 1] [--per-hand]
     # other real data: labelled hands in the same JSON-lines format, a calibrated multi-view recording
     python benchmarks/real_hands.py --labelled my/hands.jsonl --footage my/rig --calibration my/rig/calib.toml \
                                     --offsets 0,2,0
@@ -117,9 +117,10 @@ def load_scorers(names: list[str]):
 
 # ------------------------------------------------------------------------ real hands
 
-def real_hands_table(labelled: Path, scorers: dict) -> list[dict]:
+def real_hands_table(labelled: Path, scorers: dict, per_hand: bool = False) -> list[dict]:
     """labelled: a JSON-lines file, one hand per line: ``image`` (relative to the file), ``box_xyxy``,
-    ``side``, ``visible`` (21 of 1 / 0 / null, or null for a hand without labels)."""
+    ``side``, ``visible`` (21 of 1 / 0 / null, or null for a hand without labels).  per_hand: also
+    print the first scorer's figures hand by hand (what a mean over few hands hides)."""
     from handvis import metrics as M
 
     root = labelled.parent
@@ -152,12 +153,32 @@ def real_hands_table(labelled: Path, scorers: dict) -> list[dict]:
             target.append([0 if v is None else v for v in r["visible"]])
             mask.append([v is not None for v in r["visible"]])
         p, t, m = np.array(probs), np.array(target), np.array(mask)
+        if per_hand and not out:  # the first scorer's hands, one row each
+            _print_per_hand(rows, p, t, m, name)
         res = M.visibility_metrics(p, t, m)
         tv = t[m > 0]
         out.append({"model": name, "hands": len(rows), "mAP": res["mAP"], "within_hand_auc": res["within_hand_auc"],
                     "hands_both_classes": res["n_within_hand"], "f1@0.5": res["f1"],
                     "f1_all_visible": 2 * tv.sum() / (len(tv) + tv.sum())})
     return out
+
+
+def _print_per_hand(rows: list[dict], p: np.ndarray, t: np.ndarray, m: np.ndarray, name: str) -> None:
+    """One line per labelled hand: its box side, labelled and visible joints, mean score of each
+    class and the within-hand ROC-AUC (blank where the hand has one class only)."""
+    from handvis import metrics as M
+
+    print(f"\n{name}, hand by hand")
+    print(f"{'image':>40}  {'side (px)':>9}  {'labelled':>8}  {'visible':>7}  {'p visible':>9}  {'p hidden':>8}  "
+          f"{'within-hand AUC':>15}")
+    for r, pi, ti, mi in zip(rows, p, t, m):
+        ok = mi > 0
+        vis, hid = ok & (ti == 1), ok & (ti == 0)
+        box = r["box_xyxy"]
+        auc = M.roc_auc(pi[ok], ti[ok]) if vis.any() and hid.any() else float("nan")
+        cells = [f"{pi[c].mean():{w}.2f}" if c.any() else f"{'-':>{w}}" for c, w in ((vis, 9), (hid, 8))]
+        print(f"{r['image'][-40:]:>40}  {max(box[2] - box[0], box[3] - box[1]):9.1f}  {int(ok.sum()):8d}  "
+              f"{int(vis.sum()):7d}  {cells[0]}  {cells[1]}  {'' if np.isnan(auc) else f'{auc:.2f}':>15}")
 
 
 # ---------------------------------------------------------------------- footage
@@ -483,6 +504,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, help="frames of the footage (default: all common frames after the offsets)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--skip-footage", action="store_true")
+    ap.add_argument("--per-hand", action="store_true", help="also print the first model's labelled hands one by one")
     args = ap.parse_args(argv)
     import torch
 
@@ -496,7 +518,7 @@ def main(argv=None) -> int:
     footage = None if args.skip_footage else Footage(footage_dir, args.calibration, args.offsets, args.frames)
     t0 = time.time()
     scorers = load_scorers([m for m in args.models.split(",") if m])
-    _print(real_hands_table(labelled, scorers), f"real labelled hands ({labelled})")
+    _print(real_hands_table(labelled, scorers, args.per_hand), f"real labelled hands ({labelled})")
     if footage is not None:
         rows, info = footage_table(footage, scorers, args.cache)
         _print(rows, f"real {len(footage.videos)}-camera footage ({footage.folder.name}, {footage.frames} frames): "
