@@ -31,27 +31,15 @@ sys.path.insert(0, str(HERE))
 import real_hands as RH  # noqa: E402  (the footage, its cached detections and the metric's pieces)
 
 
-def hand_points(det: dict, frame: int, member: np.ndarray, shift: np.ndarray | None = None) -> np.ndarray:
-    """(V, 21, 2) detections of one grouped hand, NaN where a view has none."""
-    V = len(member)
-    pts = np.full((V, 21, 2), np.nan)
-    for v in range(V):
-        if member[v] >= 0:
-            pts[v] = det["kp"][v, frame + (0 if shift is None else shift[v]), member[v]]
-    return pts
-
-
-def lovo_summary(rig, hands: list[np.ndarray]) -> tuple[float, float, int]:
-    """Median leave-one-view-out error (px), share of joints within tau, number of joints."""
+def lovo_summary(rig, hands: list[np.ndarray]) -> tuple[float, float]:
+    """Median leave-one-view-out error (px) and share of joints within tau, over hands (V, 21, 2)."""
     errs, agree = [], []
     for pts in hands:
-        e = RH.lovo(rig, pts, np.ones(pts.shape[:2]))
-        diag = np.linalg.norm(np.nanmax(pts, 1) - np.nanmin(pts, 1), axis=-1)
+        e, a = RH.agreement(rig, pts)
         ok = np.isfinite(e)
         errs.append(e[ok])
-        agree.append((e < np.maximum(8.0, 0.12 * diag)[:, None])[ok])
-    e = np.concatenate(errs)
-    return float(np.median(e)), float(np.concatenate(agree).mean()), int(e.size)
+        agree.append(a[ok])
+    return float(np.median(np.concatenate(errs))), float(np.concatenate(agree).mean())
 
 
 def refit_extrinsics(rig, hands: list[np.ndarray], rounds: int):
@@ -98,8 +86,8 @@ def main(argv=None) -> int:
 
     print(f"\n1. calibration refit ({folder.name}, {len(kept)} hands seen by >= 3 views)")
     half = footage.frames // 2
-    fit = [hand_points(det, i, m) for i, m in kept if i < half]
-    held = [hand_points(det, i, m) for i, m in kept if i >= half]
+    fit = [RH.hand_points(det["kp"][:, i], m) for i, m in kept if i < half]
+    held = [RH.hand_points(det["kp"][:, i], m) for i, m in kept if i >= half]
     if not fit or not held:
         raise SystemExit("too few hands in one half of the frames for the refit check")
     refit = refit_extrinsics(rig, fit, args.rounds)
@@ -128,8 +116,8 @@ def main(argv=None) -> int:
             frame_det = np.stack([det["kp"][v, i + s[v]] for v in range(V)])
             for m in RH.associate(rig, frame_det):
                 if (m >= 0).sum() >= 3:
-                    hands.append(hand_points({"kp": frame_det[:, None]}, 0, m))
-        med, agree, _ = lovo_summary(rig, hands)
+                    hands.append(RH.hand_points(frame_det, m))
+        med, agree = lovo_summary(rig, hands)
         base = med if base is None else base
         label = ",".join(map(str, o.tolist())) + (" (given)" if n == 0 else "")
         print(f"{label:>14}  {len(hands):6d}  {med:17.1f}  {med / base:6.2f}  {agree:6.1%}")

@@ -424,6 +424,25 @@ def lovo(rig, pts: np.ndarray, w: np.ndarray) -> np.ndarray:
     return err
 
 
+def hand_points(frame_kp: np.ndarray, member: np.ndarray) -> np.ndarray:
+    """One grouped hand's detections (V, 21, 2), NaN where a view has none, from one frame's
+    detections frame_kp (V, D, 21, 2) and the group's member (V,) indices (-1: none)."""
+    pts = np.full(frame_kp.shape[:1] + frame_kp.shape[2:], np.nan)
+    for v, k in enumerate(member):
+        if k >= 0:
+            pts[v] = frame_kp[v, k]
+    return pts
+
+
+def agreement(rig, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """pts (V, 21, 2) -> leave-one-view-out error (V, 21) px (NaN where it cannot be measured) and
+    whether each joint agrees with the other views: error < tau = max(8 px, 12 % of its view's
+    hand box diagonal)."""
+    err = lovo(rig, pts, np.ones(pts.shape[:2]))
+    diag = np.linalg.norm(np.nanmax(pts, 1) - np.nanmin(pts, 1), axis=-1)   # (V,)
+    return err, err < np.maximum(8.0, 0.12 * diag)[:, None]
+
+
 def footage_table(footage: Footage, scorers: dict, cache: Path) -> tuple[list[dict], dict]:
     from handvis import metrics as M
 
@@ -436,14 +455,9 @@ def footage_table(footage: Footage, scorers: dict, cache: Path) -> tuple[list[di
     # Geometry first: which (hand, view, joint) agree with the other views (unweighted).
     inst = []
     for i, member in kept:
-        pts = np.full((V, 21, 2), np.nan)
-        for v in range(V):
-            if member[v] >= 0:
-                pts[v] = det["kp"][v, i, member[v]]
-        err = lovo(rig, pts, np.ones((V, 21)))
-        diag = np.linalg.norm(np.nanmax(pts, 1) - np.nanmin(pts, 1), axis=-1)   # (V,)
-        tau = np.maximum(8.0, 0.12 * diag)[:, None]
-        inst.append({"frame": i, "member": member, "pts": pts, "err": err, "agree": err < tau})
+        pts = hand_points(det["kp"][:, i], member)
+        err, agree = agreement(rig, pts)
+        inst.append({"frame": i, "member": member, "pts": pts, "err": err, "agree": agree})
     info = {"hands": len(inst), "hand_views": int(sum((x["member"] >= 0).sum() for x in inst)),
             "agree_rate": float(np.nanmean(np.concatenate([x["agree"][np.isfinite(x["err"])] for x in inst])))}
     oracle_mean = _lovo_mean(rig, inst, [np.where(x["agree"], 1.0, 0.05) for x in inst])
