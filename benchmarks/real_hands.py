@@ -11,7 +11,9 @@ on the landmark network's 3D joints, nothing learned); the landmark network's in
 (how far each joint's 2D landmark moves when the crop box is jittered: the "uncertainty"
 signal, label-free, 8 forwards per hand); and two baselines that carry no
 per-joint information: a constant ("all visible") and MediaPipe's per-hand score (its hand
-flag on the crop, the same for every joint of a hand).
+flag on the crop, the same for every joint of a hand).  With ``--prior-from DIR`` (a HInt-layout
+folder: ``handvis synth``'s renders or HInt itself) one more row scores every hand with that
+data's per-joint visible rate: which joint it is, and nothing of the image.
 
 1. ``real-hands/hands.jsonl`` (labelled COCO-WholeBody hands): mAP, within-hand ROC-AUC
    (mean over hands whose labelled joints have both classes; their number is printed),
@@ -113,6 +115,28 @@ def load_scorers(names: list[str]):
     scorers["MediaPipe hand score"] = hand_flag
     scorers["constant (all visible)"] = lambda img, boxes, right: np.ones((len(boxes), 21))
     return scorers
+
+
+def joint_prior(root: Path, limit: int = 2000) -> np.ndarray:
+    """(21,) the share of hands in which each joint is visible, over the ``*.json`` labels of every
+    subset folder of a HInt-layout ``root`` (at most ``limit`` per subset), with the training
+    labels' rule: visible = existence > 0.5 and occlusion < 0.5."""
+    if not root.is_dir():
+        raise SystemExit(f"{root}: not a folder (--prior-from wants a HInt-layout folder)")
+    files = [f for sub in sorted(p for p in root.iterdir() if p.is_dir()) for f in sorted(sub.glob("*.json"))[:limit]]
+    if not files:
+        raise SystemExit(f"{root}: no <subset>/*.json labels (--prior-from wants a HInt-layout folder)")
+    visible = []
+    for f in files:
+        try:
+            ann = json.loads(f.read_text())
+            occ, ex = np.asarray(ann["occlusion"], float), np.asarray(ann["existence"], float)
+        except (json.JSONDecodeError, KeyError, ValueError) as exc:
+            raise SystemExit(f"{f}: fields 'occlusion' and 'existence' (21 numbers each): {exc!r}") from None
+        if occ.shape != (21,) or ex.shape != (21,):
+            raise SystemExit(f"{f}: fields 'occlusion' and 'existence' must have 21 values")
+        visible.append((ex > 0.5) & (occ < 0.5))
+    return np.mean(visible, axis=0)
 
 
 # ------------------------------------------------------------------------ real hands
@@ -519,6 +543,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--skip-footage", action="store_true")
     ap.add_argument("--per-hand", action="store_true", help="also print the first model's labelled hands one by one")
+    ap.add_argument("--prior-from", type=Path, help="a HInt-layout folder (e.g. `handvis synth` renders): add a row "
+                                                    "scoring each joint by its visible rate there")
     args = ap.parse_args(argv)
     import torch
 
@@ -532,6 +558,9 @@ def main(argv=None) -> int:
     footage = None if args.skip_footage else Footage(footage_dir, args.calibration, args.offsets, args.frames)
     t0 = time.time()
     scorers = load_scorers([m for m in args.models.split(",") if m])
+    if args.prior_from is not None:
+        prior = joint_prior(args.prior_from)
+        scorers[f"per-joint prior ({args.prior_from.name})"] = lambda img, boxes, right: np.tile(prior, (len(boxes), 1))
     _print(real_hands_table(labelled, scorers, args.per_hand), f"real labelled hands ({labelled})")
     if footage is not None:
         rows, info = footage_table(footage, scorers, args.cache)
