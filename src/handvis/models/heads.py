@@ -178,7 +178,7 @@ class HandRelativeJointTokenHead(JointTokenHead):
     renders from real crops with ROC-AUC 0.95, and with 0.87 after this standardisation
     (``benchmarks/render_gap.py``), whereas an occluder changes a joint against its neighbours,
     which survives.  The geometry, context and identity channels pass unchanged.  Measured
-    against ``joint`` on the embedded recipe it was not better (README, model card), so ``lite``
+    against ``joint`` on the embedded recipe it was not better (docs/model_card_lite.md), so ``lite``
     does not use it.
     """
 

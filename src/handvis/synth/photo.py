@@ -19,7 +19,7 @@ The "small" look is the photo look of a hand photographed from far away: the fin
 always loses 3-12x of its resolution (a hand of median 116 px in a 256 px render is then seen
 at about 10-40 px, the size of most COCO-WholeBody hands), is compressed at that size, as a
 photo's small hand is, and is scaled back up, as a crop of it would be.  The photo look's
-renders leave 24 px and up (the README's model card says what training on the small look did).
+renders leave 24 px and up (docs/model_card_lite.md says what training on the small look did).
 
 All draws come from the generator given, so a seed fixes the look.  The plain look never
 calls this module, so its renders stay bit for bit what they were.
