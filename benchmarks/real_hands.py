@@ -253,8 +253,10 @@ class Footage:
         # Names cached detections: the recording, its offsets and the frames used.
         self.key = f"{folder.name}_{'-'.join(map(str, self.offsets))}_{self.frames}"
 
-    def read(self, v: int) -> list[np.ndarray]:
-        return read_frames(self.videos[v], int(self.offsets[v]), self.frames)
+    def read(self, v: int):
+        """The capture's frames of video v, one RGB array at a time (a long recording never sits
+        in memory whole)."""
+        return iter_frames(self.videos[v], int(self.offsets[v]), self.frames)
 
 
 def _frame_count(video: Path) -> int:
@@ -266,18 +268,26 @@ def _frame_count(video: Path) -> int:
     return n
 
 
-def read_frames(video: Path, start: int, count: int) -> list[np.ndarray]:
+def iter_frames(video: Path, start: int, count: int):
+    """Frames start .. start + count - 1 of a video, RGB, one at a time (fewer if it ends)."""
     cap = cv2.VideoCapture(str(video))
-    frames, k = [], 0
-    while len(frames) < count:
-        ok, bgr = cap.read()
-        if not ok:
-            break
-        if k >= start:
-            frames.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
-        k += 1
-    cap.release()
-    return frames
+    try:
+        k = given = 0
+        while given < count:
+            ok, bgr = cap.read()
+            if not ok:
+                break
+            if k >= start:
+                given += 1
+                yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            k += 1
+    finally:
+        cap.release()
+
+
+def read_frames(video: Path, start: int, count: int) -> list[np.ndarray]:
+    """The same frames as a list (short clips only: 100 frames of 1080p are 0.6 GB)."""
+    return list(iter_frames(video, start, count))
 
 
 def _hand_window(pose_xy: np.ndarray, side: str) -> tuple[np.ndarray, float]:
@@ -316,8 +326,9 @@ def detect_all(footage: Footage, cache: Path) -> dict:
         # no person found (close-up footage of hands): the whole frame, up to two hands
         whole = mp.solutions.hands.Hands(static_image_mode=True, max_num_hands=D, model_complexity=1,
                                          min_detection_confidence=0.3)
-        frames = footage.read(v)
-        for i, img in enumerate(frames):
+        n_read = 0
+        for i, img in enumerate(footage.read(v)):
+            n_read += 1
             h, w = img.shape[:2]
             res = pose.process(img)
             if not res.pose_landmarks:
@@ -345,7 +356,7 @@ def detect_all(footage: Footage, cache: Path) -> dict:
         pose.close()
         hands.close()
         whole.close()
-        print(f"  detected {footage.videos[v].name}: {np.isfinite(box[v, :, :, 0]).sum()} hands in {len(frames)} frames",
+        print(f"  detected {footage.videos[v].name}: {np.isfinite(box[v, :, :, 0]).sum()} hands in {n_read} frames",
               file=sys.stderr)
     cache.mkdir(parents=True, exist_ok=True)
     np.savez(f, kp=kp, box=box, right=right)
@@ -475,7 +486,6 @@ def footage_table(footage: Footage, scorers: dict, cache: Path) -> tuple[list[di
         raise SystemExit(f"{footage.folder}: no hand is seen by 3 or more views in {footage.frames} frames "
                          "(detections cached in --cache)")
     V = len(rig)
-    frames = {v: footage.read(v) for v in range(V)}
     # Geometry first: which (hand, view, joint) agree with the other views (unweighted).
     inst = []
     for i, member in kept:
@@ -486,17 +496,21 @@ def footage_table(footage: Footage, scorers: dict, cache: Path) -> tuple[list[di
             "agree_rate": float(np.nanmean(np.concatenate([x["agree"][np.isfinite(x["err"])] for x in inst])))}
     oracle_mean = _lovo_mean(rig, inst, [np.where(x["agree"], 1.0, 0.05) for x in inst])
     plain_mean = _lovo_mean(rig, inst, [np.ones((V, 21)) for _ in inst])
+    # Every scorer on every kept hand view, streaming each video once.
+    wanted: list[dict[int, list[tuple[int, int]]]] = [{} for _ in range(V)]   # view -> frame -> [(hand, slot)]
+    for n, x in enumerate(inst):
+        for v, k in enumerate(x["member"]):
+            if k >= 0:
+                wanted[v].setdefault(x["frame"], []).append((n, int(k)))
+    scores = {name: [np.zeros((V, 21)) for _ in inst] for name in scorers}
+    for v in range(V):
+        for i, img in enumerate(footage.read(v)):
+            for n, k in wanted[v].get(i, ()):
+                for name, score in scorers.items():
+                    scores[name][n][v] = score(img, det["box"][v, i, k][None], det["right"][v, i, k][None])[0]
     out = []
-    for name, score in scorers.items():
-        vis = []
-        for x in inst:
-            w = np.zeros((V, 21))
-            for v in range(V):
-                k = x["member"][v]
-                if k >= 0:
-                    w[v] = score(frames[v][x["frame"]], det["box"][v, x["frame"], k][None],
-                                 det["right"][v, x["frame"], k][None])[0]
-            vis.append(w)
+    for name in scorers:
+        vis = scores[name]
         p = np.concatenate([w[np.isfinite(x["err"][:, 0]) | np.isfinite(x["err"]).any(1)] for w, x in zip(vis, inst)])
         t = np.concatenate([x["agree"][np.isfinite(x["err"][:, 0]) | np.isfinite(x["err"]).any(1)] for x in inst])
         mask = np.concatenate([np.isfinite(x["err"])[np.isfinite(x["err"][:, 0]) | np.isfinite(x["err"]).any(1)]
