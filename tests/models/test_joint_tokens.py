@@ -125,12 +125,87 @@ def test_config_layer_knows_every_head():
     assert set(HEAD_KINDS) == set(HEADS)
 
 
-@pytest.mark.parametrize("name", ["lite", "lite-hint"])
+@pytest.mark.parametrize("name", ["lite", "lite-hint", "lite-upright"])
 def test_shipped_configs_build_the_lite_architecture(name):
     from handvis.config import load_config
 
     cfg = load_config(name, [])
-    assert cfg.model.backbone == "mediapipe_joints" and cfg.model.head == "joint"
+    assert cfg.model.backbone.startswith("mediapipe_joints") and cfg.model.head == "joint"
+    assert (cfg.model.backbone == "mediapipe_joints_upright") == (name == "lite-upright")
+
+
+def test_upright_rotation_turns_the_wrist_to_knuckle_line_up():
+    from handvis.models.backbones.mediapipe import upright_rotation
+
+    rng = np.random.default_rng(0)
+    lm = torch.tensor(rng.uniform(0, 224, (5, 21, 3)), dtype=torch.float32)
+    R = upright_rotation(lm)
+    mid = ((lm[:, 5, :2] + lm[:, 13, :2]) / 2 + lm[:, 9, :2]) / 2
+    d = torch.einsum("bij,bj->bi", R, mid - lm[:, 0, :2])
+    assert torch.allclose(d[:, 0], torch.zeros(5), atol=1e-4) and (d[:, 1] < 0).all()      # straight up
+    assert torch.allclose(R @ R.transpose(1, 2), torch.eye(2).expand(5, 2, 2), atol=1e-5)  # a rotation
+    assert torch.allclose(torch.linalg.det(R), torch.ones(5), atol=1e-5)                   # not a mirror
+    assert torch.equal(upright_rotation(torch.zeros(1, 21, 3)), torch.eye(2)[None])        # collapsed: as it is
+
+
+def test_rotated_image_shows_each_point_where_rotate_points_puts_it():
+    from handvis.models.backbones.mediapipe import rotate_images, rotate_points, upright_rotation
+
+    img = torch.zeros(1, 1, 224, 224)
+    img[0, 0, 60:64, 150:154] = 1.0                                  # a dot centred at (x, y) = (151.5, 61.5)
+    lm = torch.zeros(1, 21, 2)
+    lm[0, 9] = torch.tensor([10.0, 0.0])                             # the hand points along +x: turn it 90 degrees
+    R = upright_rotation(lm)
+    out = rotate_images(img, R)[0, 0]
+    ys, xs = torch.nonzero(out > 0.5, as_tuple=True)
+    seen = torch.stack([xs.float().mean(), ys.float().mean()])
+    want = rotate_points(torch.tensor([[[151.5, 61.5]]]), R, 224)[0, 0]
+    assert torch.allclose(seen, want, atol=0.6), (seen, want)
+    assert not torch.allclose(seen, torch.tensor([151.5, 61.5]), atol=5)
+
+
+def test_upright_backbone_reads_a_rotated_crop_and_gives_landmarks_back_unrotated():
+    from handvis.models.backbones.mediapipe import build_mediapipe_joints_upright
+
+    up = build_mediapipe_joints_upright().eval()
+    x = C.to_tensor(np.random.default_rng(3).integers(0, 255, (2, 256, 256, 3), dtype=np.uint8))
+    given = torch.tensor(np.random.default_rng(4).uniform(40, 210, (2, 21, 3)), dtype=torch.float32)
+    with torch.no_grad():
+        t_plain, _ = up.features_and_landmarks(x)
+        up.upright = False
+        t_axis, _ = up.features_and_landmarks(x)
+        up.upright = True
+        t_given, heads = up.features_and_landmarks(x, landmarks=given)
+    assert t_plain.shape == t_axis.shape and not torch.allclose(t_plain, t_axis)   # another crop is read
+    # The given joints come back where they were given (224-px units of the unrotated crop) ...
+    at_224 = (given[..., :2] + 0.5) * 224 / 256 - 0.5
+    assert torch.allclose(heads["landmarks"][..., :2], at_224, atol=1e-3)
+    # ... while the tokens read them in the rotated crop: same distances between joints, other positions.
+    uv = (t_given[:, X_COL:X_COL + 2, :, 0].transpose(1, 2) + 1) * 112
+    assert torch.allclose(torch.cdist(uv, uv), torch.cdist(at_224, at_224), atol=1e-2)
+    assert not torch.allclose(uv, at_224, atol=1.0)
+
+
+def test_upright_training_cache_turns_the_true_joints_with_the_crop(tmp_path):
+    """lite-upright's true-joint copy: the render's joints, turned by the same rotation as its crop."""
+    from handvis.config import load_config
+    from handvis.synth.writer import write_hint_dataset
+    from handvis.train import build_net, prepare_cache
+
+    write_hint_dataset(tmp_path / "data", 6, seed=5, val_frac=0.0, test_frac=0.0)
+    common = [f"data.root={tmp_path / 'data'}", "data.train_subsets=TRAIN_synth_img", "data.num_workers=0",
+              "data.landmark_noise=[0,0]"]
+    caches = {}
+    for name in ("lite", "lite-upright"):
+        cfg = load_config(name, common)
+        caches[name] = prepare_cache(build_net(cfg).eval(), cfg, "train", tmp_path / name, device="cpu",
+                                     progress=False).load_all()[..., 0]
+    n = len(caches["lite"]) // 2
+    uv = {k: (v[n:, X_COL:X_COL + 2].transpose(1, 2) + 1) * 112 for k, v in caches.items()}  # true copies
+    # same distances between joints (to the float16 cache's precision), other positions: turned, not moved
+    assert torch.allclose(torch.cdist(uv["lite"], uv["lite"]), torch.cdist(uv["lite-upright"], uv["lite-upright"]),
+                          atol=0.5)
+    assert not torch.allclose(uv["lite"], uv["lite-upright"], atol=1.0)
 
 
 def test_integral_image_padding_equals_the_box_filter():

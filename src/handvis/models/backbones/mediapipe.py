@@ -72,14 +72,53 @@ class MediaPipeHandWrapper(_MediaPipeInput):
         return self.model(self.network_input(x), return_landmarks=True)
 
 
+def upright_rotation(landmarks: torch.Tensor) -> torch.Tensor:
+    """(B, 21, >=2) landmarks -> (B, 2, 2) rotations R that turn the hand upright: R maps the
+    direction from the wrist to the middle of the knuckles (MediaPipe's own rule: the mean of the
+    index and ring knuckles, averaged with the middle knuckle) onto (0, -1), "up" in image
+    coordinates.  A hand whose landmarks collapse to a point keeps its orientation (R = I)."""
+    lm = landmarks[..., :2].float()
+    mid = ((lm[:, 5] + lm[:, 13]) / 2 + lm[:, 9]) / 2
+    d = mid - lm[:, 0]
+    n = d.norm(dim=-1, keepdim=True)
+    d = torch.where(n > 1e-6, d / n.clamp_min(1e-6), torch.tensor([0.0, -1.0], device=d.device))
+    dx, dy = d[:, 0], d[:, 1]
+    return torch.stack([torch.stack([-dy, dx], -1), torch.stack([-dx, -dy], -1)], -2)
+
+
+def rotate_points(points: torch.Tensor, R: torch.Tensor, size: int) -> torch.Tensor:
+    """(B, N, >=2) pixel points of a size x size image -> the same points after rotating the image
+    about its centre by R (B, 2, 2); further columns (depth) unchanged."""
+    c = (size - 1) / 2.0
+    xy = torch.einsum("bij,bnj->bni", R.to(points.dtype), points[..., :2] - c) + c
+    return torch.cat([xy, points[..., 2:]], -1)
+
+
+def rotate_images(img: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+    """(B, C, S, S) images rotated about their centres by R (B, 2, 2): the output pixel at q shows
+    the input at R^T q (centred coordinates); what comes from outside the input is black (0)."""
+    theta = torch.cat([R.transpose(1, 2), torch.zeros(R.shape[0], 2, 1, dtype=R.dtype, device=R.device)], 2)
+    grid = F.affine_grid(theta.to(img.dtype), list(img.shape), align_corners=False)
+    return F.grid_sample(img, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
 class MediaPipeJointTokens(_MediaPipeInput):
-    """Crops (B, 3, 256, 256) in 0..255 -> (B, C, 21, 1) per-joint tokens (handvis.models.joint_tokens)."""
+    """Crops (B, 3, 256, 256) in 0..255 -> (B, C, 21, 1) per-joint tokens (handvis.models.joint_tokens).
+
+    ``upright``: MediaPipe's network was trained on crops in which the hand points up, and its
+    landmarks are much worse on a hand that points elsewhere (a hand hanging down, a render in any
+    orientation).  With ``upright=True`` a first pass finds the hand's orientation, the crop is
+    rotated about its centre so that the hand points up (same scale), and the tokens come from a
+    second pass on the rotated crop: twice the cost.  The heads returned keep their landmarks in
+    the unrotated crop's coordinates, so callers map them back as before.
+    """
 
     accepts_landmarks = True  # features_and_landmarks(x, landmarks=...) builds tokens on given joints
 
-    def __init__(self, model: nn.Module, local: bool = True):
+    def __init__(self, model: nn.Module, local: bool = True, upright: bool = False):
         super().__init__(model)
         self.local = bool(local)
+        self.upright = bool(upright)
         self.feat_dim = token_channels(self.local)
 
     def landmarks(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -98,10 +137,19 @@ class MediaPipeJointTokens(_MediaPipeInput):
         the network's own landmarks (training on the true hand, see ``data.landmarks``).
         """
         img = self.network_input(x)
+        R = None
+        if self.upright:
+            R = upright_rotation(self.model(img, return_landmarks=True)[1]["landmarks"])
+            img = rotate_images(img, R)
+            if landmarks is not None:
+                landmarks = rotate_points(landmarks, R, x.shape[-1])
         heads, maps = self.model.forward_taps(img, TAPS if self.local else ())
         if landmarks is not None:
             heads = {**heads, "landmarks": replace_landmarks(heads["landmarks"], landmarks, x.shape[-1])}
-        return joint_tokens(img, heads, maps, self.local), heads
+        tokens = joint_tokens(img, heads, maps, self.local)
+        if R is not None:  # landmarks back in the unrotated crop (R^T undoes R)
+            heads = {**heads, "landmarks": rotate_points(heads["landmarks"], R.transpose(1, 2), INPUT_SIZE[0])}
+        return tokens, heads
 
 
 @register_backbone("mediapipe_hand", feat_dim=1152, mean=UNIT_MEAN, std=UNIT_STD, bundled=True, licence=_LICENCE,
@@ -124,3 +172,15 @@ def build_mediapipe_joints(*, pretrained: bool = True, weights: str | Path | Non
         raise ValueError("mediapipe_joints is built from the shipped MediaPipe network; pretrained=False is not "
                          "offered")
     return MediaPipeJointTokens(_load_network(weights, "mediapipe_joints"), local=local)
+
+
+@register_backbone("mediapipe_joints_upright", feat_dim=None, mean=UNIT_MEAN, std=UNIT_STD, bundled=True,
+                   licence=_LICENCE, note="mediapipe_joints on the crop turned so that the hand points up (2 passes)")
+def build_mediapipe_joints_upright(*, pretrained: bool = True, weights: str | Path | None = None, local: bool = True,
+                                   **_) -> MediaPipeJointTokens:
+    """``mediapipe_joints`` with ``upright=True``: a first pass finds the hand's orientation, the
+    tokens come from the crop rotated so that the hand points up (see MediaPipeJointTokens)."""
+    if not pretrained:
+        raise ValueError("mediapipe_joints_upright is built from the shipped MediaPipe network; pretrained=False is "
+                         "not offered")
+    return MediaPipeJointTokens(_load_network(weights, "mediapipe_joints_upright"), local=local, upright=True)
