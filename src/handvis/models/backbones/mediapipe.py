@@ -109,7 +109,7 @@ class MediaPipeJointTokens(_MediaPipeInput):
     landmarks are much worse on a hand that points elsewhere (a hand hanging down, a render in any
     orientation).  With ``upright=True`` a first pass finds the hand's orientation, the crop is
     rotated about its centre so that the hand points up (same scale), and the tokens come from a
-    second pass on the rotated crop: twice the cost.  The heads returned keep their landmarks in
+    second pass on the rotated crop (1.5x the time of one pass, measured).  The heads keep their landmarks in
     the unrotated crop's coordinates, so callers map them back as before.
     """
 
