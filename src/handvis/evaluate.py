@@ -54,6 +54,16 @@ def _loader(dataset, batch_size: int, num_workers: int):
 
 
 @torch.no_grad()
+def _backbone_key(backbone: torch.nn.Module) -> str:
+    """Frozen backbones with this key give the same features, so their nets share one pass: the
+    weights and the module's own settings (two backbones on the same weights can read different
+    crops, e.g. ``upright``)."""
+    settings = sorted((k, v) for k, v in vars(backbone).items()
+                      if isinstance(v, (bool, int, float, str)) and k != "training")
+    return f"{type(backbone).__name__}:{settings}:{module_fingerprint(backbone)}"
+
+
+@torch.no_grad()
 def predict_subsets(nets: dict[str, torch.nn.Module], datasets: dict[str, Any], *, batch_size: int = 64,
                     num_workers: int = 0, device: str = "cpu", progress: bool = True
                     ) -> dict[str, dict[str, SubsetPredictions]]:
@@ -62,7 +72,7 @@ def predict_subsets(nets: dict[str, torch.nn.Module], datasets: dict[str, Any], 
     for name, net in nets.items():
         net.eval()
         frozen = not any(p.requires_grad for p in net.backbone.parameters()) or getattr(net, "frozen", False)
-        key = module_fingerprint(net.backbone) if frozen else f"own:{name}"
+        key = _backbone_key(net.backbone) if frozen else f"own:{name}"
         groups.setdefault(key, []).append(name)
     result: dict[str, dict[str, SubsetPredictions]] = {n: {} for n in nets}
     for subset, ds in datasets.items():

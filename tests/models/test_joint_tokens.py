@@ -330,3 +330,21 @@ def test_hand_relative_head_ignores_hand_wide_changes_of_the_local_features():
 def test_hand_relative_head_builds_on_the_embedded_tokens():
     net = build_model({"backbone": "mediapipe_joints", "head": "joint_relative", "hidden_dim": 32, "presence": True})
     assert net.head.local_channels == JT.TAP_CHANNELS < net.feat_dim
+
+
+def test_evaluate_runs_each_backbone_setting_on_its_own(tmp_path):
+    """Nets whose frozen backbones share weights but read different crops (upright or not) must not
+    share one feature pass in `handvis evaluate`."""
+    import handvis
+    from handvis.data import build_dataset
+    from handvis.evaluate import predict_subsets
+    from handvis.synth.writer import write_hint_dataset
+
+    write_hint_dataset(tmp_path / "data", 4, seed=6, val_frac=0.0, test_frac=0.0)
+    ds = build_dataset("hint", tmp_path / "data", subsets=["TRAIN_synth_img"], augment="none")
+    plain, turned = handvis.load_model("lite"), handvis.load_model("lite")
+    turned.backbone.upright = True
+    together = predict_subsets({"plain": plain, "turned": turned}, {"s": ds}, progress=False)
+    alone = predict_subsets({"turned": turned}, {"s": ds}, progress=False)
+    assert np.allclose(together["turned"]["s"].probs, alone["turned"]["s"].probs, atol=1e-6)
+    assert not np.allclose(together["plain"]["s"].probs, together["turned"]["s"].probs, atol=1e-3)
