@@ -5,6 +5,7 @@
 # Measured before this config was trained in full (docs/model_card_lite.md, "An upright crop"): heads
 # trained on 10,200 of these renders reach validation mAP 0.907 / within-hand 0.827 on upright crops,
 # against 0.883 / 0.800 for the same recipe on `lite`'s crop (2 seeds each).
+# Seed 0 of this config, trained in full: test mAP 0.928, within-hand 0.862 (`lite`'s four heads: 0.917, 0.852).
 # `handvis train lite-upright data.root=data/synth` (the renders of configs/lite.yaml)
 base: lite.yaml
 name: lite-upright
