@@ -371,3 +371,62 @@ def test_embedded_model_with_each_installed_detector(kind, tmp_path):
     assert np.all((hand.visibility >= 0) & (hand.visibility <= 1)) and np.all(np.isfinite(hand.presence))
     d = hand.to_dict(0.5)
     assert len(d["visibility"]) == 21 and len(d["presence"]) == 21
+
+
+def _argmax_landmark_net():
+    """tiny_net whose backbone also 'predicts' all 21 joints at the brightest crop pixel: a landmark
+    source whose right answer is known, to check the crop -> image mapping of the model's keypoints."""
+    net = tiny_net()
+
+    def features_and_crop_landmarks(x):
+        s = x.float().sum(1).flatten(1).argmax(1)
+        uv = torch.stack([s % x.shape[-1], s // x.shape[-1]], -1).float()
+        return net.backbone(x), uv[:, None].expand(-1, 21, 2)
+
+    net.backbone.features_and_crop_landmarks = features_and_crop_landmarks
+    return net
+
+
+@pytest.mark.parametrize("is_right", [True, False])
+def test_the_models_own_landmarks_land_where_they_are_in_the_image(is_right):
+    img = np.full((300, 400, 3), 40, np.uint8)
+    img[181:184, 251:254] = 255  # the "joint": a 3x3 dot centred on (252, 182)
+    box = np.array([200.0, 120.0, 300.0, 230.0])  # the dot is off the box centre in x and y
+    (hand,) = HandVisibilityPipeline(_argmax_landmark_net(), None).predict_boxes(img, box, [is_right])
+    assert hand.keypoints.shape == (21, 2)
+    np.testing.assert_allclose(hand.keypoints, np.broadcast_to([252.0, 182.0], (21, 2)), atol=1.0)
+    (strict,) = HandVisibilityPipeline(_argmax_landmark_net(), None, keypoints="detector").predict_boxes(
+        img, box, [is_right])
+    assert strict.keypoints is None
+    np.testing.assert_allclose(strict.visibility, hand.visibility, atol=1e-6)  # same pass, same visibility
+
+
+def test_detector_keypoints_win_in_auto_and_lose_in_model_mode():
+    img = np.full((300, 400, 3), 40, np.uint8)
+    img[181:184, 251:254] = 255
+    given = np.tile([[210.0, 130.0]], (21, 1))
+
+    def detector(image, name=None):
+        return [Detection(np.array([200.0, 120.0, 300.0, 230.0]), True, 0.9, keypoints=given)]
+
+    (auto,) = HandVisibilityPipeline(_argmax_landmark_net(), detector)(img)
+    (model,) = HandVisibilityPipeline(_argmax_landmark_net(), detector, keypoints="model")(img)
+    np.testing.assert_allclose(auto.keypoints, given)
+    np.testing.assert_allclose(model.keypoints[0], [252.0, 182.0], atol=1.0)
+    with pytest.raises(ConfigError, match="keypoints must be one of"):
+        HandVisibilityPipeline(tiny_net(), detector, keypoints="wrist")
+
+
+def test_mediapipe_crop_landmarks_invert_the_given_landmark_mapping():
+    """features_and_crop_landmarks (network units -> crop pixels) is the inverse of replace_landmarks."""
+    from handvis.models.backbones.mediapipe import replace_landmarks
+    import handvis
+
+    backbone = handvis.load_model("lite").backbone
+    x = torch.from_numpy(np.random.default_rng(0).integers(0, 255, (2, 3, 256, 256))).float()
+    with torch.no_grad():
+        _, heads = backbone.features_and_landmarks(x)
+        _, crop_px = backbone.features_and_crop_landmarks(x)
+    own = heads["landmarks"]
+    back = replace_landmarks(torch.zeros_like(own), torch.cat([crop_px, torch.zeros_like(crop_px[..., :1])], -1), 256)
+    torch.testing.assert_close(back[..., :2], own[..., :2], atol=1e-4, rtol=0)

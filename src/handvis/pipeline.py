@@ -13,11 +13,14 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from .crop import crop_hands, to_tensor, validate_box
+from .crop import crop_hands, crop_to_image, to_tensor, validate_box
 from .detectors.base import Detection
 from .errors import BoxError, ConfigError
 from .joints import JOINT_NAMES, NUM_JOINTS, VISIBLE_THRESHOLD
 from .models.net import DEFAULT_MODEL
+
+# Where HandResult.keypoints come from (HandVisibilityPipeline, `keypoints=`).
+KEYPOINT_SOURCES = ("auto", "detector", "model", "none")
 
 DTYPES = {"fp32": torch.float32, "float32": torch.float32, "bf16": torch.bfloat16, "bfloat16": torch.bfloat16,
           "fp16": torch.float16, "float16": torch.float16}
@@ -98,14 +101,16 @@ class HandVisibilityPipeline:
             ``forward_outputs(x)`` (or ``forward``) maps (B, 3, 256, 256) crops in 0..255 to
             {"visible": (B, 21) logits, "presence": (B, 21) logits (optional)}.
         detector: callable ``detector(image_rgb, name=None) -> [Detection]`` (handvis.detectors).
-        keypoints: "detector" keeps the detector's keypoints, "none" drops them, or a
-            keypoint source ``source(image_rgb, detections) -> [(21, 2) | None]``.
+        keypoints: where each hand's 2D joints (drawn and written) come from: "auto" (the
+            detector's, else the model's own landmarks, which the embedded models score their
+            visibility on), "detector" (only the detector's), "model" (always the model's own),
+            "none", or a keypoint source ``source(image_rgb, detections) -> [(21, 2) | None]``.
         device, dtype: where and in which precision the network runs (a passed module is moved).
         conf: detections with a lower score are dropped.
         batch_size: most crops per forward pass.
     """
 
-    def __init__(self, model: Any = DEFAULT_MODEL, detector=None, *, keypoints: Any = "detector", device: str = "cpu",
+    def __init__(self, model: Any = DEFAULT_MODEL, detector=None, *, keypoints: Any = "auto", device: str = "cpu",
                  dtype: str | torch.dtype | None = None, conf: float = 0.5, batch_size: int = 32):
         self.device = torch.device(device)
         self.dtype = resolve_dtype(dtype)
@@ -124,9 +129,9 @@ class HandVisibilityPipeline:
             detector = (make_detector("boxes", boxes=detector) if detector.endswith(".json")
                         else make_detector(detector, device=str(self.device)))
         self.detector = detector
-        if not (keypoints in ("detector", "none", None) or callable(keypoints)):
-            raise ConfigError(f"keypoints must be 'detector', 'none' or a keypoint source, got {keypoints!r}",
-                              field="keypoints")
+        if not (keypoints in KEYPOINT_SOURCES or keypoints is None or callable(keypoints)):
+            raise ConfigError(f"keypoints must be one of {', '.join(KEYPOINT_SOURCES)} or a keypoint source, "
+                              f"got {keypoints!r}", field="keypoints")
         self.keypoints = keypoints
         self.conf = float(conf)
         if batch_size < 1:
@@ -176,21 +181,26 @@ class HandVisibilityPipeline:
     def predict_detections(self, images: Sequence[np.ndarray], detections: Sequence[Sequence[Detection]]
                            ) -> list[list[HandResult]]:
         """Visibility for given detections per image (no detector involved)."""
-        crops = []
+        crops, windows = [], []
         for img, dets in zip(images, detections):
             _check_image(img)
             if dets:
                 boxes = np.stack([d.box for d in dets])
                 sides = np.array([d.is_right for d in dets])
-                crops.append(crop_hands(img, boxes, sides)[0])
+                c, w = crop_hands(img, boxes, sides)
+                crops.append(c)
+                windows += w
         all_crops = np.concatenate(crops) if crops else np.zeros((0, 256, 256, 3), np.uint8)
-        vis, pres = self.predict_crops(all_crops)
+        vis, pres, landmarks = self._run_crops(all_crops, landmarks=self.keypoints in ("auto", "model"))
         out, k = [], 0
         for dets in detections:
             hands = []
             for d in dets:
+                kp = d.keypoints
+                if landmarks is not None and (self.keypoints == "model" or kp is None):
+                    kp = crop_to_image(landmarks[k], windows[k])
                 hands.append(HandResult(box=d.box.copy(), is_right=d.is_right, score=d.score, visibility=vis[k],
-                                        keypoints=d.keypoints, presence=None if pres is None else pres[k],
+                                        keypoints=kp, presence=None if pres is None else pres[k],
                                         extra=dict(d.extra)))
                 k += 1
             out.append(hands)
@@ -204,23 +214,40 @@ class HandVisibilityPipeline:
         dets = self._usable([Detection(b, s, sc) for b, s, sc in zip(boxes, sides, scores)], image_rgb.shape, None)
         return self.predict_detections([image_rgb], [dets])[0]
 
-    @torch.inference_mode()
     def predict_crops(self, crops: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """(N, 256, 256, 3) uint8 crops -> visibility (N, 21) and presence (N, 21) or None."""
+        vis, pres, _ = self._run_crops(crops, landmarks=False)
+        return vis, pres
+
+    @torch.inference_mode()
+    def _run_crops(self, crops: np.ndarray, *, landmarks: bool
+                   ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """Crops -> visibility (N, 21), presence (N, 21) or None, and with ``landmarks`` the model's
+        own 2D joints (N, 21, 2) in crop pixels, or None where the model predicts none."""
         n = len(crops)
         if n == 0:
-            return np.zeros((0, NUM_JOINTS)), None
+            return np.zeros((0, NUM_JOINTS)), None, None
         param = next(iter(self.net.parameters()), None)
         dtype = param.dtype if param is not None else torch.float32
-        vis, pres = [], []
+        with_landmarks = landmarks and hasattr(self.net, "outputs_and_landmarks")
+        vis, pres, lms = [], [], []
         for i in range(0, n, self.batch_size):
             x = to_tensor(crops[i:i + self.batch_size]).to(self.device, dtype)
-            outs = self.net.forward_outputs(x) if hasattr(self.net, "forward_outputs") else {"visible": self.net(x)}
+            lm = None
+            if with_landmarks:
+                outs, lm = self.net.outputs_and_landmarks(x)
+            elif hasattr(self.net, "forward_outputs"):
+                outs = self.net.forward_outputs(x)
+            else:
+                outs = {"visible": self.net(x)}
             vis.append(torch.sigmoid(outs["visible"].float()).cpu().numpy())
             if outs.get("presence") is not None:
                 pres.append(torch.sigmoid(outs["presence"].float()).cpu().numpy())
+            if lm is not None:
+                lms.append(lm.float().cpu().numpy())
         presence = np.concatenate(pres).astype(np.float64) if len(pres) == len(vis) else None
-        return np.concatenate(vis).astype(np.float64), presence
+        joints = np.concatenate(lms).astype(np.float64) if lms and len(lms) == len(vis) else None
+        return np.concatenate(vis).astype(np.float64), presence, joints
 
 
 def _check_image(img: np.ndarray) -> None:

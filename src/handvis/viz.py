@@ -71,10 +71,12 @@ class _Sizes:
     def of(cls, img: np.ndarray, box: np.ndarray) -> "_Sizes":
         s = scale_for(img)
         hand = max(float(box[2] - box[0]), float(box[3] - box[1]), 1.0)
-        radius = int(round(np.clip(min(5.0 * s, hand / 14.0), 3, 5.0 * s)))
+        # hand / 22: a finger's joints are about hand / 12 apart, so the discs of a 50-110 px hand in a
+        # 1080p frame stay apart instead of covering the fingers they label
+        radius = int(round(np.clip(min(5.0 * s, hand / 22.0), 3, 5.0 * s)))
         bone = int(round(np.clip(min(2.0 * s, hand / 40.0), 1, 2.0 * s)))
         font = float(np.clip(min(0.5 * s, hand / 110.0), 0.35, 0.5 * s))  # a small hand gets a small tag
-        return cls(radius=radius, bone=bone, outline=max(1, int(round(radius / 4))), box=max(2, int(round(1.5 * s))),
+        return cls(radius=radius, bone=bone, outline=max(1, int(round(radius / 4))), box=int(np.clip(round(min(1.5 * s, hand / 25.0)), 2, max(2.0, 1.5 * s))),
                    font=font, text=max(1, int(round(font * 2))))
 
 

@@ -36,9 +36,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "'whole' treats each image as one hand crop")
     p.add_argument("--boxes", default=None, help="JSON file of hand boxes per image (docs/json_schema.md)")
     p.add_argument("--detector-weights", default=None, help="path to the YOLO detector.pt (default: cache)")
-    p.add_argument("--keypoints", choices=("none", "detector", "wilor"), default="detector",
-                   help="2D keypoints for the overlay: from the detector, from WiLoR (needs MANO_RIGHT.pkl), "
-                        "or none (per-joint bars instead)")
+    p.add_argument("--keypoints", choices=("auto", "detector", "model", "wilor", "none"), default="auto",
+                   help="2D keypoints for the overlay and JSON: 'auto' (default) the detector's, else the model's "
+                        "own landmarks (the points the embedded models score); 'detector' or 'model' only; "
+                        "from WiLoR (needs MANO_RIGHT.pkl); or none (per-joint bars instead)")
     p.add_argument("--mano", default=None, help="path to the licensed MANO_RIGHT.pkl (for --keypoints wilor)")
     p.add_argument("--conf", type=float, default=0.5, help="minimum detector score (default 0.5)")
     p.add_argument("--threshold", type=float, default=VISIBLE_THRESHOLD,
@@ -208,7 +209,7 @@ def build_pipeline(args: argparse.Namespace, *, video: bool = False):
 
     detector = make_detector(args.detector, boxes=args.boxes, weights=args.detector_weights, device=args.device,
                              video=video)
-    keypoints = {"none": "none", "detector": "detector"}.get(args.keypoints)
+    keypoints = args.keypoints if args.keypoints != "wilor" else None
     if args.keypoints == "wilor":
         from handvis.detectors.wilor_keypoints import WiLoRKeypoints  # noqa: PLC0415
 

@@ -105,6 +105,23 @@ class VisibilityNet(nn.Module):
         """Crops (B, 3, 256, 256) in 0..255 -> {"visible": (B, 21)[, "presence": (B, 21)]} logits."""
         return self.head_outputs(self.features(crops))
 
+    def outputs_and_landmarks(self, crops: torch.Tensor) -> tuple[dict[str, torch.Tensor], torch.Tensor | None]:
+        """Crops (B, 3, S, S) -> (``forward_outputs``, the backbone's own 2D joints (B, 21, 2) in crop
+        pixels, or None for a backbone that predicts none), from one backbone pass.
+
+        The embedded models score the joints where their landmark network put them, so these are
+        the points their visibility belongs to (drawn when a detector gives no keypoints).
+        """
+        landmark_pass = getattr(self.backbone, "features_and_crop_landmarks", None)
+        if landmark_pass is None:
+            return self.forward_outputs(crops), None
+        if crops.ndim != 4 or crops.shape[1] != 3:
+            raise ShapeError(f"the network needs crops (B, 3, H, W) in 0..255 (handvis.crop.to_tensor), got "
+                             f"{tuple(crops.shape)}")
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.config.freeze_backbone):
+            feats, landmarks = landmark_pass(crops.to(device=self.device))
+        return self.head_outputs(feats), landmarks
+
     def forward(self, crops: torch.Tensor) -> torch.Tensor:
         """Crops (B, 3, 256, 256) RGB in 0..255 (uint8 or float) -> visibility logits (B, 21)."""
         return self.forward_outputs(crops)["visible"]

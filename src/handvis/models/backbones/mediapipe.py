@@ -45,6 +45,12 @@ class _MediaPipeInput(Backbone):
             x = F.interpolate(x, size=INPUT_SIZE, mode="bilinear", align_corners=False, antialias=False)
         return self.normalise(x).clamp(0.0, 1.0)
 
+    def features_and_crop_landmarks(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Crops (B, 3, S, S) -> (features, the network's 2D joints (B, 21, 2) in crop pixels), one pass."""
+        feats, heads = self.features_and_landmarks(x)
+        k = INPUT_SIZE[0] / x.shape[-1]  # inverse of replace_landmarks' pixel-centre mapping
+        return feats, (heads["landmarks"][..., :2].float() + 0.5) / k - 0.5
+
 
 def replace_landmarks(predicted: torch.Tensor, crop_points: torch.Tensor, crop_size: int) -> torch.Tensor:
     """Given crop-pixel joints (B, 21, 3) -> MediaPipe's landmark convention (224-px units, its z
