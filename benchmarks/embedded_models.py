@@ -1,6 +1,6 @@
 """Milliseconds per hand of the embedded models on the CPU, whole model (crop tensor -> probabilities).
 
-    python benchmarks/embedded_models.py [--threads 1] [--seconds 3] [--batch 1 8]
+    python benchmarks/embedded_models.py [--threads 1] [--seconds 3] [--batch 1 8] [--models NAME_OR_FOLDER ...]
 
 Rows: ``lite`` (the default: joint tokens + geometry + joint head) and ``synth`` (the older
 GAU head on the pooled 7x7 map) in the same run, so the ratio holds on a busy machine; the
@@ -37,6 +37,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seconds", type=float, default=3.0)
     ap.add_argument("--batch", type=int, nargs="+", default=[1, 8])
+    ap.add_argument("--models", nargs="*", default=[], help="more models (names or folders) as extra rows")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
@@ -44,6 +45,7 @@ def main() -> None:
     lite, synth = handvis.load_model("lite"), handvis.load_model("synth")
     rows = {"MediaPipe network alone (baseline)": lambda x: mp(lite.backbone.network_input(x), return_landmarks=True),
             "lite (default)": lite.predict_proba, "synth": synth.predict_proba}
+    rows.update({str(m)[-36:]: handvis.load_model(m).predict_proba for m in args.models})
     print(f"threads {args.threads}, load average {os.getloadavg()[0]:.1f}")
     print(f"{'model':>36}  " + "  ".join(f"{'ms/hand @' + str(b):>12}  {'x baseline':>10}" for b in args.batch))
     base = {}

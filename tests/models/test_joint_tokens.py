@@ -186,6 +186,25 @@ def test_upright_backbone_reads_a_rotated_crop_and_gives_landmarks_back_unrotate
     assert not torch.allclose(uv, at_224, atol=1.0)
 
 
+def test_upright_min_flag_leaves_crops_without_a_found_hand_unturned():
+    from handvis.models.backbones.mediapipe import build_mediapipe_joints_upright
+
+    x = C.to_tensor(np.random.default_rng(3).integers(0, 255, (2, 256, 256, 3), dtype=np.uint8))
+    up = build_mediapipe_joints_upright().eval()
+    with torch.no_grad():
+        flag = up.landmarks(x)["hand_flag"]
+        turned = up(x)
+        up.upright = False
+        axis = up(x)
+        up.upright = True
+        up.upright_min_flag = float(flag.max()) + 1e-3  # no crop passes: every crop read as it is
+        gated = up(x)
+        up.upright_min_flag = float(flag.min())          # every crop passes: all turned
+        all_pass = up(x)
+    assert torch.allclose(gated, axis, atol=1e-3) and not torch.allclose(gated, turned, atol=1e-3)
+    assert torch.allclose(all_pass, turned)
+
+
 def test_upright_training_cache_turns_the_true_joints_with_the_crop(tmp_path):
     """lite-upright's true-joint copy: the render's joints, turned by the same rotation as its crop."""
     from handvis.config import load_config

@@ -115,16 +115,19 @@ class MediaPipeJointTokens(_MediaPipeInput):
     landmarks are much worse on a hand that points elsewhere (a hand hanging down, a render in any
     orientation).  With ``upright=True`` a first pass finds the hand's orientation, the crop is
     rotated about its centre so that the hand points up (same scale), and the tokens come from a
-    second pass on the rotated crop (1.5x the time of one pass, measured).  The heads keep their landmarks in
-    the unrotated crop's coordinates, so callers map them back as before.
+    second pass on the rotated crop (2.3-2.5x `lite`'s time on an idle core, measured).  The heads
+    keep their landmarks in the unrotated crop's coordinates, so callers map them back as before.
     """
 
     accepts_landmarks = True  # features_and_landmarks(x, landmarks=...) builds tokens on given joints
 
-    def __init__(self, model: nn.Module, local: bool = True, upright: bool = False):
+    def __init__(self, model: nn.Module, local: bool = True, upright: bool = False, upright_min_flag: float = 0.0):
         super().__init__(model)
         self.local = bool(local)
         self.upright = bool(upright)
+        # Turn only crops whose first pass finds a hand (MediaPipe's hand flag at least this): on a
+        # hand the network cannot read (tiny, blurred) the first pass's orientation is a guess.
+        self.upright_min_flag = float(upright_min_flag)
         self.feat_dim = token_channels(self.local)
 
     def landmarks(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -145,7 +148,11 @@ class MediaPipeJointTokens(_MediaPipeInput):
         img = self.network_input(x)
         R = None
         if self.upright:
-            R = upright_rotation(self.model(img, return_landmarks=True)[1]["landmarks"])
+            first = self.model(img, return_landmarks=True)[1]
+            R = upright_rotation(first["landmarks"])
+            if self.upright_min_flag > 0:
+                keep = (first["hand_flag"] >= self.upright_min_flag)[:, None, None]
+                R = torch.where(keep, R, torch.eye(2, dtype=R.dtype, device=R.device).expand_as(R))
             img = rotate_images(img, R)
             if landmarks is not None:
                 landmarks = rotate_points(landmarks, R, x.shape[-1])
@@ -183,10 +190,11 @@ def build_mediapipe_joints(*, pretrained: bool = True, weights: str | Path | Non
 @register_backbone("mediapipe_joints_upright", feat_dim=None, mean=UNIT_MEAN, std=UNIT_STD, bundled=True,
                    licence=_LICENCE, note="mediapipe_joints on the crop turned so that the hand points up (2 passes)")
 def build_mediapipe_joints_upright(*, pretrained: bool = True, weights: str | Path | None = None, local: bool = True,
-                                   **_) -> MediaPipeJointTokens:
+                                   upright_min_flag: float = 0.0, **_) -> MediaPipeJointTokens:
     """``mediapipe_joints`` with ``upright=True``: a first pass finds the hand's orientation, the
     tokens come from the crop rotated so that the hand points up (see MediaPipeJointTokens)."""
     if not pretrained:
         raise ValueError("mediapipe_joints_upright is built from the shipped MediaPipe network; pretrained=False is "
                          "not offered")
-    return MediaPipeJointTokens(_load_network(weights, "mediapipe_joints_upright"), local=local, upright=True)
+    return MediaPipeJointTokens(_load_network(weights, "mediapipe_joints_upright"), local=local, upright=True,
+                                upright_min_flag=upright_min_flag)
