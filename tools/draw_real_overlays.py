@@ -27,17 +27,6 @@ DEFAULT_IMAGES = ("panoptic/005880453_01_l.jpg", "panoptic/ex2_2.flv_000040_r.jp
 TILE = 240
 
 
-def landmarks_in_image(backbone, image: np.ndarray, box: np.ndarray, is_right: bool) -> np.ndarray:
-    """MediaPipe's 21 predicted joints of the hand in ``box`` (``backbone``: lite's), in image pixels (21, 2)."""
-    from handvis.crop import CROP_SIZE, crop_hands, crop_to_image, to_tensor
-
-    crops, windows = crop_hands(image, box[None], [is_right])
-    with torch.inference_mode():
-        _, heads = backbone.features_and_landmarks(to_tensor(crops))
-    lm = heads["landmarks"][0, :, :2].numpy() * (CROP_SIZE / 224.0)  # 224-px network input -> crop pixels
-    return crop_to_image(lm, windows[0])
-
-
 def tile(image: np.ndarray, hand, label: str):
     """The hand drawn on a square TILE x TILE view of it (its box grown by half), with a label.
 
@@ -81,10 +70,9 @@ def main(argv=None) -> int:
     labels = [x.strip() for x in args.labels.split(",")] if args.labels else models
     if len(labels) != len(models):
         raise SystemExit(f"--labels names {len(labels)} models, --models {len(models)}")
-    pipes = {m: HandVisibilityPipeline(model=m, detector=None, keypoints="none") for m in models}
-    import handvis
-
-    landmark_backbone = handvis.load_model("lite").backbone  # loaded once: the keypoints every panel shows
+    # Each model's own landmarks: the points it scores (the embedded models share MediaPipe's network and crop,
+    # so their panels show the same skeleton).
+    pipes = {m: HandVisibilityPipeline(model=m, detector=None, keypoints="model") for m in models}
     pairs = []
     for name in [s.strip() for s in args.images.split(",") if s.strip()]:
         row = rows.get(f"images/{name}")
@@ -92,11 +80,9 @@ def main(argv=None) -> int:
             raise SystemExit(f"{root / 'hands.jsonl'}: no hand with image images/{name}")
         image = cv2.cvtColor(cv2.imread(str(root / row["image"])), cv2.COLOR_BGR2RGB)
         box, right = np.asarray(row["box_xyxy"], float), row.get("side") != "left"
-        keypoints = landmarks_in_image(landmark_backbone, image, box, right)
         views = []
         for (m, pipe), label in zip(pipes.items(), labels):
             (hand,) = pipe.predict_boxes(image, box[None], [right])
-            hand.keypoints = keypoints
             views.append(tile(image, hand, label))
         pairs.append(np.concatenate(views, axis=1))
     rows_of_two = [np.concatenate(pairs[i:i + 2], axis=1) for i in range(0, len(pairs) - 1, 2)]
