@@ -403,7 +403,8 @@ def make_server(app: DemoApp, host: str = "127.0.0.1", port: int = 7860, *,
 
 def default_detector(kind: str = "auto"):
     """(detector, label for the page): MediaPipe when installed ('auto'), else the whole image."""
-    from .detectors import MediaPipeHandsDetector, default_detector_kind, mediapipe_available  # noqa: PLC0415
+    from .detectors import (BodyGuidedHandsDetector, MediaPipeHandsDetector, default_detector_kind,  # noqa: PLC0415
+                            mediapipe_available)
     from .errors import ConfigError  # noqa: PLC0415
 
     if kind == "auto":  # the one default of handvis.detectors; without a detector, the whole image
@@ -413,7 +414,9 @@ def default_detector(kind: str = "auto"):
             kind = "auto"
     if kind == "mediapipe" and mediapipe_available():
         return MediaPipeHandsDetector(static_image_mode=True), "MediaPipe Hands"
-    if kind == "mediapipe":
+    if kind == "body" and mediapipe_available():
+        return BodyGuidedHandsDetector(), "MediaPipe Hands around MediaPipe Pose's wrists"
+    if kind in ("mediapipe", "body"):
         from .detectors.mediapipe_hands import INSTALL_HINT  # noqa: PLC0415
 
         raise ConfigError(INSTALL_HINT, field="--detector")

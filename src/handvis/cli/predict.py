@@ -32,8 +32,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from handvis.detectors import DETECTORS  # noqa: PLC0415 (choices from the registry)
 
     p.add_argument("--detector", choices=DETECTORS, default=None,
-                   help="hand detector (default: boxes if --boxes is given, else mediapipe if installed); "
-                        "'whole' treats each image as one hand crop")
+                   help="hand detector (default: boxes if --boxes is given, else body if MediaPipe is installed): "
+                        "'body' finds hands around MediaPipe Pose's wrists (small hands in full-body footage) and on "
+                        "the whole image where there is no person; 'mediapipe' runs MediaPipe Hands on the whole "
+                        "image only; 'whole' treats each image as one hand crop")
     p.add_argument("--boxes", default=None, help="JSON file of hand boxes per image (docs/json_schema.md)")
     p.add_argument("--detector-weights", default=None, help="path to the YOLO detector.pt (default: cache)")
     p.add_argument("--keypoints", choices=("auto", "detector", "model", "wilor", "none"), default="auto",

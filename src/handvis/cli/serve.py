@@ -13,8 +13,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default="lite", help="'lite' (the embedded offline default), 'synth', a model name or folder")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
     p.add_argument("--port", type=int, default=7860, help="port (default 7860; 0 picks a free one)")
-    p.add_argument("--detector", choices=("auto", "mediapipe", "whole"), default="auto",
-                   help="auto: MediaPipe when installed, else the whole image as one hand")
+    p.add_argument("--detector", choices=("auto", "body", "mediapipe", "whole"), default="auto",
+                   help="auto: 'body' (MediaPipe Hands around MediaPipe Pose's wrists) when MediaPipe is installed, "
+                        "else the whole image as one hand; 'mediapipe': MediaPipe Hands on the whole image")
     p.add_argument("--max-upload-mb", type=float, default=20.0, help="largest upload in MB (default 20)")
     p.add_argument("--max-frames", type=int, default=300,
                    help="videos: most frames processed; the page says when a video has more (default 300)")

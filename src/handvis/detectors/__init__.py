@@ -8,25 +8,27 @@ from pathlib import Path
 
 from ..errors import ConfigError
 from .base import Detection, Detector, KeypointSource, WholeImageDetector, cache_dir, resolve_weight_file
+from .body_guided import BodyGuidedHandsDetector
 from .boxes_file import BoxesFileDetector, load_boxes_file
 from .mediapipe_hands import MediaPipeHandsDetector, mediapipe_available
 from .yolo import YoloHandDetector, ultralytics_available
 
-DETECTORS = ("boxes", "yolo", "mediapipe", "whole")
+DETECTORS = ("boxes", "body", "mediapipe", "yolo", "whole")
 
 __all__ = [
     "Detection", "Detector", "KeypointSource", "WholeImageDetector", "BoxesFileDetector", "load_boxes_file",
-    "MediaPipeHandsDetector", "YoloHandDetector", "make_detector", "default_detector_kind",
+    "MediaPipeHandsDetector", "BodyGuidedHandsDetector", "YoloHandDetector", "make_detector", "default_detector_kind",
     "mediapipe_available", "ultralytics_available", "cache_dir", "resolve_weight_file", "DETECTORS",
 ]
 
 
 def default_detector_kind(boxes: str | Path | None = None) -> str:
-    """'boxes' when a boxes file is given, else 'mediapipe' when installed, else ConfigError."""
+    """'boxes' when a boxes file is given, else 'body' (MediaPipe Pose + Hands) when MediaPipe is
+    installed, else ConfigError."""
     if boxes is not None:
         return "boxes"
     if mediapipe_available():
-        return "mediapipe"
+        return "body"
     from .mediapipe_hands import INSTALL_COMMAND  # noqa: PLC0415
 
     raise ConfigError("no hand detector available: pass --boxes boxes.json (see docs/json_schema.md), "
@@ -35,7 +37,9 @@ def default_detector_kind(boxes: str | Path | None = None) -> str:
 
 def make_detector(kind: str | None = None, *, boxes: str | Path | None = None, weights: str | Path | None = None,
                   device: str = "cpu", video: bool = False, is_right: bool = True):
-    """Build a detector by name: 'boxes', 'yolo', 'mediapipe', 'whole' (None picks a default)."""
+    """Build a detector by name (None picks a default): 'boxes' (a JSON file), 'body' (MediaPipe Hands
+    around MediaPipe Pose's wrists, and on the whole frame where there is no person), 'mediapipe'
+    (MediaPipe Hands on the whole frame only), 'yolo', 'whole' (the image is one hand crop)."""
     kind = kind or default_detector_kind(boxes)
     try:
         return _make(kind, boxes, weights, device, video, is_right)
@@ -52,6 +56,8 @@ def _make(kind, boxes, weights, device, video, is_right):
         return YoloHandDetector(weights, device=device)
     if kind == "mediapipe":
         return MediaPipeHandsDetector(static_image_mode=not video)
+    if kind == "body":
+        return BodyGuidedHandsDetector(video=video)
     if kind == "whole":
         return WholeImageDetector(is_right=is_right)
     raise ConfigError(f"unknown detector '{kind}'; choose one of {', '.join(DETECTORS)}", field="detector")

@@ -1,0 +1,73 @@
+"""Which detector finds the hands of real full-body footage: MediaPipe Hands on the whole frame
+(`--detector mediapipe`) against hands found around MediaPipe Pose's wrists (`--detector body`).
+
+    python benchmarks/footage_detectors.py [--footage ../shared/data/pose2sim-demo] [--frames 100]
+
+The footage has no hand labels, so a detection counts as "at a wrist" when its wrist keypoint
+lies within 60 px of a body wrist of MediaPipe Pose (run once per frame for both rows; in these
+1080x1920 frames hands are 40-80 px); "wrists with a hand" counts the body wrists in the frame
+that have a detection at them. Both detectors run in video mode, as `handvis predict` runs them
+on a video. Time is per frame, the whole-frame detector is the baseline.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+AT_WRIST_PX = 60.0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--footage", type=Path, default=HERE.parent.parent / "shared" / "data" / "pose2sim-demo")
+    ap.add_argument("--frames", type=int, default=100)
+    args = ap.parse_args()
+
+    from handvis.detectors import make_detector
+    from handvis.detectors.body_guided import BODY_WRIST
+    from handvis.video import read_frames
+
+    videos = sorted(args.footage.glob("cam*.mp4"))
+    if not videos:
+        raise SystemExit(f"{args.footage}: no cam*.mp4 videos")
+    rows = {"mediapipe (whole frame, baseline)": "mediapipe", "body (around Pose's wrists)": "body"}
+    totals = {name: np.zeros(5) for name in rows}  # detections, at a wrist, wrists, wrists with a hand, seconds
+    frames_seen = 0
+    for video in videos:
+        dets = {name: make_detector(kind, video=True) for name, kind in rows.items()}
+        body = dets["body (around Pose's wrists)"]
+        for _, frame in read_frames(video, max_frames=args.frames):
+            frames_seen += 1
+            found = {}
+            for name, det in dets.items():
+                t0 = time.perf_counter()
+                found[name] = det(frame)
+                totals[name][4] += time.perf_counter() - t0
+            wrists = body.body[[BODY_WRIST["left"], BODY_WRIST["right"]]]
+            wrists = wrists[np.isfinite(wrists).all(1)]
+            for name, hands in found.items():
+                at = [np.linalg.norm(wrists - h.keypoints[0], axis=1) if len(wrists) else np.full(0, np.inf)
+                      for h in hands]
+                totals[name][0] += len(hands)
+                totals[name][1] += sum(bool(len(d)) and d.min() < AT_WRIST_PX for d in at)
+                totals[name][2] += len(wrists)
+                totals[name][3] += sum(any(d[k] < AT_WRIST_PX for d in at) for k in range(len(wrists)))
+        for det in dets.values():
+            det.close()
+    print(f"{len(videos)} videos, {frames_seen} frames, load average {os.getloadavg()[0]:.1f}")
+    print(f"{'detector':>36}  {'detections':>10}  {'at a wrist':>10}  {'wrists with a hand':>20}  "
+          f"{'ms/frame':>9}  {'x baseline':>10}")
+    base = None
+    for name, (n, at, wr, hit, sec) in totals.items():
+        ms = 1000 * sec / max(frames_seen, 1)
+        base = base or ms
+        print(f"{name:>36}  {int(n):>10}  {int(at):>10}  {f'{int(hit)} / {int(wr)}':>20}  {ms:9.1f}  {ms / base:10.2f}")
+
+
+if __name__ == "__main__":
+    main()

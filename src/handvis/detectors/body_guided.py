@@ -1,0 +1,208 @@
+"""Hands found through the body: MediaPipe Pose's wrists say where a person's hands are, and
+MediaPipe Hands reads each hand in an upscaled crop around its wrist.
+
+Why: hands in full-body footage are small (40-80 px in a 1080x1920 frame), too small for
+MediaPipe's palm detector on the whole frame, which there finds feet and knees instead. On
+pose2sim-demo's four cameras (400 frames, ``benchmarks/footage_detectors.py``) the whole-frame
+detector has a hand at 181 of the 800 body wrists (242 of its 451 detections at a wrist), this
+one at 624 (680 of 765), for 2.7x the time per frame (128 against 48 ms on one core).
+
+Each frame:
+1. MediaPipe Pose (on a downscaled copy: its network sees 256 px anyway) -> 33 body landmarks;
+2. a square crop around each body wrist, sized by the forearm and the body's hand points,
+   upscaled and given to a MediaPipe Hands of its own (one per side; in video mode it tracks);
+3. MediaPipe Hands on the whole frame as well: where there is no person (close-up hands) it
+   finds the hands; where there is one, a whole-frame hand is kept only if it lies off that
+   person (another person's hand: MediaPipe Pose follows one person) or close to one of their
+   wrists (a hand large enough for the palm detector); the rest (feet, knees) are dropped;
+4. the same hand found twice is kept once (the higher score).
+
+``whole_frame="fallback"`` (what ``handvis capture`` uses) runs step 3 only on frames where the
+body gives no wrist crop, as capture rejects wrong hands later by multi-view geometry.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .base import Detection
+from .mediapipe_hands import INSTALL_HINT, _import_hands, detection_from_landmarks, quiet_native_logs, \
+    quiet_protobuf_deprecation
+
+__all__ = ["BodyGuidedHandsDetector", "wrist_crop", "crop_square", "dedupe_hands", "BODY_WRIST", "BODY_ELBOW",
+           "BODY_HAND_POINTS", "NUM_BODY"]
+
+BODY_WRIST = {"left": 15, "right": 16}      # MediaPipe Pose landmark indices (the person's sides)
+BODY_ELBOW = {"left": 13, "right": 14}
+BODY_HAND_POINTS = {"left": (17, 19, 21), "right": (18, 20, 22)}   # pinky, index, thumb
+NUM_BODY = 33
+WHOLE_FRAME_MODES = ("others", "fallback")
+
+
+def wrist_crop(body: np.ndarray, side: str, shape: tuple[int, int], min_side: float) -> np.ndarray | None:
+    """Square crop (4,) xyxy around one body wrist (body (33, 2) px), sized by the forearm and
+    the hand points; None when that wrist is missing or the crop misses the frame (shape (H, W))."""
+    wrist = body[BODY_WRIST[side]]
+    if not np.all(np.isfinite(wrist)):
+        return None
+    hand_pts = body[list(BODY_HAND_POINTS[side])]
+    tip = np.nanmean(hand_pts, axis=0) if np.isfinite(hand_pts).any() else np.full(2, np.nan)
+    forearm = float(np.linalg.norm(wrist - body[BODY_ELBOW[side]]))
+    reach = float(np.linalg.norm(tip - wrist)) if np.all(np.isfinite(tip)) else 0.0
+    # a hand is about 0.7 forearm long; MediaPipe's hand points sit near the knuckles
+    size = max(0.7 * forearm if np.isfinite(forearm) else 0.0, 2.2 * reach, min_side / 3.0)
+    # centre on the palm (between the wrist and the hand points); generous margins because the
+    # body's wrist lags fast hands and motion blur makes them look bigger
+    centre = (wrist + tip) / 2.0 if np.all(np.isfinite(tip)) else wrist
+    half = 1.6 * size
+    h, w = shape
+    x0, y0, x1, y1 = centre[0] - half, centre[1] - half, centre[0] + half, centre[1] + half
+    if x1 <= 0 or y1 <= 0 or x0 >= w or y0 >= h:
+        return None
+    return np.array([x0, y0, x1, y1])
+
+
+def crop_square(image: np.ndarray, box: np.ndarray, size: int) -> tuple[np.ndarray, float, np.ndarray]:
+    """Square crop of ``box`` (padded with black outside the frame) resized to ``size``.
+    Returns (crop, scale in crop px per image px, top-left corner in the image)."""
+    import cv2
+
+    x0, y0 = int(np.floor(box[0])), int(np.floor(box[1]))
+    side = int(np.ceil(max(box[2] - box[0], box[3] - box[1])))
+    h, w = image.shape[:2]
+    out = np.zeros((side, side, 3), np.uint8)
+    sx0, sy0, sx1, sy1 = max(0, x0), max(0, y0), min(w, x0 + side), min(h, y0 + side)
+    if sx1 > sx0 and sy1 > sy0:
+        out[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = image[sy0:sy1, sx0:sx1]
+    scale = size / side
+    interp = cv2.INTER_LINEAR if scale > 1 else cv2.INTER_AREA
+    return cv2.resize(out, (size, size), interpolation=interp), scale, np.array([x0, y0], float)
+
+
+def dedupe_hands(cands: list[tuple[np.ndarray, float, bool]], most: int | None = None
+                 ) -> list[tuple[np.ndarray, float, bool]]:
+    """(keypoints (21, 2), score, looks_right) candidates, best first, without those whose
+    keypoints lie on a higher-scored one (the same hand found twice); at most ``most``."""
+    cands = sorted(cands, key=lambda c: -c[1])
+    keep: list[tuple[np.ndarray, float, bool]] = []
+    for kp, score, right in cands:
+        size = float(np.ptp(kp, axis=0).max()) + 1.0
+        if all(np.median(np.linalg.norm(kp - k2, axis=1)) > 0.25 * size for k2, _, _ in keep):
+            keep.append((kp, score, right))
+    return keep[:most]
+
+
+class _Hands:
+    """One MediaPipe Hands -> [(keypoints (21, 2) px, score, looks_right)] for an image."""
+
+    def __init__(self, hands_module, *, video: bool, max_hands: int, min_detection: float, min_tracking: float):
+        self._hands = hands_module.Hands(static_image_mode=not video, max_num_hands=max_hands, model_complexity=1,
+                                         min_detection_confidence=min_detection,
+                                         min_tracking_confidence=min_tracking)
+
+    def __call__(self, image_rgb: np.ndarray) -> list[tuple[np.ndarray, float, bool]]:
+        h, w = image_rgb.shape[:2]
+        res = self._hands.process(np.ascontiguousarray(image_rgb))
+        out = []
+        for lms, hd in zip(res.multi_hand_landmarks or [], res.multi_handedness or []):
+            kp = np.array([[p.x * w, p.y * h] for p in lms.landmark], float)
+            cat = hd.classification[0]
+            det = detection_from_landmarks(kp, cat.label, float(cat.score))  # the detectors' side convention
+            out.append((kp, det.score, det.is_right))
+        return out
+
+    def close(self) -> None:
+        self._hands.close()
+
+
+class BodyGuidedHandsDetector:
+    """``detector(image_rgb) -> [Detection]``: hands found around MediaPipe Pose's wrists (module doc).
+
+    Args:
+        video: consecutive frames of one video (Pose and Hands track between frames).
+        whole_frame: "others" (default) also keeps whole-frame hands off the person or near
+            their wrists; "fallback" runs the whole frame only when the body gives no wrist crop.
+        max_hands: most hands per image.
+        min_detection, min_tracking: MediaPipe Hands' thresholds (low: a missed hand is lost).
+        crop_size: side of the upscaled wrist crops; min_crop: smallest crop side in frame px.
+        pose_scale: the frame is downscaled by this factor for MediaPipe Pose.
+
+    After each call, ``body`` (33, 2) px (NaN where no person) and ``body_vis`` (33,) hold the
+    frame's body landmarks and their visibility.
+    """
+
+    def __init__(self, *, video: bool = False, whole_frame: str = "others", max_hands: int = 4,
+                 min_detection: float = 0.2, min_tracking: float = 0.3, crop_size: int = 256,
+                 min_crop: float = 96.0, pose_scale: float = 0.5):
+        if whole_frame not in WHOLE_FRAME_MODES:
+            raise ValueError(f"whole_frame must be one of {WHOLE_FRAME_MODES}, got {whole_frame!r}")
+        try:
+            hands = _import_hands()
+            import mediapipe as mp  # noqa: PLC0415 (optional dependency)
+        except ImportError as exc:
+            raise ImportError(f"{INSTALL_HINT} ({exc})") from None
+        self.whole_frame, self.max_hands = whole_frame, int(max_hands)
+        self.crop_size, self.min_crop, self.pose_scale = int(crop_size), float(min_crop), float(pose_scale)
+        opts = dict(video=video, min_detection=min_detection, min_tracking=min_tracking)
+        with quiet_native_logs(), quiet_protobuf_deprecation():
+            self._pose = mp.solutions.pose.Pose(static_image_mode=not video, model_complexity=1,
+                                                enable_segmentation=False)
+            # one Hands per body side: in video mode its crop follows that wrist and it tracks the hand
+            self._sides = {side: _Hands(hands, max_hands=1, **opts) for side in ("left", "right")}
+            self._whole = _Hands(hands, max_hands=max(2, self.max_hands), **opts)
+        self.body = np.full((NUM_BODY, 2), np.nan)
+        self.body_vis = np.zeros(NUM_BODY)
+
+    def hands(self, image_rgb: np.ndarray) -> list[tuple[np.ndarray, float, bool]]:
+        """(keypoints (21, 2) px, score, looks_right) of every hand in the frame, best first."""
+        import cv2
+
+        h, w = image_rgb.shape[:2]
+        small = image_rgb if self.pose_scale == 1 else cv2.resize(
+            image_rgb, None, fx=self.pose_scale, fy=self.pose_scale, interpolation=cv2.INTER_AREA)
+        with quiet_native_logs(), quiet_protobuf_deprecation():
+            res = self._pose.process(np.ascontiguousarray(small))
+            self.body = np.full((NUM_BODY, 2), np.nan)
+            self.body_vis = np.zeros(NUM_BODY)
+            if res.pose_landmarks is not None:
+                lm = res.pose_landmarks.landmark
+                self.body = np.array([[p.x * w, p.y * h] for p in lm], float)
+                self.body_vis = np.array([p.visibility for p in lm], float)
+            found: list[tuple[np.ndarray, float, bool]] = []
+            cropped = False
+            for side, det in self._sides.items():
+                box = wrist_crop(self.body, side, (h, w), self.min_crop)
+                if box is None:
+                    continue
+                cropped = True
+                crop, scale, corner = crop_square(image_rgb, box, self.crop_size)
+                found += [(kp / scale + corner, score, right) for kp, score, right in det(crop)]
+            if not cropped or self.whole_frame == "others":
+                found += [c for c in self._whole(image_rgb) if not cropped or self._off_person_or_at_wrist(c[0])]
+        return dedupe_hands(found, self.max_hands)
+
+    def _off_person_or_at_wrist(self, kp: np.ndarray) -> bool:
+        """A whole-frame hand to keep next to the wrist crops: off the person's body box, or
+        within a hand's length of one of their wrists."""
+        body = self.body[np.isfinite(self.body).all(1)]
+        centre = kp.mean(0)
+        lo, hi = body.min(0), body.max(0)
+        pad = 0.05 * float((hi - lo).max())
+        if np.any(centre < lo - pad) or np.any(centre > hi + pad):
+            return True
+        wrists = self.body[[BODY_WRIST["left"], BODY_WRIST["right"]]]
+        wrists = wrists[np.isfinite(wrists).all(1)]
+        reach = max(float(np.ptp(kp, axis=0).max()), 1.0)
+        return bool(len(wrists)) and float(np.linalg.norm(wrists - kp[0], axis=1).min()) < reach
+
+    def __call__(self, image_rgb: np.ndarray, name: str | None = None) -> list[Detection]:
+        out = []
+        for kp, score, right in self.hands(image_rgb):
+            det = detection_from_landmarks(kp, "Left" if right else "Right", score)  # MediaPipe's label back
+            det.extra["source"] = "mediapipe_body"
+            out.append(det)
+        return out
+
+    def close(self) -> None:
+        self._pose.close()
+        for det in (*self._sides.values(), self._whole):
+            det.close()
