@@ -8,6 +8,10 @@ lies within 60 px of a body wrist of MediaPipe Pose (run once per frame for both
 1080x1920 frames hands are 40-80 px); "wrists with a hand" counts the body wrists in the frame
 that have a detection at them. Both detectors run in video mode, as `handvis predict` runs them
 on a video. Time is per frame, the whole-frame detector is the baseline.
+
+A second table runs both on the close-up photos of ``real-hands`` (Panoptic and FreiHAND, each
+at its size and at 2x; static mode): the body-guided detector must not lose the hands that the
+whole-frame one finds where MediaPipe Pose finds no person, or a wrong one.
 """
 from __future__ import annotations
 
@@ -26,6 +30,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--footage", type=Path, default=HERE.parent.parent / "shared" / "data" / "pose2sim-demo")
     ap.add_argument("--frames", type=int, default=100)
+    ap.add_argument("--photos", type=Path, default=HERE.parent.parent / "shared" / "data" / "real-hands" / "images")
     args = ap.parse_args()
 
     from handvis.detectors import make_detector
@@ -67,6 +72,34 @@ def main() -> None:
         ms = 1000 * sec / max(frames_seen, 1)
         base = base or ms
         print(f"{name:>36}  {int(n):>10}  {int(at):>10}  {f'{int(hit)} / {int(wr)}':>20}  {ms:9.1f}  {ms / base:10.2f}")
+    photos(args.photos, rows)
+
+
+def photos(folder: Path, rows: dict[str, str]) -> None:
+    import cv2
+
+    from handvis.detectors import make_detector
+
+    files = [f for sub in ("panoptic", "freihand") for f in sorted((folder / sub).glob("*.jpg"))]
+    if not files:
+        print(f"{folder}: no panoptic/ or freihand/ photos; second table skipped")
+        return
+    dets = {name: make_detector(kind) for name, kind in rows.items()}
+    counts = {name: [0, 0] for name in rows}   # images with a hand, hands
+    n = 0
+    for f in files:
+        image = cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB)
+        for scale in (1, 2):
+            x = image if scale == 1 else cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC)
+            n += 1
+            for name, det in dets.items():
+                k = len(det(x))
+                counts[name][0] += k > 0
+                counts[name][1] += k
+    print(f"\nclose-up photos ({len(files)} images at 1x and 2x)")
+    print(f"{'detector':>36}  {'images with a hand':>18}  {'hands':>6}")
+    for name, (with_hand, hands) in counts.items():
+        print(f"{name:>36}  {f'{with_hand} / {n}':>18}  {hands:>6}")
 
 
 if __name__ == "__main__":

@@ -5,7 +5,8 @@ Why: hands in full-body footage are small (40-80 px in a 1080x1920 frame), too s
 MediaPipe's palm detector on the whole frame, which there finds feet and knees instead. On
 pose2sim-demo's four cameras (400 frames, ``benchmarks/footage_detectors.py``) the whole-frame
 detector has a hand at 181 of the 800 body wrists (242 of its 451 detections at a wrist), this
-one at 624 (680 of 765), for 2.7x the time per frame (128 against 48 ms on one core).
+one at 624 (680 of 765), for 2.7x the time per frame (128 against 48 ms on one core); on the
+24 close-up photos of ``real-hands`` (12 at 1x and 2x) it finds a hand in 23 against 22.
 
 Each frame:
 1. MediaPipe Pose (on a downscaled copy: its network sees 256 px anyway) -> 33 body landmarks;
