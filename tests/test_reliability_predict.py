@@ -159,3 +159,20 @@ def test_a_video_over_the_pixel_limit_is_refused_before_decoding(tmp_path, model
     assert cli.run(args) == 1
     err = capsys.readouterr().err
     assert "v.avi" in err and "64x48" in err and not (tmp_path / "out" / "v.jsonl").exists()
+
+
+def test_dotted_file_names_keep_their_whole_stem(tmp_path, model_dir):
+    """``clip.flv_000040_l.jpg`` and ``..._r.jpg`` (Panoptic's names) each get their own outputs."""
+    src = tmp_path / "src"
+    entries = {}
+    for i, name in enumerate(["ex2_2.flv_000040_l.jpg", "ex2_2.flv_000040_r.jpg"]):
+        img, boxes, sides = scene(i, n_hands=1 + i)
+        write(src / name, img)
+        entries[name] = entry(boxes, sides)
+    out = tmp_path / "out"
+    cli, args = _predict_args([src], out, model=model_dir, boxes=boxes_json(tmp_path, entries))
+    assert cli.run(args) == 0
+    records = {p.name: json.loads(p.read_text()) for p in out.glob("*.json")}
+    assert sorted(records) == ["ex2_2.flv_000040_l.json", "ex2_2.flv_000040_r.json"]
+    assert [len(records[n]["hands"]) for n in sorted(records)] == [1, 2]
+    assert sorted(p.name for p in out.glob("*.png")) == ["ex2_2.flv_000040_l.png", "ex2_2.flv_000040_r.png"]

@@ -130,6 +130,12 @@ def _unique(paths: list[Path]) -> list[Path]:
     return out
 
 
+def with_ext(name: Path, ext: str) -> Path:
+    """``name`` + ``ext``: an output base name keeps every dot of its input's stem
+    (``ex2_2.flv_000040_l`` -> ``ex2_2.flv_000040_l.png``, where ``with_suffix`` would cut it to ``ex2_2.png``)."""
+    return name.parent / f"{name.name}{ext}"
+
+
 def output_names(paths: list[Path]) -> dict[Path, Path]:
     """Input path -> output base name (relative to --out, no suffix); every input gets its own.
 
@@ -277,7 +283,7 @@ def run(args: argparse.Namespace) -> int:
         if name.name != v.stem:
             raise ConfigError(f"videos {v} and another with the stem '{v.stem}' in the same folder would write "
                               "the same outputs; rename one of them", field="PATH")
-    planned = [out / name.with_suffix(ext) for name in image_names.values() for ext in (".png", ".json")]
+    planned = [out / with_ext(name, ext) for name in image_names.values() for ext in (".png", ".json")]
     planned += [out / name.parent / f"{name.name}{ext}" for name in video_names.values()
                 for ext in (".jsonl", ".mp4")]
     planned += [out / name.parent / f".{name.name}.partial.mp4" for name in video_names.values()]
@@ -317,8 +323,8 @@ def run(args: argparse.Namespace) -> int:
         for path, img, hands in zip(names, batch, results):
             base = out / image_names[path]
             try:
-                write_image(base.with_suffix(".png"), draw_hands(img, hands, threshold=args.threshold))
-                write_json(base.with_suffix(".json"),
+                write_image(with_ext(base, ".png"), draw_hands(img, hands, threshold=args.threshold))
+                write_json(with_ext(base, ".json"),
                            image_record(path.name, img, hands, model=str(args.model), threshold=args.threshold))
                 if args.save_crops and hands:
                     crops, _ = crop_hands(img, np.stack([h.box for h in hands]),
@@ -335,7 +341,7 @@ def run(args: argparse.Namespace) -> int:
             totals["hands"] += len(hands)
             totals["empty"] += not hands
             found = f"{len(hands)} hand{'s' if len(hands) != 1 else ''}" if hands else "no hands found"
-            _say(f"{path}: {found} -> {base.with_suffix('.png')}, {base.with_suffix('.json')}")
+            _say(f"{path}: {found} -> {with_ext(base, '.png')}, {with_ext(base, '.json')}")
     for path in videos:
         try:
             info = video_info(path)
