@@ -211,7 +211,8 @@ class Footage:
     """A calibrated recording: videos[v] is seen by camera rig[v]; frame k of the capture is frame
     k + offsets[v] of video v; ``frames`` common frames are used."""
 
-    def __init__(self, folder: Path, calibration: Path | None, offsets: str | None, frames: int | None):
+    def __init__(self, folder: Path, calibration: Path | None, offsets: str | None, frames: int | None,
+                 detector: str = "pose-crops"):
         from handvis.capture.run import match_cameras
         from handvis.capture.sync import parse_offsets
         from handvis.errors import HandvisError
@@ -250,8 +251,10 @@ class Footage:
         self.frames = common if frames is None else min(frames, common)
         if self.frames <= 0:
             raise SystemExit(f"the offsets {self.offsets.tolist()} leave no common frame (lengths {lengths})")
-        # Names cached detections: the recording, its offsets and the frames used.
-        self.key = f"{folder.name}_{'-'.join(map(str, self.offsets))}_{self.frames}"
+        # Names cached detections: the recording, its offsets, the frames used and the detector.
+        self.detector = detector
+        self.key = f"{folder.name}_{'-'.join(map(str, self.offsets))}_{self.frames}" + \
+            ("" if detector == "pose-crops" else f"_{detector}")
 
     def read(self, v: int):
         """The capture's frames of video v, one RGB array at a time (a long recording never sits
@@ -311,6 +314,11 @@ def detect_all(footage: Footage, cache: Path) -> dict:
     if f.is_file():
         d = np.load(f)
         return {k: d[k] for k in d.files}
+    if footage.detector == "body":
+        out = _detect_body(footage)
+        cache.mkdir(parents=True, exist_ok=True)
+        np.savez(f, **out)
+        return out
     import mediapipe as mp
 
     from handvis.detectors.mediapipe_hands import detection_from_landmarks
@@ -360,6 +368,28 @@ def detect_all(footage: Footage, cache: Path) -> dict:
               file=sys.stderr)
     cache.mkdir(parents=True, exist_ok=True)
     np.savez(f, kp=kp, box=box, right=right)
+    return {"kp": kp, "box": box, "right": right}
+
+
+def _detect_body(footage: Footage) -> dict:
+    """detect_all's arrays from the package's own detector as ``handvis capture`` runs it
+    (``BodyGuidedHandsDetector`` in video mode: MediaPipe Hands tracks each hand in its wrist crop).
+    Slots are in score order, not by body side (the association does not use them)."""
+    from handvis.detectors.body_guided import BodyGuidedHandsDetector
+    from handvis.detectors.mediapipe_hands import detection_from_landmarks
+
+    V, F = len(footage.videos), footage.frames
+    kp, box = np.full((V, F, 2, 21, 2), np.nan), np.full((V, F, 2, 4), np.nan)
+    right = np.zeros((V, F, 2), bool)
+    for v in range(V):
+        det = BodyGuidedHandsDetector(video=True, whole_frame="fallback", max_hands=2)
+        for i, img in enumerate(footage.read(v)):
+            for k, (pts, score, looks_right) in enumerate(det.hands(img)):
+                d = detection_from_landmarks(pts, "Left" if looks_right else "Right", score)
+                kp[v, i, k], box[v, i, k], right[v, i, k] = pts, d.box, d.is_right
+        det.close()
+        print(f"  detected {footage.videos[v].name}: {np.isfinite(box[v, :, :, 0]).sum()} hands in {F} frames",
+              file=sys.stderr)
     return {"kp": kp, "box": box, "right": right}
 
 
@@ -556,6 +586,10 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, help="frames of the footage (default: all common frames after the offsets)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--skip-footage", action="store_true")
+    ap.add_argument("--detector", choices=("pose-crops", "body"), default="pose-crops",
+                    help="footage hands: 'pose-crops' (the figures of the model card: MediaPipe Hands in static "
+                         "mode in each Pose wrist crop) or 'body' (the package's detector as `handvis capture` runs it, "
+                         "tracking each hand; finds about twice the hands)")
     ap.add_argument("--per-hand", action="store_true", help="also print the first model's labelled hands one by one")
     ap.add_argument("--prior-from", type=Path, help="a HInt-layout folder (e.g. `handvis synth` renders): add a row "
                                                     "scoring each joint by its visible rate there")
@@ -569,7 +603,8 @@ def main(argv=None) -> int:
         if not path.exists():
             print(f"real data not found: {path} (pass --shared, --labelled or --footage)", file=sys.stderr)
             return 2
-    footage = None if args.skip_footage else Footage(footage_dir, args.calibration, args.offsets, args.frames)
+    footage = None if args.skip_footage else Footage(footage_dir, args.calibration, args.offsets, args.frames,
+                                                     args.detector)
     t0 = time.time()
     scorers = load_scorers([m for m in args.models.split(",") if m])
     if args.prior_from is not None:
