@@ -2,6 +2,7 @@
 side labels injected), its filters and files, and a few frames of the real pose2sim-demo clip."""
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -342,3 +343,35 @@ def test_close_up_hands_are_found_without_a_body(tmp_path):
     assert (d.num_candidates >= 1).sum() >= 3
     found = d.hand_score > 0
     assert (d.hands[found] >= 0).all() and (d.hands[found] <= 448).all()  # in frame pixels
+
+
+def _displaced_where(dets, informative: bool, seed: int = 11):
+    """The detections with 40 % of their joints moved 10 px (inside RANSAC's 15 px), and the
+    visibility low on the moved joints (informative) or on the others (misleading)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for d in dets:
+        moved = (rng.random(d.hand_vis.shape) < 0.4) & (d.hand_score[..., None] > 0)
+        angle = rng.uniform(0, 2 * np.pi, moved.shape)
+        shift = 10.0 * np.stack([np.cos(angle), np.sin(angle)], -1) * moved[..., None]
+        low = moved if informative else ~moved
+        vis = np.where(d.hand_score[..., None] > 0, np.where(low, 0.05, 1.0), 0.0)
+        out.append(dataclasses.replace(d, hands=d.hands + shift, hand_vis=vis))
+    return out
+
+
+def test_capture_weights_auto_keeps_the_weighting_this_recording_prefers(world):
+    rig, body, hands = world
+    dets, _ = detections(rig, body, hands, seed=9, false=0.0, miss=0.0, noise=0.5)
+    chosen = {}
+    for informative in (True, False):
+        d = _displaced_where(dets, informative)
+        res = reconstruct(d, rig, offsets=[0, 0, 0, 0], weights="auto", log=lambda *_: None)
+        compared = res.figures["weights_compared"]
+        assert res.figures["weights"] == min(compared, key=compared.get)
+        assert res.figures["leave_one_out_median_px"] == pytest.approx(min(compared.values()))
+        chosen[informative] = res.figures["weights"]
+        assert np.nanmax(res.visibility) == 1.0 and np.nanmin(res.visibility) == 0.05  # the model's, either way
+    assert chosen == {True: "visibility", False: "uniform"}
+    with pytest.raises(ConfigError, match="weights"):
+        reconstruct(dets, rig, offsets=[0, 0, 0, 0], weights="median")

@@ -77,6 +77,10 @@ def summary_table(result) -> str:
             ("left / right hand output", f"{100 * fig['left_fraction']:.0f} % / {100 * fig['right_fraction']:.0f} %"),
             (f"wrist to body-pose wrist, median ({u})", f"{fig['wrist_to_body_median']:.1f}"),
             ("sides set by the body's wrists", f"{100 * fig['sides_from_body']:.0f} %")]
+    if "weights" in fig:
+        compared = fig.get("weights_compared")
+        rows.append(("weights", fig["weights"] + ("" if not compared else " (leave-one-view-out median: " + ", ".join(
+            f"{k} {v:.1f} px" for k, v in compared.items()) + ")")))
     if result.timings:
         rows.append(("time (s)", ", ".join(f"{k} {v:.1f}" for k, v in result.timings.items())))
     w = max(len(r[0]) for r in rows)

@@ -24,6 +24,8 @@ from .detect import ViewDetections, detect_view
 from .filters import smooth
 from .sync import SyncResult, apply_offsets, estimate_offsets, estimate_offsets_hands
 
+CAPTURE_WEIGHTS = ("auto", "visibility", "uniform")  # reconstruct(weights=...)
+
 __all__ = ["CaptureResult", "run_capture", "match_cameras"]
 
 
@@ -88,8 +90,11 @@ def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRi
                 cutoff_hz: float = 8.0, ransac_px: float = 15.0, pair_px: float = 20.0, add_px: float = 25.0,
                 max_frames: int | None = None, progress: bool = True, pipeline: Any = None,
                 write: bool = True, overlays: bool = True, plot: bool = True, overlay_scale: float = 0.5,
-                units: str | None = None, workers: int | None = None, log=print) -> CaptureResult:
+                units: str | None = None, workers: int | None = None, weights: str = "auto",
+                log=print) -> CaptureResult:
     """3D hands from synchronised videos. ``offsets`` None = estimate them (see :mod:`.sync`).
+    ``weights``: see :func:`reconstruct` ("auto": visibility or uniform, whichever this
+    recording's leave-one-view-out median prefers).
 
     workers: processes detecting views in parallel (default: 2 where there are >= 2 CPUs; each
     view is independent until synchronisation). A given ``pipeline`` runs in this process.
@@ -118,7 +123,7 @@ def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRi
     timings["detection"] = time.perf_counter() - t0
     rig = _fit_to_videos(rig, dets, log)  # the overlays below need the same cameras as reconstruct
     result = reconstruct(dets, rig, offsets=offsets, max_offset=max_offset, filter=filter, cutoff_hz=cutoff_hz,
-                         ransac_px=ransac_px, pair_px=pair_px, add_px=add_px, units=units, log=log)
+                         ransac_px=ransac_px, pair_px=pair_px, add_px=add_px, units=units, weights=weights, log=log)
     result.timings = {**timings, **result.timings}
     if write and out is not None:
         from . import outputs
@@ -234,11 +239,33 @@ def _refine_unclear(dets, rig, sync: SyncResult, off: np.ndarray, *, radius: int
 
 def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequence[int] | None = None,
                 max_offset: int = 10, filter: str = "butterworth", cutoff_hz: float = 8.0, ransac_px: float = 15.0,
-                pair_px: float = 20.0, add_px: float = 25.0, units: str | None = None, log=print) -> CaptureResult:
+                pair_px: float = 20.0, add_px: float = 25.0, units: str | None = None, weights: str = "visibility",
+                log=print) -> CaptureResult:
     """Everything after detection: sync, body, association, robust triangulation, filter, figures.
 
-    dets: one :class:`ViewDetections` per camera of ``rig`` (same order)."""
+    dets: one :class:`ViewDetections` per camera of ``rig`` (same order). weights: what weights
+    each view's joint in association and triangulation: "visibility" (the model's, the paper's
+    weighting), "uniform" (every detected joint alike), or "auto": both, keeping the one with the
+    lower leave-one-view-out median on this recording (on pose2sim-demo uniform: 12.5 against
+    13.2 px). The output ``visibility`` is the model's either way."""
     from handvis.triangulation.cameras import triangulate_ransac  # takes the rig (undistorts)
+
+    if weights not in CAPTURE_WEIGHTS:
+        raise ConfigError(f"weights must be one of {', '.join(CAPTURE_WEIGHTS)}, got {weights!r}", field="--weights")
+    if weights == "auto":
+        opts = dict(max_offset=max_offset, filter=filter, cutoff_hz=cutoff_hz, ransac_px=ransac_px, pair_px=pair_px,
+                    add_px=add_px, units=units)
+        by_vis = reconstruct(dets, rig, offsets=offsets, weights="visibility", log=log, **opts)
+        uniform = reconstruct(dets, rig, offsets=by_vis.offsets, weights="uniform", log=lambda *_: None, **opts)
+        key = "leave_one_out_median_px"
+        a, b = by_vis.figures[key], uniform.figures[key]
+        best = uniform if (np.isfinite(b) and not a <= b) else by_vis
+        log(f"weights: {best.figures['weights']} (leave-one-view-out median {a:.2f} px weighted by visibility, "
+            f"{b:.2f} px uniform)")
+        best.figures["weights_compared"] = {"visibility": a, "uniform": b}
+        best.sync = by_vis.sync
+        best.timings = {k: by_vis.timings.get(k, 0.0) + uniform.timings.get(k, 0.0) for k in by_vis.timings}
+        return best
 
     timings: dict[str, float] = {}
     V = len(dets)
@@ -285,8 +312,8 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
         looks_right, _ = apply_offsets([d.hand_looks_right for d in dets], off)
         body = triangulate_body(body2d, body_vis, P)
         body_wrists = np.stack([body.wrist(s) for s in SIDES], axis=1)             # (F, 2, 3)
-        assoc = associate(cands_u, cand_vis, looks_right, P, body_wrists=body_wrists, scale=body.forearm,
-                          pair_px=pair_px, add_px=add_px)
+        assoc = associate(cands_u, cand_vis if weights == "visibility" else np.ones_like(cand_vis), looks_right,
+                          P, body_wrists=body_wrists, scale=body.forearm, pair_px=pair_px, add_px=add_px)
         return F, body, body_wrists, cands_u, cand_vis, assoc
 
     t0 = time.perf_counter()
@@ -300,7 +327,7 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
     mk = np.maximum(m, 0)
     pts2d = np.where((m >= 0)[..., None, None], cands[f_idx, v_idx, mk], np.nan)   # (F, H, V, 21, 2)
     vis = np.where((m >= 0)[..., None], cand_vis[f_idx, v_idx, mk], np.nan)       # (F, H, V, 21)
-    prior = np.where(np.isfinite(vis), np.clip(vis, 0.05, 1.0), 0.0)
+    prior = np.where(np.isfinite(vis), np.clip(vis, 0.05, 1.0) if weights == "visibility" else 1.0, 0.0)
     res, inliers = triangulate_ransac(pts2d, rig, prior, threshold_px=ransac_px, min_views=2)
     valid = res.valid
     views_used = inliers & valid[:, :, None, :]
@@ -335,7 +362,7 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
         "wrist_to_body_median": float(np.nanmedian(wrist_d)) if np.isfinite(wrist_d).any() else float("nan"),
         "units": units, "joints_output": int(valid.sum()),
         "views_per_joint": float(used.sum(1)[valid].mean()) if valid.any() else float("nan"),
-        "sides_from_body": float((assoc.how == 1).mean()),
+        "sides_from_body": float((assoc.how == 1).mean()), "weights": weights,
     }
     timings["metrics"] = time.perf_counter() - t0
     result = CaptureResult(points_3d=points_3d, valid=valid, views_used=used, points_2d=points_2d,

@@ -37,6 +37,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cutoff", type=float, default=8.0, help="filter cut-off in Hz (default 8)")
     parser.add_argument("--ransac-px", type=float, default=15.0,
                         help="inlier threshold of the robust triangulation in px (default 15)")
+    parser.add_argument("--weights", choices=("auto", "visibility", "uniform"), default="auto",
+                        help="how views' joints are weighted in association and triangulation: 'visibility' (the "
+                             "model's, as in the paper), 'uniform', or 'auto' (default): both, keeping the one with the "
+                             "lower leave-one-view-out median on this recording")
     parser.add_argument("--units", help="units of the calibration for the TRC file (default: guessed, mm or m)")
     parser.add_argument("--no-overlays", action="store_true", help="skip the overlay videos")
     parser.add_argument("--overlay-scale", type=float, default=0.5, help="size of the overlay videos (default 0.5)")
@@ -63,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
                          filter=args.filter, cutoff_hz=args.cutoff, ransac_px=args.ransac_px,
                          max_frames=args.max_frames, progress=not args.quiet, overlays=not args.no_overlays,
                          plot=not args.no_plot, overlay_scale=args.overlay_scale, units=args.units,
-                         workers=args.workers)
+                         workers=args.workers, weights=args.weights)
     print(summary_table(result))
     print(f"wrote {out}/hands3d.npz, hands3d.trc, summary.md/json"
           + ("" if args.no_plot else ", errors.png")
