@@ -89,3 +89,10 @@ def test_a_close_up_hand_without_a_person_is_found_on_the_whole_image():
     hands = det(image)
     assert not np.isfinite(det.body).any() and len(hands) >= 1
     assert (hands[0].keypoints >= 0).all() and (hands[0].keypoints <= 448).all()
+
+
+@needs_mediapipe
+def test_tiny_and_empty_images_give_no_hands_not_an_error():
+    det = BodyGuidedHandsDetector()
+    for shape in [(1, 1, 3), (2, 3, 3), (64, 2000, 3)]:
+        assert det(np.zeros(shape, np.uint8)) == []

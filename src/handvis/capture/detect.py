@@ -100,7 +100,7 @@ def _settings(crop_size: int = 256, min_crop: float = 96.0, pose_scale: float = 
               min_detection: float = 0.2, min_tracking: float = 0.3) -> dict:
     """What the cached detections depend on (besides the video)."""
     return {"crop": crop_size, "min_crop": min_crop, "pose_scale": pose_scale, "max_frames": max_frames,
-            "min_detection": min_detection, "min_tracking": min_tracking, "version": 3}
+            "min_detection": min_detection, "min_tracking": min_tracking, "version": 4}
 
 
 def load_cached(video: str | Path, cache_dir: str | Path, max_frames: int | None = None) -> "ViewDetections | None":

@@ -158,7 +158,8 @@ class BodyGuidedHandsDetector:
         import cv2
 
         h, w = image_rgb.shape[:2]
-        small = image_rgb if self.pose_scale == 1 else cv2.resize(
+        # Pose's network reads 256 px anyway: downscale large frames only (a tiny one would vanish)
+        small = image_rgb if self.pose_scale == 1 or min(h, w) * self.pose_scale < 256 else cv2.resize(
             image_rgb, None, fx=self.pose_scale, fy=self.pose_scale, interpolation=cv2.INTER_AREA)
         with quiet_native_logs(), quiet_protobuf_deprecation():
             res = self._pose.process(np.ascontiguousarray(small))
