@@ -376,7 +376,6 @@ def _detect_body(footage: Footage) -> dict:
     (``BodyGuidedHandsDetector`` in video mode: MediaPipe Hands tracks each hand in its wrist crop).
     Slots are in score order, not by body side (the association does not use them)."""
     from handvis.detectors.body_guided import BodyGuidedHandsDetector
-    from handvis.detectors.mediapipe_hands import detection_from_landmarks
 
     V, F = len(footage.videos), footage.frames
     kp, box = np.full((V, F, 2, 21, 2), np.nan), np.full((V, F, 2, 4), np.nan)
@@ -384,9 +383,8 @@ def _detect_body(footage: Footage) -> dict:
     for v in range(V):
         det = BodyGuidedHandsDetector(video=True, whole_frame="fallback", max_hands=2)
         for i, img in enumerate(footage.read(v)):
-            for k, (pts, score, looks_right) in enumerate(det.hands(img)):
-                d = detection_from_landmarks(pts, "Left" if looks_right else "Right", score)
-                kp[v, i, k], box[v, i, k], right[v, i, k] = pts, d.box, d.is_right
+            for k, d in enumerate(det(img)):
+                kp[v, i, k], box[v, i, k], right[v, i, k] = d.keypoints, d.box, d.is_right
         det.close()
         print(f"  detected {footage.videos[v].name}: {np.isfinite(box[v, :, :, 0]).sum()} hands in {F} frames",
               file=sys.stderr)

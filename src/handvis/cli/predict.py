@@ -284,8 +284,7 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"videos {v} and another with the stem '{v.stem}' in the same folder would write "
                               "the same outputs; rename one of them", field="PATH")
     planned = [out / with_ext(name, ext) for name in image_names.values() for ext in (".png", ".json")]
-    planned += [out / name.parent / f"{name.name}{ext}" for name in video_names.values()
-                for ext in (".jsonl", ".mp4")]
+    planned += [out / with_ext(name, ext) for name in video_names.values() for ext in (".jsonl", ".mp4")]
     planned += [out / name.parent / f".{name.name}.partial.mp4" for name in video_names.values()]
     check_no_input_overwritten(images + videos, planned)
     crop_dirs = {(out / f"{n.as_posix()}_crops").resolve() for n in image_names.values()}

@@ -34,6 +34,12 @@ SHIPPED = {"lite": _ASSETS / "lite", "synth": _ASSETS / "synth"}
 DEFAULT_MODEL = "lite"
 
 
+def _check_crops(crops: torch.Tensor) -> None:
+    if crops.ndim != 4 or crops.shape[1] != 3:
+        raise ShapeError(f"the network needs crops (B, 3, H, W) in 0..255 (handvis.crop.to_tensor), got "
+                         f"{tuple(crops.shape)}")
+
+
 class VisibilityNet(nn.Module):
     def __init__(self, backbone: nn.Module, head: nn.Module, config: ModelConfig):
         super().__init__()
@@ -81,9 +87,7 @@ class VisibilityNet(nn.Module):
 
         The backbone normalises the crops itself; no_grad when it is frozen.
         """
-        if crops.ndim != 4 or crops.shape[1] != 3:
-            raise ShapeError(f"the network needs crops (B, 3, H, W) in 0..255 (handvis.crop.to_tensor), got "
-                             f"{tuple(crops.shape)}")
+        _check_crops(crops)
         crops = crops.to(device=self.device)
         if self.config.freeze_backbone:
             with torch.no_grad():
@@ -115,9 +119,7 @@ class VisibilityNet(nn.Module):
         landmark_pass = getattr(self.backbone, "features_and_crop_landmarks", None)
         if landmark_pass is None:
             return self.forward_outputs(crops), None
-        if crops.ndim != 4 or crops.shape[1] != 3:
-            raise ShapeError(f"the network needs crops (B, 3, H, W) in 0..255 (handvis.crop.to_tensor), got "
-                             f"{tuple(crops.shape)}")
+        _check_crops(crops)
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.config.freeze_backbone):
             feats, landmarks = landmark_pass(crops.to(device=self.device))
         return self.head_outputs(feats), landmarks
@@ -372,3 +374,4 @@ def load_folder(folder: Path, *, backbone: str | Path | None = None, trust_check
 
 __all__ = ["ModelConfig", "VisibilityNet", "build_model", "load_model", "load_shipped", "load_folder",
            "load_published", "DEFAULT_MODEL", "SHIPPED"]
+
