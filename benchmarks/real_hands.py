@@ -60,7 +60,10 @@ VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm")
 # ----------------------------------------------------------------------------- models
 
 def load_scorers(names: list[str]):
-    """name -> f(image_rgb, boxes (N, 4), is_right (N,)) -> (N, 21) visibility."""
+    """name -> f(image_rgb, boxes (N, 4), is_right (N,), keypoints=None) -> (N, 21) visibility.
+
+    ``keypoints`` (N, 21, 2) image pixels (the footage's detections): where the embedded models
+    read each joint, as the package does with a detector's keypoints; the baselines ignore them."""
     import torch
 
     import handvis
@@ -70,16 +73,17 @@ def load_scorers(names: list[str]):
     scorers = {}
     for name in names:
         net = handvis.load_model(name)
-        scorers[name] = (lambda net: lambda img, boxes, right: net.predict(img, boxes, right))(net)
+        scorers[name] = (lambda net: lambda img, boxes, right, keypoints=None:
+                         net.predict(img, boxes, right, keypoints=keypoints))(net)
     mp = load_mediapipe_hand_backbone()
 
-    def hand_flag(img, boxes, right):
+    def hand_flag(img, boxes, right, keypoints=None):
         crops, _ = C.crop_hands(img, boxes, right)
         with torch.no_grad():
             flag = mp(crop_to_input(crops), return_landmarks=True)[1]["hand_flag"].numpy()
         return np.repeat(flag[:, None], 21, axis=1)
 
-    def geometry(img, boxes, right):
+    def geometry(img, boxes, right, keypoints=None):
         from handvis.models import occlusion_geometry as geo
         from handvis.models.joint_tokens import Z_SCALE
 
@@ -88,7 +92,7 @@ def load_scorers(names: list[str]):
             lm = mp(crop_to_input(crops), return_landmarks=True)[1]["landmarks"].float()
         return 1 - geo.hidden_score(torch.cat([lm[..., :2], lm[..., 2:] * Z_SCALE], -1)).numpy()
 
-    def instability(img, boxes, right, jitters: int = 8):
+    def instability(img, boxes, right, keypoints=None, jitters: int = 8):
         """exp(-spread / 3 %): the spread (in box diagonals) of each joint's 2D landmark, in image
         pixels, over crops whose box is shifted by up to 8 % and scaled by up to 10 %."""
         rng = np.random.default_rng(0)
@@ -113,7 +117,7 @@ def load_scorers(names: list[str]):
     scorers["geometry only (ray cast)"] = geometry
     scorers["landmark instability (8 jitters)"] = instability
     scorers["MediaPipe hand score"] = hand_flag
-    scorers["constant (all visible)"] = lambda img, boxes, right: np.ones((len(boxes), 21))
+    scorers["constant (all visible)"] = lambda img, boxes, right, keypoints=None: np.ones((len(boxes), 21))
     return scorers
 
 
@@ -506,7 +510,8 @@ def agreement(rig, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return err, err < np.maximum(8.0, 0.12 * diag)[:, None]
 
 
-def footage_table(footage: Footage, scorers: dict, cache: Path) -> tuple[list[dict], dict]:
+def footage_table(footage: Footage, scorers: dict, cache: Path, score_at: str = "keypoints"
+                  ) -> tuple[list[dict], dict]:
     from handvis import metrics as M
 
     rig, det, kept = footage_instances(footage, cache)
@@ -534,8 +539,10 @@ def footage_table(footage: Footage, scorers: dict, cache: Path) -> tuple[list[di
     for v in range(V):
         for i, img in enumerate(footage.read(v)):
             for n, k in wanted[v].get(i, ()):
+                kp = det["kp"][v, i, k][None] if score_at == "keypoints" else None
                 for name, score in scorers.items():
-                    scores[name][n][v] = score(img, det["box"][v, i, k][None], det["right"][v, i, k][None])[0]
+                    scores[name][n][v] = score(img, det["box"][v, i, k][None], det["right"][v, i, k][None],
+                                               keypoints=kp)[0]
     out = []
     for name in scorers:
         vis = scores[name]
@@ -588,6 +595,9 @@ def main(argv=None) -> int:
                     help="footage hands: 'pose-crops' (the figures of the model card: MediaPipe Hands in static "
                          "mode in each Pose wrist crop) or 'body' (the package's detector as `handvis capture` runs it, "
                          "tracking each hand; finds about twice the hands)")
+    ap.add_argument("--score-at", choices=("keypoints", "model"), default="keypoints",
+                    help="footage: where the embedded models read each joint: at the detected keypoints that are "
+                         "triangulated (the package's default) or at their own landmarks (the figures before)")
     ap.add_argument("--per-hand", action="store_true", help="also print the first model's labelled hands one by one")
     ap.add_argument("--prior-from", type=Path, help="a HInt-layout folder (e.g. `handvis synth` renders): add a row "
                                                     "scoring each joint by its visible rate there")
@@ -607,10 +617,11 @@ def main(argv=None) -> int:
     scorers = load_scorers([m for m in args.models.split(",") if m])
     if args.prior_from is not None:
         prior = joint_prior(args.prior_from)
-        scorers[f"per-joint prior ({args.prior_from.name})"] = lambda img, boxes, right: np.tile(prior, (len(boxes), 1))
+        scorers[f"per-joint prior ({args.prior_from.name})"] = (lambda img, boxes, right, keypoints=None:
+                                                                 np.tile(prior, (len(boxes), 1)))
     _print(real_hands_table(labelled, scorers, args.per_hand), f"real labelled hands ({labelled})")
     if footage is not None:
-        rows, info = footage_table(footage, scorers, args.cache)
+        rows, info = footage_table(footage, scorers, args.cache, args.score_at)
         _print(rows, f"real {len(footage.videos)}-camera footage ({footage.folder.name}, {footage.frames} frames): "
                      f"{info['hands']} hands seen by >= 3 "
                      f"views, {info['hand_views']} hand views, {100 * info['agree_rate']:.1f} % of joints agree")

@@ -430,3 +430,50 @@ def test_mediapipe_crop_landmarks_invert_the_given_landmark_mapping():
     own = heads["landmarks"]
     back = replace_landmarks(torch.zeros_like(own), torch.cat([crop_px, torch.zeros_like(crop_px[..., :1])], -1), 256)
     torch.testing.assert_close(back[..., :2], own[..., :2], atol=1e-4, rtol=0)
+
+
+def test_2d_keypoints_replace_the_landmarks_position_and_keep_the_networks_depth():
+    from handvis.models.backbones.mediapipe import replace_landmarks
+
+    predicted = torch.randn(2, 21, 3) * 30 + 100
+    given = torch.full((2, 21, 2), float("nan"))
+    given[0] = torch.rand(21, 2) * 255
+    out = replace_landmarks(predicted, given, 256)
+    torch.testing.assert_close(out[0, :, :2], (given[0] + 0.5) * 224 / 256 - 0.5)
+    torch.testing.assert_close(out[0, :, 2], predicted[0, :, 2])  # its own depth
+    torch.testing.assert_close(out[1], predicted[1])  # a NaN row: the network's landmarks
+
+
+@pytest.mark.parametrize("is_right", [True, False])
+def test_the_embedded_model_reads_each_joint_at_the_detectors_keypoints(is_right):
+    """score_at='keypoints' (the default): the visibility is read at the points the detector gives
+    (and that are drawn and triangulated); its own landmarks given back reproduce 'model' mode."""
+    import handvis
+    from handvis.synth import samples as synthetic
+
+    net = handvis.load_model("lite")
+    s = synthetic.render_hand_sample(np.random.default_rng(3), size=224)
+    img = s.image if is_right else np.ascontiguousarray(s.image[:, ::-1])  # a mirrored render is a left hand
+    box = s.box.copy() if is_right else np.array([224 - s.box[2], s.box[1], 224 - s.box[0], s.box[3]])
+    kp = s.keypoints_2d.copy()
+    if not is_right:
+        kp[:, 0] = 223 - kp[:, 0]
+    right = bool(s.is_right) == is_right
+
+    def detector(points):
+        return lambda image, name=None: [Detection(box.copy(), right, 0.9, keypoints=points)]
+
+    (own,) = HandVisibilityPipeline(net, detector(None), score_at="model")(img)
+    (at_true,) = HandVisibilityPipeline(net, detector(kp))(img)
+    (at_true_model,) = HandVisibilityPipeline(net, detector(kp), score_at="model")(img)
+    (at_own,) = HandVisibilityPipeline(net, detector(own.keypoints))(img)
+    np.testing.assert_allclose(at_true.keypoints, kp)
+    np.testing.assert_allclose(at_true.visibility, net.predict(img, box[None], [right], keypoints=kp[None])[0],
+                               atol=1e-5)
+    np.testing.assert_allclose(at_true_model.visibility, own.visibility, atol=1e-6)
+    assert np.abs(at_true.visibility - own.visibility).max() > 0.02  # other points, other reading
+    np.testing.assert_allclose(at_own.visibility, own.visibility, atol=1e-4)  # crop <-> image round trip
+    with pytest.raises(ConfigError, match="score_at must be one of"):
+        HandVisibilityPipeline(net, None, score_at="detector")
+    with pytest.raises(ConfigError, match="keypoints must be"):
+        HandVisibilityPipeline(net, None).predict_crops(np.zeros((2, 256, 256, 3), np.uint8), np.zeros((2, 21)))

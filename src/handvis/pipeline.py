@@ -13,7 +13,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from .crop import crop_hands, crop_to_image, to_tensor, validate_box
+from .crop import crop_hands, crop_to_image, image_to_crop, to_tensor, validate_box
 from .detectors.base import Detection
 from .errors import BoxError, ConfigError
 from .joints import JOINT_NAMES, NUM_JOINTS, VISIBLE_THRESHOLD
@@ -21,6 +21,8 @@ from .models.net import DEFAULT_MODEL
 
 # Where HandResult.keypoints come from (HandVisibilityPipeline, `keypoints=`).
 KEYPOINT_SOURCES = ("auto", "detector", "model", "none")
+# Where the embedded models read each joint (HandVisibilityPipeline, `score_at=`).
+SCORE_AT = ("keypoints", "model")
 
 DTYPES = {"fp32": torch.float32, "float32": torch.float32, "bf16": torch.bfloat16, "bfloat16": torch.bfloat16,
           "fp16": torch.float16, "float16": torch.float16}
@@ -105,13 +107,19 @@ class HandVisibilityPipeline:
             detector's, else the model's own landmarks, which the embedded models score their
             visibility on), "detector" (only the detector's), "model" (always the model's own),
             "none", or a keypoint source ``source(image_rgb, detections) -> [(21, 2) | None]``.
+        score_at: where a model on MediaPipe's landmark network (the embedded ones) reads each
+            joint: "keypoints" (at the hand's keypoints when the detector or keypoint source gives
+            them, so the visibility belongs to the points drawn, written and triangulated; else at
+            its own landmarks) or "model" (always at its own landmarks; the keypoints returned are
+            still the detector's under "auto"). Other models see only the crop.
         device, dtype: where and in which precision the network runs (a passed module is moved).
         conf: detections with a lower score are dropped.
         batch_size: most crops per forward pass.
     """
 
-    def __init__(self, model: Any = DEFAULT_MODEL, detector=None, *, keypoints: Any = "auto", device: str = "cpu",
-                 dtype: str | torch.dtype | None = None, conf: float = 0.5, batch_size: int = 32):
+    def __init__(self, model: Any = DEFAULT_MODEL, detector=None, *, keypoints: Any = "auto",
+                 score_at: str = "keypoints", device: str = "cpu", dtype: str | torch.dtype | None = None,
+                 conf: float = 0.5, batch_size: int = 32):
         self.device = torch.device(device)
         self.dtype = resolve_dtype(dtype)
         if isinstance(model, torch.nn.Module):
@@ -133,6 +141,9 @@ class HandVisibilityPipeline:
             raise ConfigError(f"keypoints must be one of {', '.join(KEYPOINT_SOURCES)} or a keypoint source, "
                               f"got {keypoints!r}", field="keypoints")
         self.keypoints = keypoints
+        if score_at not in SCORE_AT:
+            raise ConfigError(f"score_at must be one of {', '.join(SCORE_AT)}, got {score_at!r}", field="score_at")
+        self.score_at = score_at
         self.conf = float(conf)
         if batch_size < 1:
             raise ConfigError(f"batch_size must be at least 1, got {batch_size}", field="batch_size")
@@ -181,7 +192,7 @@ class HandVisibilityPipeline:
     def predict_detections(self, images: Sequence[np.ndarray], detections: Sequence[Sequence[Detection]]
                            ) -> list[list[HandResult]]:
         """Visibility for given detections per image (no detector involved)."""
-        crops, windows = [], []
+        crops, windows, given = [], [], []
         for img, dets in zip(images, detections):
             _check_image(img)
             if dets:
@@ -190,8 +201,15 @@ class HandVisibilityPipeline:
                 c, w = crop_hands(img, boxes, sides)
                 crops.append(c)
                 windows += w
+                given += [d.keypoints for d in dets]
         all_crops = np.concatenate(crops) if crops else np.zeros((0, 256, 256, 3), np.uint8)
-        vis, pres, landmarks = self._run_crops(all_crops, landmarks=self.keypoints in ("auto", "model"))
+        at = None
+        if self.score_at == "keypoints" and self.keypoints != "model" and any(kp is not None for kp in given):
+            at = np.stack([np.full((NUM_JOINTS, 2), np.nan) if kp is None
+                           else image_to_crop(np.asarray(kp, np.float64).reshape(NUM_JOINTS, 2), win)
+                           for kp, win in zip(given, windows)])
+        vis, pres, landmarks = self._run_crops(all_crops, landmarks=self.keypoints in ("auto", "model"),
+                                               keypoints=at)
         out, k = [], 0
         for dets in detections:
             hands = []
@@ -214,28 +232,44 @@ class HandVisibilityPipeline:
         dets = self._usable([Detection(b, s, sc) for b, s, sc in zip(boxes, sides, scores)], image_rgb.shape, None)
         return self.predict_detections([image_rgb], [dets])[0]
 
-    def predict_crops(self, crops: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """(N, 256, 256, 3) uint8 crops -> visibility (N, 21) and presence (N, 21) or None."""
-        vis, pres, _ = self._run_crops(crops, landmarks=False)
+    def predict_crops(self, crops: np.ndarray, keypoints: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray | None]:
+        """(N, 256, 256, 3) uint8 crops -> visibility (N, 21) and presence (N, 21) or None.
+
+        ``keypoints`` (N, 21, 2) in crop pixels (NaN rows: none), with ``score_at="keypoints"``:
+        where the embedded models read each joint (see the class).
+        """
+        if keypoints is not None:
+            keypoints = np.asarray(keypoints, np.float64)
+            if keypoints.shape != (len(crops), NUM_JOINTS, 2):
+                raise ConfigError(f"keypoints must be ({len(crops)}, {NUM_JOINTS}, 2) crop pixels, got "
+                                  f"{keypoints.shape}", field="keypoints")
+        vis, pres, _ = self._run_crops(crops, landmarks=False,
+                                       keypoints=keypoints if self.score_at == "keypoints" else None)
         return vis, pres
 
     @torch.inference_mode()
-    def _run_crops(self, crops: np.ndarray, *, landmarks: bool
+    def _run_crops(self, crops: np.ndarray, *, landmarks: bool, keypoints: np.ndarray | None = None
                    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-        """Crops -> visibility (N, 21), presence (N, 21) or None, and with ``landmarks`` the model's
-        own 2D joints (N, 21, 2) in crop pixels, or None where the model predicts none."""
+        """Crops -> visibility (N, 21), presence (N, 21) or None, and with ``landmarks`` the 2D
+        joints (N, 21, 2) in crop pixels the model read, or None where the model predicts none.
+        ``keypoints`` (N, 21, 2) crop pixels, NaN rows for none: where a model that reads keypoints
+        reads each joint."""
         n = len(crops)
         if n == 0:
             return np.zeros((0, NUM_JOINTS)), None, None
         param = next(iter(self.net.parameters()), None)
         dtype = param.dtype if param is not None else torch.float32
-        with_landmarks = landmarks and hasattr(self.net, "outputs_and_landmarks")
+        if not getattr(self.net, "reads_keypoints", False):
+            keypoints = None
+        with_landmarks = (landmarks or keypoints is not None) and hasattr(self.net, "outputs_and_landmarks")
         vis, pres, lms = [], [], []
         for i in range(0, n, self.batch_size):
             x = to_tensor(crops[i:i + self.batch_size]).to(self.device, dtype)
             lm = None
             if with_landmarks:
-                outs, lm = self.net.outputs_and_landmarks(x)
+                kp = None if keypoints is None else torch.as_tensor(keypoints[i:i + self.batch_size], dtype=torch.float32)
+                outs, lm = self.net.outputs_and_landmarks(x, kp)
             elif hasattr(self.net, "forward_outputs"):
                 outs = self.net.forward_outputs(x)
             else:

@@ -100,7 +100,7 @@ def _settings(crop_size: int = 256, min_crop: float = 96.0, pose_scale: float = 
               min_detection: float = 0.2, min_tracking: float = 0.3) -> dict:
     """What the cached detections depend on (besides the video)."""
     return {"crop": crop_size, "min_crop": min_crop, "pose_scale": pose_scale, "max_frames": max_frames,
-            "min_detection": min_detection, "min_tracking": min_tracking, "version": 4}
+            "min_detection": min_detection, "min_tracking": min_tracking, "version": 5}
 
 
 def load_cached(video: str | Path, cache_dir: str | Path, max_frames: int | None = None) -> "ViewDetections | None":
@@ -122,7 +122,7 @@ def detect_view(video: str | Path, *, cache_dir: str | Path | None = None, crop_
     wrist crops given to MediaPipe Hands. pipeline: a HandVisibilityPipeline (default: one with
     the pipeline's default model). max_frames: stop after this many frames (tests).
     """
-    from handvis.crop import crop_hands
+    from handvis.crop import crop_hands, image_to_crop
     from handvis.detectors.body_guided import BodyGuidedHandsDetector
     from handvis.integrations.mediapipe import torch_threads
     from handvis.video import read_frames, video_info
@@ -154,7 +154,7 @@ def detect_view(video: str | Path, *, cache_dir: str | Path | None = None, crop_
 
     total = info.frame_count if max_frames is None else min(info.frame_count or max_frames, max_frames)
     body, body_vis, hands, scores, rights = [], [], [], [], []
-    crops, crop_index = [], []
+    crops, crop_kp, crop_index = [], [], []
     bar = tqdm(total=total or None, desc=desc or f"detect {video.name}", unit="frame", disable=None if progress else True)
     try:
         for k, frame in read_frames(video, max_frames=max_frames, strict=False):
@@ -170,8 +170,10 @@ def detect_view(video: str | Path, *, cache_dir: str | Path | None = None, crop_
                     lo, hi = pts.min(0), pts.max(0)
                     pad = 0.12 * max(float((hi - lo).max()), 1.0)
                     det_boxes.append(np.concatenate([lo - pad, hi + pad]))
-                c, _ = crop_hands(frame, np.stack(det_boxes), rt[:len(found)])
+                c, windows = crop_hands(frame, np.stack(det_boxes), rt[:len(found)])
                 crops.append(c)
+                # the visibility is read at the very keypoints that are triangulated
+                crop_kp += [image_to_crop(kp[i], w) for i, w in enumerate(windows)]
                 crop_index.extend((len(body), i) for i in range(len(found)))
             body.append(b)
             body_vis.append(bv)
@@ -189,7 +191,7 @@ def detect_view(video: str | Path, *, cache_dir: str | Path | None = None, crop_
     vis = np.zeros((len(body), MAX_CANDIDATES, 21))
     if crops:
         with torch_threads(1):
-            v, _ = pipeline.predict_crops(np.concatenate(crops))
+            v, _ = pipeline.predict_crops(np.concatenate(crops), keypoints=np.stack(crop_kp))
         for (f, i), row in zip(crop_index, v):
             vis[f, i] = row
     out = ViewDetections(body=np.stack(body), body_vis=np.stack(body_vis), hands=np.stack(hands), hand_vis=vis,

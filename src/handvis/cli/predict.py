@@ -42,6 +42,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="2D keypoints for the overlay and JSON: 'auto' (default) the detector's, else the model's "
                         "own landmarks (the points the embedded models score); 'detector' or 'model' only; "
                         "from WiLoR (needs MANO_RIGHT.pkl); or none (per-joint bars instead)")
+    p.add_argument("--score-at", choices=("keypoints", "model"), default="keypoints",
+                   help="where the embedded models read each joint: at the keypoints (default: the visibility "
+                        "belongs to the points drawn and written) or always at their own landmarks")
     p.add_argument("--mano", default=None, help="path to the licensed MANO_RIGHT.pkl (for --keypoints wilor)")
     p.add_argument("--conf", type=float, default=0.5, help="minimum detector score (default 0.5)")
     p.add_argument("--threshold", type=float, default=VISIBLE_THRESHOLD,
@@ -225,7 +228,8 @@ def build_pipeline(args: argparse.Namespace, *, video: bool = False):
             keypoints = WiLoRKeypoints(args.mano, device=args.device)
         except ImportError as exc:
             raise ConfigError(str(exc), field="keypoints") from None
-    return HandVisibilityPipeline(args.model, SizeGuard(detector), keypoints=keypoints, device=args.device,
+    return HandVisibilityPipeline(args.model, SizeGuard(detector), keypoints=keypoints,
+                                  score_at=getattr(args, "score_at", "keypoints"), device=args.device,
                                   dtype=args.dtype, conf=args.conf, batch_size=args.batch_size)
 
 

@@ -109,19 +109,34 @@ class VisibilityNet(nn.Module):
         """Crops (B, 3, 256, 256) in 0..255 -> {"visible": (B, 21)[, "presence": (B, 21)]} logits."""
         return self.head_outputs(self.features(crops))
 
-    def outputs_and_landmarks(self, crops: torch.Tensor) -> tuple[dict[str, torch.Tensor], torch.Tensor | None]:
-        """Crops (B, 3, S, S) -> (``forward_outputs``, the backbone's own 2D joints (B, 21, 2) in crop
-        pixels, or None for a backbone that predicts none), from one backbone pass.
+    @property
+    def reads_keypoints(self) -> bool:
+        """Whether ``outputs_and_landmarks(crops, keypoints)`` reads each joint at given keypoints
+        (the joint-token backbones); other models see only the crop."""
+        return bool(getattr(self.backbone, "accepts_landmarks", False))
 
-        The embedded models score the joints where their landmark network put them, so these are
-        the points their visibility belongs to (drawn when a detector gives no keypoints).
+    def outputs_and_landmarks(self, crops: torch.Tensor, keypoints: torch.Tensor | None = None
+                              ) -> tuple[dict[str, torch.Tensor], torch.Tensor | None]:
+        """Crops (B, 3, S, S) -> (``forward_outputs``, the 2D joints (B, 21, 2) in crop pixels the
+        visibility was scored at, or None for a backbone that predicts none), from one backbone pass.
+
+        The embedded models score each joint where their landmark network put it, or, given
+        ``keypoints`` (B, 21, 2) in crop pixels (a detector's; rows with a NaN are ignored), where
+        those put it, so the visibility belongs to the points a user draws or triangulates.
         """
         landmark_pass = getattr(self.backbone, "features_and_crop_landmarks", None)
         if landmark_pass is None:
             return self.forward_outputs(crops), None
         _check_crops(crops)
+        if keypoints is not None and tuple(keypoints.shape) != (crops.shape[0], 21, 2):
+            raise ShapeError(f"keypoints must be (B, 21, 2) in crop pixels for {crops.shape[0]} crops, got "
+                             f"{tuple(keypoints.shape)}")
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.config.freeze_backbone):
-            feats, landmarks = landmark_pass(crops.to(device=self.device))
+            crops = crops.to(device=self.device)
+            if keypoints is not None and self.reads_keypoints:
+                feats, landmarks = landmark_pass(crops, landmarks=keypoints)
+            else:
+                feats, landmarks = landmark_pass(crops)
         return self.head_outputs(feats), landmarks
 
     def forward(self, crops: torch.Tensor) -> torch.Tensor:
@@ -134,23 +149,35 @@ class VisibilityNet(nn.Module):
         return torch.sigmoid(self.forward(crops).float())
 
     @torch.no_grad()
-    def predict(self, image_rgb: np.ndarray, boxes, is_right, *, batch_size: int = 32) -> np.ndarray:
-        """Visibility (N, 21) in [0,1] for N hand boxes (xyxy) in an RGB uint8 image (H, W, 3)."""
+    def predict(self, image_rgb: np.ndarray, boxes, is_right, *, keypoints=None, batch_size: int = 32) -> np.ndarray:
+        """Visibility (N, 21) in [0,1] for N hand boxes (xyxy) in an RGB uint8 image (H, W, 3).
+
+        ``keypoints`` (N, 21, 2) image pixels (a detector's; NaN rows: none): where a model that
+        ``reads_keypoints`` reads each joint (see ``outputs_and_landmarks``).
+        """
         from handvis import crop
 
         boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
         sides = np.broadcast_to(np.asarray(is_right, dtype=bool), (len(boxes),))
         if len(boxes) == 0:
             return np.zeros((0, 21), dtype=np.float32)
+        if keypoints is not None:
+            keypoints = np.asarray(keypoints, dtype=np.float64)
+            if keypoints.shape != (len(boxes), 21, 2):
+                raise ShapeError(f"keypoints must be ({len(boxes)}, 21, 2) image pixels, got {keypoints.shape}")
         was_training = self.training
         self.eval()
         try:
             out = []
             for i in range(0, len(boxes), max(int(batch_size), 1)):
-                crops = crop.crop_hands(image_rgb, boxes[i:i + batch_size], sides[i:i + batch_size])
-                if isinstance(crops, tuple):  # (crops, windows)
-                    crops = crops[0]
-                out.append(self.predict_proba(crop.to_tensor(crops)).cpu().numpy())
+                crops, windows = crop.crop_hands(image_rgb, boxes[i:i + batch_size], sides[i:i + batch_size])
+                x = crop.to_tensor(crops)
+                if keypoints is not None and self.reads_keypoints:
+                    at = np.stack([crop.image_to_crop(kp, w) for kp, w in zip(keypoints[i:i + batch_size], windows)])
+                    logits = self.outputs_and_landmarks(x, torch.as_tensor(at, dtype=torch.float32))[0]["visible"]
+                    out.append(torch.sigmoid(logits.float()).cpu().numpy())
+                else:
+                    out.append(self.predict_proba(x).cpu().numpy())
         finally:
             self.train(was_training)
         return np.concatenate(out).astype(np.float32)

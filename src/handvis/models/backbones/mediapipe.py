@@ -45,19 +45,34 @@ class _MediaPipeInput(Backbone):
             x = F.interpolate(x, size=INPUT_SIZE, mode="bilinear", align_corners=False, antialias=False)
         return self.normalise(x).clamp(0.0, 1.0)
 
-    def features_and_crop_landmarks(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Crops (B, 3, S, S) -> (features, the network's 2D joints (B, 21, 2) in crop pixels), one pass."""
-        feats, heads = self.features_and_landmarks(x)
+    def features_and_crop_landmarks(self, x: torch.Tensor, landmarks: torch.Tensor | None = None
+                                    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Crops (B, 3, S, S) -> (features, the 2D joints (B, 21, 2) in crop pixels they were read
+        at), one pass.
+
+        ``landmarks`` (B, 21, 2) in crop pixels (a detector's keypoints; rows with a NaN are
+        ignored): a backbone that ``accepts_landmarks`` reads each joint there, with its own
+        depth, instead of at its own landmarks; others ignore them and return their own.
+        """
+        if landmarks is not None and getattr(self, "accepts_landmarks", False):
+            feats, heads = self.features_and_landmarks(x, landmarks=landmarks)
+        else:
+            feats, heads = self.features_and_landmarks(x)
         k = INPUT_SIZE[0] / x.shape[-1]  # inverse of replace_landmarks' pixel-centre mapping
         return feats, (heads["landmarks"][..., :2].float() + 0.5) / k - 0.5
 
 
 def replace_landmarks(predicted: torch.Tensor, crop_points: torch.Tensor, crop_size: int) -> torch.Tensor:
-    """Given crop-pixel joints (B, 21, 3) -> MediaPipe's landmark convention (224-px units, its z
-    scale), row by row where they are finite; the ``predicted`` landmarks elsewhere."""
+    """Given crop-pixel joints (B, 21, 3), or (B, 21, 2) whose depth is the predicted one ->
+    MediaPipe's landmark convention (224-px units, its z scale), row by row where they are
+    finite; the ``predicted`` landmarks (B, 21, 3) elsewhere."""
     k = INPUT_SIZE[0] / crop_size
+    crop_points = crop_points.to(predicted.device)
     xy = (crop_points[..., :2] + 0.5) * k - 0.5              # pixel centres, as the bilinear resize maps them
-    z = crop_points[..., 2:] * k / Z_SCALE                    # joint_tokens multiplies z back by Z_SCALE
+    if crop_points.shape[-1] >= 3:
+        z = crop_points[..., 2:3] * k / Z_SCALE               # joint_tokens multiplies z back by Z_SCALE
+    else:                                                     # 2D keypoints: the network's own depth
+        z = predicted[..., 2:3].to(xy.dtype)
     given = torch.cat([xy, z], -1).to(predicted.dtype)
     ok = torch.isfinite(given).all(-1).all(-1)[:, None, None]
     return torch.where(ok, given, predicted)
@@ -144,6 +159,7 @@ class MediaPipeJointTokens(_MediaPipeInput):
         ``landmarks`` (B, 21, 3), crop pixels with z the depth relative to the hand (the
         dataset's ``keypoints_3d``; NaN rows are ignored): build the tokens on these instead of
         the network's own landmarks (training on the true hand, see ``data.landmarks``).
+        (B, 21, 2): a detector's 2D keypoints, read with the network's own depth.
         """
         img = self.network_input(x)
         R = None
