@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from handvis.detectors import BodyGuidedHandsDetector, default_detector_kind, mediapipe_available, make_detector
-from handvis.detectors.body_guided import BODY_ELBOW, BODY_HAND_POINTS, BODY_WRIST, dedupe_hands, wrist_crop
+from handvis.detectors.body_guided import (BODY_ELBOW, BODY_HAND_POINTS, BODY_WRIST, body_side, dedupe_hands,
+                                          wrist_crop)
 
 DEMO = Path("/work/shared/data/pose2sim-demo")
 FREIHAND = Path("/work/shared/data/real-hands/images/freihand")
@@ -50,6 +51,18 @@ def test_wrist_crop_and_dedupe():
     a = _hand_at(100, 100)
     kept = dedupe_hands([(a, 0.5, True), (a + 1.0, 0.9, False), (a + 300.0, 0.2, True)])
     assert [s for _, s, _ in kept] == [0.9, 0.2]                   # the same hand found twice: the better one
+
+
+def test_the_same_hand_read_with_the_other_chirality_is_one_hand():
+    from handvis.synth import samples as synthetic
+
+    kp = synthetic.render_hand_sample(np.random.default_rng(2), size=224).keypoints_2d
+    swapped = kp[[0, 17, 18, 19, 20, 13, 14, 15, 16, 9, 10, 11, 12, 5, 6, 7, 8, 1, 2, 3, 4]]  # thumb <-> pinky
+    size = float(np.ptp(kp, axis=0).max())
+    assert np.median(np.linalg.norm(swapped - kp, axis=1)) > 0.25 * size  # joint for joint it is another hand
+    assert [s for _, s, _ in dedupe_hands([(kp, 0.9, True), (swapped + 2.0, 0.7, False)])] == [0.9]
+    beside = kp + [0.9 * size, 0.0]                                # another hand next to it
+    assert len(dedupe_hands([(kp, 0.9, True), (beside, 0.8, False)])) == 2
 
 
 @needs_mediapipe
@@ -96,3 +109,43 @@ def test_tiny_and_empty_images_give_no_hands_not_an_error():
     det = BodyGuidedHandsDetector()
     for shape in [(1, 1, 3), (2, 3, 3), (64, 2000, 3)]:
         assert det(np.zeros(shape, np.uint8)) == []
+
+
+def test_a_hand_at_a_body_wrist_takes_that_wrists_side():
+    def hand(x, y):  # a 50 px hand whose wrist keypoint is at (x, y)
+        kp = _hand_at(x, y)
+        kp[0] = (x, y)
+        return kp
+
+    body = _body()                                        # left wrist (300, 500), right (700, 500)
+    assert body_side(hand(305, 498), body) is False
+    assert body_side(hand(696, 503), body) is True
+    assert body_side(hand(340, 500), body) is None         # 40 px off: at neither wrist, its look decides
+    together = _body(((490.0, 500.0), (510.0, 500.0)))
+    assert body_side(hand(500, 500), together) is None    # both wrists as near: ambiguous
+    assert body_side(hand(305, 498), np.full((33, 2), np.nan)) is None
+
+
+@needs_mediapipe
+@pytest.mark.skipif(not (DEMO / "cam01.mp4").is_file(), reason="pose2sim-demo footage not in /work/shared/data")
+def test_sides_of_real_hands_seen_from_the_back_come_from_the_body():
+    """cam01 of pose2sim-demo sees the person's hands from the back, where MediaPipe Hands'
+    handedness flips; the detector's side is the body wrist's the hand is at."""
+    from handvis.video import read_frames
+
+    det = make_detector("body", video=True)
+    flipped = at_wrist = 0
+    for k, frame in read_frames(DEMO / "cam01.mp4", max_frames=28):
+        hands = det(frame)  # (every frame: video mode tracks)
+        if k < 16:
+            continue
+        for h in hands:
+            side = body_side(h.keypoints, det.body)
+            if side is None:
+                assert h.extra["side_from"] == "mediapipe"
+                continue
+            at_wrist += 1
+            assert h.extra["side_from"] == "body" and h.is_right == side
+            flipped += h.extra["looks_right"] != side
+    det.close()
+    assert at_wrist >= 8 and flipped >= 3  # the premise: the look alone gets some of these wrong

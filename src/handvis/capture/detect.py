@@ -46,7 +46,8 @@ class ViewDetections:
     body (F, 33, 2) px, NaN where no body; body_vis (F, 33) MediaPipe Pose visibility;
     hands (F, K, 21, 2) px candidates (NaN rows = no candidate); hand_vis (F, K, 21) visibility
     probabilities of the embedded model; hand_score (F, K) MediaPipe's handedness score (0 = no
-    candidate); hand_looks_right (F, K) MediaPipe's side read as how the hand looks in the image;
+    candidate); hand_looks_right (F, K) the hand's side: the body wrist's where it is at one, else
+    MediaPipe's handedness (how the hand looks);
     width, height the frame size; fps.
     """
 
@@ -100,7 +101,7 @@ def _settings(crop_size: int = 256, min_crop: float = 96.0, pose_scale: float = 
               min_detection: float = 0.2, min_tracking: float = 0.3) -> dict:
     """What the cached detections depend on (besides the video)."""
     return {"crop": crop_size, "min_crop": min_crop, "pose_scale": pose_scale, "max_frames": max_frames,
-            "min_detection": min_detection, "min_tracking": min_tracking, "version": 5}
+            "min_detection": min_detection, "min_tracking": min_tracking, "version": 6}
 
 
 def load_cached(video: str | Path, cache_dir: str | Path, max_frames: int | None = None) -> "ViewDetections | None":

@@ -5,7 +5,7 @@ Why: hands in full-body footage are small (40-80 px in a 1080x1920 frame), too s
 MediaPipe's palm detector on the whole frame, which there finds feet and knees instead. On
 pose2sim-demo's four cameras (400 frames, ``benchmarks/footage_detectors.py``) the whole-frame
 detector has a hand at 181 of the 800 body wrists (242 of its 451 detections at a wrist), this
-one at 624 (680 of 765), for 2.7x the time per frame (128 against 48 ms on one core); on the
+one at 619 (621 of its 654), for 2.5-2.7x the time per frame (122-128 against 48 ms on one core); on the
 24 close-up photos of ``real-hands`` (12 at 1x and 2x) it finds a hand in 23 against 22.
 
 Each frame:
@@ -16,7 +16,13 @@ Each frame:
    finds the hands; where there is one, a whole-frame hand is kept only if it lies off that
    person (another person's hand: MediaPipe Pose follows one person) or close to one of their
    wrists (a hand large enough for the palm detector); the rest (feet, knees) are dropped;
-4. the same hand found twice is kept once (the higher score).
+4. the same hand found twice is kept once (the higher score);
+5. a hand at one of the person's wrists takes that wrist's side (``body_side``): MediaPipe Hands'
+   handedness is read from the hand's look alone and often flips on a hand seen from the back
+   (pose2sim-demo, against the sides ``handvis capture`` settles by multi-view geometry: wrong on
+   51 % of cam01's 134 hand views and 6-18 % of the others', where the nearest body wrist was never
+   wrong), and a wrong side mirrors the embedded model's crop the wrong way (held-out renders: mAP
+   0.917 -> 0.839, within-hand ROC-AUC 0.854 -> 0.731).
 
 ``whole_frame="fallback"`` (what ``handvis capture`` uses) runs step 3 only on frames where the
 body gives no wrist crop, as capture rejects wrong hands later by multi-view geometry.
@@ -29,8 +35,8 @@ from .base import Detection
 from .mediapipe_hands import INSTALL_HINT, _import_hands, detection_from_landmarks, quiet_native_logs, \
     quiet_protobuf_deprecation
 
-__all__ = ["BodyGuidedHandsDetector", "wrist_crop", "crop_square", "dedupe_hands", "BODY_WRIST", "BODY_ELBOW",
-           "BODY_HAND_POINTS", "NUM_BODY"]
+__all__ = ["BodyGuidedHandsDetector", "wrist_crop", "crop_square", "dedupe_hands", "body_side", "BODY_WRIST",
+           "BODY_ELBOW", "BODY_HAND_POINTS", "NUM_BODY"]
 
 BODY_WRIST = {"left": 15, "right": 16}      # MediaPipe Pose landmark indices (the person's sides)
 BODY_ELBOW = {"left": 13, "right": 14}
@@ -62,6 +68,25 @@ def wrist_crop(body: np.ndarray, side: str, shape: tuple[int, int], min_side: fl
     return np.array([x0, y0, x1, y1])
 
 
+def body_side(keypoints: np.ndarray, body: np.ndarray) -> bool | None:
+    """The side (True = right) of the body wrist a hand (keypoints (21, 2) px) is at, from body
+    (33, 2) px; None when it is at neither wrist (further than half the hand's size from both) or
+    about as near to both (hands together), where only the hand's own look can tell."""
+    wrist = keypoints[0]
+    size = max(float(np.ptp(keypoints, axis=0).max()), 1.0)
+    d = {side: float(np.linalg.norm(wrist - body[BODY_WRIST[side]])) for side in ("left", "right")}
+    d = {side: v for side, v in d.items() if np.isfinite(v)}
+    if not d:
+        return None
+    near = min(d, key=d.get)
+    if d[near] > 0.5 * size:
+        return None
+    other = d.get("right" if near == "left" else "left", np.inf)
+    if other < 1.5 * d[near]:
+        return None
+    return near == "right"
+
+
 def crop_square(image: np.ndarray, box: np.ndarray, size: int) -> tuple[np.ndarray, float, np.ndarray]:
     """Square crop of ``box`` (padded with black outside the frame) resized to ``size``.
     Returns (crop, scale in crop px per image px, top-left corner in the image)."""
@@ -79,15 +104,25 @@ def crop_square(image: np.ndarray, box: np.ndarray, size: int) -> tuple[np.ndarr
     return cv2.resize(out, (size, size), interpolation=interp), scale, np.array([x0, y0], float)
 
 
+def _same_hand(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two (21, 2) keypoint sets are one hand found twice: joint for joint on it, or, as
+    a point set, on it (the same hand read with the other chirality: thumb and pinky swapped)."""
+    size = max(float(np.ptp(a, axis=0).max()), float(np.ptp(b, axis=0).max())) + 1.0
+    if np.median(np.linalg.norm(a - b, axis=1)) <= 0.25 * size:
+        return True
+    d = np.linalg.norm(a[:, None] - b[None], axis=-1)
+    # pose2sim-demo cam01, 60 frames: such duplicates 0.09-0.25 of the hand's size, two hands >= 4.8
+    return float(d.min(1).mean() + d.min(0).mean()) / 2 <= 0.3 * size
+
+
 def dedupe_hands(cands: list[tuple[np.ndarray, float, bool]], most: int | None = None
                  ) -> list[tuple[np.ndarray, float, bool]]:
-    """(keypoints (21, 2), score, looks_right) candidates, best first, without those whose
-    keypoints lie on a higher-scored one (the same hand found twice); at most ``most``."""
+    """(keypoints (21, 2), score, looks_right) candidates, best first, without those that are a
+    higher-scored one found again (``_same_hand``); at most ``most``."""
     cands = sorted(cands, key=lambda c: -c[1])
     keep: list[tuple[np.ndarray, float, bool]] = []
     for kp, score, right in cands:
-        size = float(np.ptp(kp, axis=0).max()) + 1.0
-        if all(np.median(np.linalg.norm(kp - k2, axis=1)) > 0.25 * size for k2, _, _ in keep):
+        if not any(_same_hand(kp, k2) for k2, _, _ in keep):
             keep.append((kp, score, right))
     return keep[:most]
 
@@ -128,7 +163,9 @@ class BodyGuidedHandsDetector:
         pose_scale: the frame is downscaled by this factor for MediaPipe Pose.
 
     After each call, ``body`` (33, 2) px (NaN where no person) and ``body_vis`` (33,) hold the
-    frame's body landmarks and their visibility.
+    frame's body landmarks and their visibility, and ``side_from_body`` says for each hand whether
+    its side came from the body (else from MediaPipe's handedness) and ``looks_right`` what
+    MediaPipe's handedness says.
     """
 
     def __init__(self, *, video: bool = False, whole_frame: str = "others", max_hands: int = 4,
@@ -152,9 +189,12 @@ class BodyGuidedHandsDetector:
             self._whole = _Hands(hands, max_hands=max(2, self.max_hands), **opts)
         self.body = np.full((NUM_BODY, 2), np.nan)
         self.body_vis = np.zeros(NUM_BODY)
+        self.side_from_body: list[bool] = []
+        self.looks_right: list[bool] = []
 
     def hands(self, image_rgb: np.ndarray) -> list[tuple[np.ndarray, float, bool]]:
-        """(keypoints (21, 2) px, score, looks_right) of every hand in the frame, best first."""
+        """(keypoints (21, 2) px, score, is_right) of every hand in the frame, best first; the side is
+        the body wrist's where the hand is at one (``body_side``), else MediaPipe's handedness."""
         import cv2
 
         h, w = image_rgb.shape[:2]
@@ -180,7 +220,11 @@ class BodyGuidedHandsDetector:
                 found += [(kp / scale + corner, score, right) for kp, score, right in det(crop)]
             if not cropped or self.whole_frame == "others":
                 found += [c for c in self._whole(image_rgb) if not cropped or self._off_person_or_at_wrist(c[0])]
-        return dedupe_hands(found, self.max_hands)
+        kept = dedupe_hands(found, self.max_hands)
+        at_wrist = [body_side(kp, self.body) for kp, _, _ in kept]
+        self.side_from_body = [side is not None for side in at_wrist]
+        self.looks_right = [right for _, _, right in kept]
+        return [(kp, score, right if side is None else side) for (kp, score, right), side in zip(kept, at_wrist)]
 
     def _off_person_or_at_wrist(self, kp: np.ndarray) -> bool:
         """A whole-frame hand to keep next to the wrist crops: off the person's body box, or
@@ -198,9 +242,11 @@ class BodyGuidedHandsDetector:
 
     def __call__(self, image_rgb: np.ndarray, name: str | None = None) -> list[Detection]:
         out = []
-        for kp, score, right in self.hands(image_rgb):
+        for (kp, score, right), from_body, looks in zip(self.hands(image_rgb), self.side_from_body, self.looks_right):
             det = detection_from_landmarks(kp, "Left" if right else "Right", score)  # MediaPipe's label back
-            det.extra["source"] = "mediapipe_body"
+            det.extra.update(source="mediapipe_body", side_from="body" if from_body else "mediapipe",
+                             looks_right=bool(looks))  # MediaPipe's handedness, whatever the side
+            det.extra.pop("mediapipe_label", None)  # (rebuilt from the side above, not MediaPipe's)
             out.append(det)
         return out
 
