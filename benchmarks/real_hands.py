@@ -257,8 +257,9 @@ class Footage:
             raise SystemExit(f"the offsets {self.offsets.tolist()} leave no common frame (lengths {lengths})")
         # Names cached detections: the recording, its offsets, the frames used and the detector.
         self.detector = detector
+        # "_sides": hands at a body wrist take its side (the package's rule), caches before that do not
         self.key = f"{folder.name}_{'-'.join(map(str, self.offsets))}_{self.frames}" + \
-            ("" if detector == "pose-crops" else f"_{detector}")
+            ("_sides" if detector == "pose-crops" else f"_{detector}")
 
     def read(self, v: int):
         """The capture's frames of video v, one RGB array at a time (a long recording never sits
@@ -325,6 +326,7 @@ def detect_all(footage: Footage, cache: Path) -> dict:
         return out
     import mediapipe as mp
 
+    from handvis.detectors.body_guided import body_side
     from handvis.detectors.mediapipe_hands import detection_from_landmarks
 
     V, D = len(footage.videos), 2
@@ -364,7 +366,8 @@ def detect_all(footage: Footage, cache: Path) -> dict:
                 xy = np.array([[lm.x * 256, lm.y * 256] for lm in lms]) * s / 256 + [x0, y0]
                 label = out.multi_handedness[0].classification[0].label
                 d = detection_from_landmarks(xy, label, 1.0)
-                kp[v, i, k], box[v, i, k], right[v, i, k] = xy, d.box, d.is_right
+                at = body_side(xy, body)  # the side of the wrist it is at, as BodyGuidedHandsDetector sets it
+                kp[v, i, k], box[v, i, k], right[v, i, k] = xy, d.box, d.is_right if at is None else at
         pose.close()
         hands.close()
         whole.close()
