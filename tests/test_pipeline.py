@@ -170,6 +170,8 @@ def test_boxes_file_errors_name_the_file_and_the_field(tmp_path):
         '{"a.png": [{"box": [10, 0, 5, 10], "is_right": true}]}': "a.png[0].box",
         '{"a.png": [{"box": [0, 0, 10, 10], "is_right": true, "keypoints": [[1, 2]]}]}': "a.png[0].keypoints",
         '{"a.png": [{"box": [0, 0, 10, 10], "is_right": true, "score": "high"}]}': "a.png[0].score",
+        '{"a.png": [{"box": [0, 0, 10, 10], "is_right": true, "score": 5}]}': "a.png[0].score",
+        '{"a.png": [{"box": [0, 0, NaN, 10], "is_right": true}]}': "a.png[0].box",
         '{"a.png": {"box": [0, 0, 10, 10]}}': "a.png",
         '[1, 2]': "top level",
         '{"a.png": [': "JSON",
@@ -182,6 +184,13 @@ def test_boxes_file_errors_name_the_file_and_the_field(tmp_path):
         assert str(path) in str(exc.value) and where in str(exc.value), (text, str(exc.value))
     with pytest.raises(AnnotationError, match="not found"):
         BoxesFileDetector(tmp_path / "missing.json")
+    with pytest.raises(AnnotationError, match="confidence in \\[0, 1\\], got 5"):
+        BoxesFileDetector(boxes_json(tmp_path, {"a.png": [{"box": [0, 0, 9, 9], "is_right": True, "score": 5}]}))
+    with pytest.raises(AnnotationError, match="is_right': missing"):
+        BoxesFileDetector(boxes_json(tmp_path, {"a.png": [{"box": [0, 0, 9, 9]}]}))
+    typo = {"a.png": [{"box": [0, 0, 9, 9], "is_right": True, "keypoint": [[1, 2]] * 21}]}
+    with pytest.warns(UserWarning, match="ignored key\\(s\\) 'keypoint'"):
+        assert BoxesFileDetector(boxes_json(tmp_path, typo))(np.zeros((20, 20, 3), np.uint8), "a.png")[0].keypoints is None
 
 
 def test_boxes_file_video_frames_fall_back_to_the_whole_video(tmp_path):
@@ -473,6 +482,9 @@ def test_the_embedded_model_reads_each_joint_at_the_detectors_keypoints(is_right
     np.testing.assert_allclose(at_true_model.visibility, own.visibility, atol=1e-6)
     assert np.abs(at_true.visibility - own.visibility).max() > 0.02  # other points, other reading
     np.testing.assert_allclose(at_own.visibility, own.visibility, atol=1e-4)  # crop <-> image round trip
+    (hidden,) = HandVisibilityPipeline(net, detector(kp), keypoints="none")(img)
+    assert hidden.keypoints is None  # not returned, still where the joints are read
+    np.testing.assert_allclose(hidden.visibility, at_true.visibility, atol=1e-6)
     with pytest.raises(ConfigError, match="score_at must be one of"):
         HandVisibilityPipeline(net, None, score_at="detector")
     with pytest.raises(ConfigError, match="keypoints must be"):

@@ -176,3 +176,46 @@ def test_dotted_file_names_keep_their_whole_stem(tmp_path, model_dir):
     assert sorted(records) == ["ex2_2.flv_000040_l.json", "ex2_2.flv_000040_r.json"]
     assert [len(records[n]["hands"]) for n in sorted(records)] == [1, 2]
     assert sorted(p.name for p in out.glob("*.png")) == ["ex2_2.flv_000040_l.png", "ex2_2.flv_000040_r.png"]
+
+
+def test_out_equal_to_an_input_folder_is_refused_before_its_overlays_become_inputs(tmp_path, model_dir):
+    src = tmp_path / "photos"
+    img, boxes, sides = scene(0)
+    write(src / "q.jpg", img)
+    cli, args = _predict_args([src], src, model=model_dir, boxes=boxes_json(tmp_path, {"q.jpg": entry(boxes, sides)}))
+    with pytest.raises(ConfigError, match="is an input folder") as exc:
+        cli.run(args)
+    assert exc.value.field == "--out" and sorted(p.name for p in src.iterdir()) == ["q.jpg"]
+
+
+@pytest.mark.parametrize("device, why", [("bogus", "unknown device"), ("cuda:7", "cuda")])
+def test_a_device_this_machine_lacks_is_one_clear_error_before_any_output(tmp_path, model_dir, device, why):
+    img, boxes, sides = scene(0)
+    photo = write(tmp_path / "x.png", img)
+    out = tmp_path / "out"
+    cli, args = _predict_args([photo], out, model=model_dir, device=device,
+                              boxes=boxes_json(tmp_path, {"x.png": entry(boxes, sides)}))
+    with pytest.raises(ConfigError, match=why) as exc:
+        cli.run(args)
+    assert exc.value.field == "device" and not out.exists()
+
+
+def test_a_boxes_file_with_another_detector_is_refused_not_ignored(tmp_path, model_dir):
+    img, boxes, sides = scene(0)
+    photo = write(tmp_path / "x.png", img)
+    cli, args = _predict_args([photo], tmp_path / "out", model=model_dir, detector="whole",
+                              boxes=boxes_json(tmp_path, {"x.png": entry(boxes, sides)}))
+    with pytest.raises(ConfigError, match="cannot be combined with --detector whole") as exc:
+        cli.run(args)
+    assert exc.value.field == "boxes"
+
+
+def test_load_model_takes_the_same_dtype_names_as_the_pipeline():
+    import torch
+
+    import handvis
+
+    net = handvis.load_model("synth", dtype="bf16")
+    assert next(net.backbone.parameters()).dtype == torch.bfloat16
+    with pytest.raises(ConfigError, match="unknown dtype"):
+        handvis.load_model("synth", dtype="fp8")

@@ -133,7 +133,8 @@ def test_resume_skips_done_frames_and_keeps_track_ids(clip, tmp_path):
         f.write('{"frame": 6, "hands": [{"bo')
     det.calls = 0
     summary = process_video(pipe, path, part_dir, smoothing=0.5, resume=True, progress=False)
-    assert det.calls == N_FRAMES - 6 and summary.reused == 6 and summary.processed == N_FRAMES - 6
+    # the 6 stored frames are only seen again by the detector (its warm-up), not predicted
+    assert det.calls == N_FRAMES - 6 + 6 and summary.reused == 6 and summary.processed == N_FRAMES - 6
     full, part = _lines(full_dir / "clip.jsonl"), _lines(part_dir / "clip.jsonl")
     assert [ln["frame"] for ln in part] == list(range(N_FRAMES))
     for a, b in zip(full, part):
@@ -142,6 +143,65 @@ def test_resume_skips_done_frames_and_keeps_track_ids(clip, tmp_path):
             np.testing.assert_allclose(ha["visibility"], hb["visibility"], atol=2e-3)
     cap = cv2.VideoCapture(str(part_dir / "clip.mp4"))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == N_FRAMES  # the overlay video is whole again
+
+
+class TrackingDetector(BoxesFileDetector):
+    """A detector with memory, as MediaPipe's video mode: each box moves by what the frame
+    before looked like."""
+
+    def __init__(self, path):
+        super().__init__(path)
+        self.previous = None
+
+    def __call__(self, image_rgb, name=None):
+        shift = 0.0 if self.previous is None else float(self.previous.mean()) % 7.0
+        self.previous = image_rgb
+        dets = super().__call__(image_rgb, name)
+        for d in dets:
+            d.box = d.box + shift
+        return dets
+
+
+def test_a_resumed_video_matches_an_uninterrupted_run_for_a_tracking_detector(clip, tmp_path):
+    path, boxes = clip
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    process_video(HandVisibilityPipeline(BrightnessNet(), TrackingDetector(boxes)), path, whole, progress=False)
+    process_video(HandVisibilityPipeline(BrightnessNet(), TrackingDetector(boxes)), path, part, max_frames=5,
+                  progress=False)
+    process_video(HandVisibilityPipeline(BrightnessNet(), TrackingDetector(boxes)), path, part, resume=True,
+                  progress=False)  # a fresh detector, as after a kill
+    a, b = _lines(whole / "clip.jsonl"), _lines(part / "clip.jsonl")
+    assert [ln["frame"] for ln in b] == list(range(N_FRAMES))
+    assert a == b
+
+
+def test_a_resumed_run_shows_the_detector_the_last_stored_frames_only(clip, tmp_path, monkeypatch):
+    import handvis.video
+
+    monkeypatch.setattr(handvis.video, "WARM_UP_FRAMES", 4)
+    path, boxes = clip
+    det = CountingDetector(boxes)
+    pipe = HandVisibilityPipeline(BrightnessNet(), det)
+    process_video(pipe, path, tmp_path, max_frames=7, progress=False)
+    det.calls = 0
+    process_video(pipe, path, tmp_path, resume=True, progress=False)
+    assert det.calls == (N_FRAMES - 7) + 4
+
+
+def test_resume_with_other_settings_is_refused(clip, tmp_path):
+    path, boxes = clip
+    pipe = HandVisibilityPipeline(BrightnessNet(), BoxesFileDetector(boxes))
+    process_video(pipe, path, tmp_path, max_frames=4, progress=False, settings={"model": "lite"}, threshold=0.5)
+    before = (tmp_path / "clip.jsonl").read_text()
+    for kw in ({"settings": {"model": "synth"}}, {"settings": {"model": "lite"}, "frame_skip": 2},
+               {"settings": {"model": "lite"}, "threshold": 0.9}):
+        with pytest.raises(ConfigError, match="would mix two runs") as exc:
+            process_video(pipe, path, tmp_path, resume=True, progress=False, **kw)
+        assert exc.value.field == "--resume"
+        assert (tmp_path / "clip.jsonl").read_text() == before  # nothing of the stored run changed
+    summary = process_video(pipe, path, tmp_path, resume=True, progress=False, settings={"model": "lite"},
+                            threshold=0.5)
+    assert summary.reused == 4 and summary.processed == N_FRAMES - 4
 
 
 def test_a_video_cut_short_keeps_partial_results(clip, tmp_path):

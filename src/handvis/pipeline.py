@@ -13,6 +13,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
+from .devices import DTYPES, resolve_device, resolve_dtype  # noqa: F401 (DTYPES re-exported)
 from .crop import crop_hands, crop_to_image, image_to_crop, to_tensor, validate_box
 from .detectors.base import Detection
 from .errors import BoxError, ConfigError
@@ -23,10 +24,6 @@ from .models.net import DEFAULT_MODEL
 KEYPOINT_SOURCES = ("auto", "detector", "model", "none")
 # Where the embedded models read each joint (HandVisibilityPipeline, `score_at=`).
 SCORE_AT = ("keypoints", "model")
-
-DTYPES = {"fp32": torch.float32, "float32": torch.float32, "bf16": torch.bfloat16, "bfloat16": torch.bfloat16,
-          "fp16": torch.float16, "float16": torch.float16}
-
 
 @dataclass
 class HandResult:
@@ -84,16 +81,6 @@ class HandResult:
                    visibility_raw=None if d.get("visibility_raw") is None else np.asarray(d["visibility_raw"]))
 
 
-def resolve_dtype(dtype: str | torch.dtype | None) -> torch.dtype | None:
-    """'fp32' | 'bf16' | 'fp16' | torch.dtype | None -> torch.dtype or None."""
-    if dtype is None or isinstance(dtype, torch.dtype):
-        return dtype
-    try:
-        return DTYPES[str(dtype).lower()]
-    except KeyError:
-        raise ConfigError(f"unknown dtype '{dtype}'; choose fp32, bf16 or fp16", field="dtype") from None
-
-
 class HandVisibilityPipeline:
     """Detect hands, crop them and predict per-joint visibility.
 
@@ -120,7 +107,7 @@ class HandVisibilityPipeline:
     def __init__(self, model: Any = DEFAULT_MODEL, detector=None, *, keypoints: Any = "auto",
                  score_at: str = "keypoints", device: str = "cpu", dtype: str | torch.dtype | None = None,
                  conf: float = 0.5, batch_size: int = 32):
-        self.device = torch.device(device)
+        self.device = resolve_device(device)
         self.dtype = resolve_dtype(dtype)
         if isinstance(model, torch.nn.Module):
             net = model.to(self.device)
@@ -157,10 +144,7 @@ class HandVisibilityPipeline:
                               field="detector")
         dets = [d for d in self.detector(image_rgb, name=name) if d.score >= self.conf]
         dets = self._usable(dets, image_rgb.shape, name)
-        if self.keypoints == "none" or self.keypoints is None:
-            for d in dets:
-                d.keypoints = None
-        elif callable(self.keypoints) and dets:
+        if callable(self.keypoints) and dets:
             for d, kp in zip(dets, self.keypoints(image_rgb, dets)):
                 d.keypoints = None if kp is None else np.asarray(kp, np.float64).reshape(NUM_JOINTS, 2)
         return dets
@@ -204,6 +188,7 @@ class HandVisibilityPipeline:
                 given += [d.keypoints for d in dets]
         all_crops = np.concatenate(crops) if crops else np.zeros((0, 256, 256, 3), np.uint8)
         at = None
+        # (with keypoints="none" the detector's keypoints are still where the joints are read, only not returned)
         if self.score_at == "keypoints" and self.keypoints != "model" and any(kp is not None for kp in given):
             at = np.stack([np.full((NUM_JOINTS, 2), np.nan) if kp is None
                            else image_to_crop(np.asarray(kp, np.float64).reshape(NUM_JOINTS, 2), win)
@@ -217,6 +202,8 @@ class HandVisibilityPipeline:
                 kp = d.keypoints
                 if landmarks is not None and (self.keypoints == "model" or kp is None):
                     kp = crop_to_image(landmarks[k], windows[k])
+                if self.keypoints in ("none", None):
+                    kp = None
                 hands.append(HandResult(box=d.box.copy(), is_right=d.is_right, score=d.score, visibility=vis[k],
                                         keypoints=kp, presence=None if pres is None else pres[k],
                                         extra=dict(d.extra)))

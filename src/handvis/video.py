@@ -13,8 +13,13 @@ track's side), then smooth.
 Resuming (``resume=True``): frames already in the JSON-lines file are not predicted
 again; their stored hands re-seed the tracker (ids and smoothed visibility) and
 are drawn again, so the overlay video comes out whole. A last line cut off by a
-kill is dropped. If decoding stops early, everything up to there is kept and
-VideoDecodeError says so.
+kill is dropped. The run's settings (``settings``: model, detector, threshold,
+frame step, ...) are kept beside the results (``.<stem>.settings.json``) and a resume
+with other settings is refused, so one file never mixes two runs. MediaPipe's
+detectors track from frame to frame, so before the first new frame the detector is
+run again on up to ``WARM_UP_FRAMES`` stored frames: the frames after the resume point
+then come out close to, not always exactly as, an uninterrupted run's. If decoding
+stops early, everything up to there is kept and VideoDecodeError says so.
 """
 from __future__ import annotations
 
@@ -36,6 +41,7 @@ from .pipeline import HandResult, HandVisibilityPipeline
 from .tracking import HandTracker
 from .viz import draw_hands
 
+WARM_UP_FRAMES = 30  # stored frames the detector sees again before a resumed run's first new frame
 VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
 
 
@@ -203,11 +209,36 @@ def read_jsonl(path: str | Path) -> dict[int, dict]:
     return done
 
 
+def settings_file(out_dir: Path, stem: str) -> Path:
+    """Where a video's run settings are kept beside its results."""
+    return Path(out_dir) / f".{stem}.settings.json"
+
+
+def check_same_settings(path: Path, settings: dict, results: Path) -> None:
+    """Refuse to resume ``results`` with settings other than those stored in ``path`` (absent: a run
+    from before settings were kept, accepted)."""
+    if not path.is_file():
+        return
+    try:
+        stored = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return  # unreadable: nothing to compare with (it is rewritten below)
+    differ = [f"{k} {stored.get(k)!r} -> {settings.get(k)!r}" for k in sorted(set(stored) | set(settings))
+              if stored.get(k) != settings.get(k)]
+    if differ:
+        raise ConfigError(f"--resume would mix two runs in one file ({'; '.join(differ)}); rerun without --resume "
+                          "or with the stored settings", path=results, field="--resume")
+
+
 def process_video(pipeline: HandVisibilityPipeline, path: str | Path, out_dir: str | Path, *,
                   frame_skip: int = 1, max_frames: int | None = None, smoothing: float = 0.0,
                   resume: bool = False, threshold: float = VISIBLE_THRESHOLD, write_video: bool = True,
-                  batch_frames: int = 8, progress: bool = True, tracker: HandTracker | None = None) -> VideoSummary:
+                  batch_frames: int = 8, progress: bool = True, tracker: HandTracker | None = None,
+                  settings: dict | None = None) -> VideoSummary:
     """Run ``pipeline`` over a video; write ``<out_dir>/<stem>.jsonl`` (+ ``<stem>.mp4``).
+
+    ``settings``: what the results depend on (JSON values); with ``resume`` they must equal the
+    stored run's (ConfigError naming the ones that differ).
 
     Frames are predicted ``batch_frames`` at a time (one forward pass for all their
     hands), then tracked in order. Raises VideoDecodeError after writing partial results
@@ -220,9 +251,17 @@ def process_video(pipeline: HandVisibilityPipeline, path: str | Path, out_dir: s
     info = video_info(path)
     jsonl_path = out_dir / f"{path.stem}.jsonl"
     video_path = out_dir / f"{path.stem}.mp4"
+    settings_path = settings_file(out_dir, path.stem)
+    if settings is not None:
+        settings = {**settings, "frame_skip": frame_skip, "smoothing": smoothing, "threshold": threshold}
+    if resume and jsonl_path.is_file() and settings is not None:
+        check_same_settings(settings_path, settings, jsonl_path)
     done = read_jsonl(jsonl_path) if resume else {}
     if resume and jsonl_path.is_file():  # rewrite without a cut-off last line, in frame order
         write_text(jsonl_path, "".join(json.dumps(done[k]) + "\n" for k in sorted(done)))
+    if settings is not None:
+        write_text(settings_path, json.dumps(settings, indent=1, sort_keys=True) + "\n")
+    warm_up: list[np.ndarray] = []  # the stored frames just before the next new one
     tracker = tracker or HandTracker(smoothing=smoothing)
     writer, tmp_video = None, None
     if write_video:
@@ -271,7 +310,11 @@ def process_video(pipeline: HandVisibilityPipeline, path: str | Path, out_dir: s
                         tracker.restore(hands)
                         counts["reused"] += 1
                         emit(index, frame, hands)
+                        warm_up = (warm_up + [frame])[max(0, len(warm_up) + 1 - WARM_UP_FRAMES):]
                         continue
+                    for old in warm_up:  # the detector's own tracking picks up where the stored run was
+                        pipeline.detect(old)
+                    warm_up = []
                     pending.append((index, frame))
                     if len(pending) >= batch_frames:
                         flush(sink)

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from handvis.atomic import atomic_path, ensure_writable_dir, write_json
+from handvis.devices import resolve_device, resolve_dtype
 from handvis.errors import ConfigError, ImageReadError
 from handvis.joints import VISIBLE_THRESHOLD
 
@@ -245,6 +246,13 @@ def _unlisted(detector, name: str, video: bool = False) -> bool:
                    for k in getattr(detector, "entries", {}))
 
 
+def run_settings(args: argparse.Namespace) -> dict:
+    """What a video's results depend on besides the frame step, smoothing and threshold (which
+    process_video adds): a resumed run must have the same."""
+    return {"model": str(args.model), "detector": args.detector, "boxes": args.boxes, "keypoints": args.keypoints,
+            "score_at": getattr(args, "score_at", "keypoints"), "dtype": args.dtype, "conf": args.conf}
+
+
 def _say(line: str) -> None:
     from tqdm import tqdm  # noqa: PLC0415
 
@@ -257,7 +265,7 @@ def run(args: argparse.Namespace) -> int:
     from handvis import distributed  # noqa: PLC0415
     from handvis.crop import crop_hands  # noqa: PLC0415
     from handvis.imagesize import max_pixels_from  # noqa: PLC0415
-    from handvis.video import process_video, video_info  # noqa: PLC0415
+    from handvis.video import process_video, settings_file, video_info  # noqa: PLC0415
     from handvis.viz import draw_hands  # noqa: PLC0415
 
     if not 0.0 <= args.smoothing < 1.0:
@@ -273,6 +281,7 @@ def run(args: argparse.Namespace) -> int:
     max_pixels = max_pixels_from(getattr(args, "max_pixels", None))
     distributed.init()  # under torchrun each rank predicts its block of the inputs (docs/distributed.md)
     args.device = distributed.local_device(args.device)
+    resolve_device(args.device), resolve_dtype(args.dtype)  # before any output folder is made
     images, videos, problems = collect_inputs(args.paths)
     images, videos = _unique(images), _unique(videos)  # the same file given twice is predicted once
     for msg in problems:
@@ -290,7 +299,12 @@ def run(args: argparse.Namespace) -> int:
     planned = [out / with_ext(name, ext) for name in image_names.values() for ext in (".png", ".json")]
     planned += [out / with_ext(name, ext) for name in video_names.values() for ext in (".jsonl", ".mp4")]
     planned += [out / name.parent / f".{name.name}.partial.mp4" for name in video_names.values()]
+    planned += [settings_file(out / name.parent, name.name) for name in video_names.values()]
     check_no_input_overwritten(images + videos, planned)
+    input_dirs = {Path(p).resolve() for p in args.paths if Path(p).is_dir()}
+    if out.resolve() in input_dirs:  # a second run would read the first run's overlays as inputs
+        raise ConfigError(f"--out {out} is an input folder: its overlays would be read as images on the next run; "
+                          "choose another folder", field="--out")
     crop_dirs = {(out / f"{n.as_posix()}_crops").resolve() for n in image_names.values()}
     if args.save_crops and any(p.resolve().parent in crop_dirs for p in images + videos):
         raise ConfigError("--save-crops would overwrite an input in a *_crops folder; choose another --out",
@@ -358,7 +372,8 @@ def run(args: argparse.Namespace) -> int:
                       f"of '{path.name}': no hands", file=sys.stderr)
             summary = process_video(vpipe, path, out / video_names[path].parent, frame_skip=args.frame_skip,
                                     max_frames=args.max_frames, smoothing=args.smoothing, resume=args.resume,
-                                    threshold=args.threshold, write_video=not args.no_video)
+                                    threshold=args.threshold, write_video=not args.no_video,
+                                    settings=run_settings(args))
             totals["videos"] += 1
             wrote = f"{summary.jsonl}" + (f", {summary.video}" if summary.video else "")
             _say(f"{path}: {summary.processed} frames predicted, {summary.reused} reused -> {wrote}")

@@ -41,6 +41,9 @@ def make_detector(kind: str | None = None, *, boxes: str | Path | None = None, w
     around MediaPipe Pose's wrists, and on the whole frame where there is no person), 'mediapipe'
     (MediaPipe Hands on the whole frame only), 'yolo', 'whole' (the image is one hand crop)."""
     kind = kind or default_detector_kind(boxes)
+    if boxes is not None and kind != "boxes":  # a boxes file would be silently ignored
+        raise ConfigError(f"--boxes {boxes} gives the hands itself; it cannot be combined with --detector {kind} "
+                          "(drop one of them)", field="boxes")
     try:
         return _make(kind, boxes, weights, device, video, is_right)
     except ImportError as exc:  # an optional back end is missing: a user error with a fix

@@ -16,6 +16,7 @@ the file has no hands.
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -68,11 +69,19 @@ def load_boxes_file(path: str | Path) -> dict[str, list[Detection]]:
     if not isinstance(raw, dict):
         raise AnnotationError("the top level must be an object {image name: [hands]}", path=path)
     out: dict[str, list[Detection]] = {}
+    unknown: set[str] = set()
     for name, hands in raw.items():
         if not isinstance(hands, list):
             raise AnnotationError("must be a list of hands", path=path, field=name)
         out[name] = [_parse_hand(hand, path, f"{name}[{i}]") for i, hand in enumerate(hands)]
+        unknown.update(k for hand in hands for k in hand if k not in KNOWN_KEYS)
+    if unknown:  # a typo ("keypoint") would otherwise be dropped without a word; extra fields are fine
+        warnings.warn(f"{path}: ignored key(s) {', '.join(map(repr, sorted(unknown)))} (a hand has "
+                      f"{', '.join(sorted(KNOWN_KEYS))})", stacklevel=2)
     return out
+
+
+KNOWN_KEYS = {"box", "is_right", "score", "keypoints"}
 
 
 def _parse_hand(hand: Any, path: Path, where: str) -> Detection:
@@ -84,12 +93,15 @@ def _parse_hand(hand: Any, path: Path, where: str) -> Detection:
     if not (box[2] > box[0] and box[3] > box[1]):
         raise AnnotationError(f"degenerate box {box.tolist()} (need x1 > x0 and y1 > y0)", path=path,
                               field=f"{where}.box")
-    side = hand.get("is_right")
+    if "is_right" not in hand:
+        raise AnnotationError("missing (true for a right hand, false for a left one)", path=path,
+                              field=f"{where}.is_right")
+    side = hand["is_right"]
     if not isinstance(side, bool):
         raise AnnotationError(f"must be true or false, got {side!r}", path=path, field=f"{where}.is_right")
     score = hand.get("score", 1.0)
-    if isinstance(score, bool) or not isinstance(score, (int, float)) or not np.isfinite(score):
-        raise AnnotationError(f"must be a number, got {score!r}", path=path, field=f"{where}.score")
+    if isinstance(score, bool) or not isinstance(score, (int, float)) or not 0.0 <= score <= 1.0:
+        raise AnnotationError(f"must be a confidence in [0, 1], got {score!r}", path=path, field=f"{where}.score")
     kp = hand.get("keypoints")
     keypoints = None if kp is None else _numbers(kp, (21, 2), path, f"{where}.keypoints")
     return Detection(box=box, is_right=side, score=float(score), keypoints=keypoints, extra={"source": "boxes_file"})
@@ -100,7 +112,8 @@ def _numbers(value: Any, shape: tuple[int, ...], path: Path, field: str) -> np.n
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
         raise AnnotationError(f"must be numbers of shape {shape}", path=path, field=field) from None
-    if arr.shape != shape or not np.all(np.isfinite(arr)):
-        raise AnnotationError(f"must be finite numbers of shape {shape}, got shape {arr.shape}", path=path,
-                              field=field)
+    if arr.shape != shape:
+        raise AnnotationError(f"must be numbers of shape {shape}, got shape {arr.shape}", path=path, field=field)
+    if not np.all(np.isfinite(arr)):
+        raise AnnotationError(f"must be finite numbers, got {np.asarray(value).tolist()}", path=path, field=field)
     return arr

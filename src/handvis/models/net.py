@@ -216,8 +216,10 @@ def build_model(config: ModelConfig | dict, *, pretrained: bool | None = None,
 
 
 def _finish(net: VisibilityNet, device, dtype) -> VisibilityNet:
-    net.to(device)
-    net.to_dtype(dtype)
+    from handvis.devices import resolve_device, resolve_dtype
+
+    net.to(resolve_device(device))
+    net.to_dtype(resolve_dtype(dtype))
     return net.eval()
 
 
@@ -242,9 +244,13 @@ def load_model(name_or_path: str | Path = DEFAULT_MODEL, *, head: str | Path | N
     ``backbone`` is a path or hub name of the backbone weights; ``head`` a
     path or hub name of a head checkpoint (best.pt layout or our folder).
     ``backbone_kwargs`` sets the encoder's size (tiny test models).
-    ``dtype`` casts the backbone (e.g. torch.bfloat16); the head stays float32.
+    ``dtype`` casts the backbone (torch.bfloat16 or "bf16", ...); the head stays float32.
+    ``device`` and ``dtype`` are checked before anything loads (handvis.devices).
     """
     from handvis import weights as W
+    from handvis.devices import resolve_device, resolve_dtype
+
+    resolve_device(device), resolve_dtype(dtype)  # fail before minutes of loading, naming the argument
 
     name = str(name_or_path)
     opts = dict(backbone=backbone, trust_checkpoint=trust_checkpoint, backbone_kwargs=backbone_kwargs,
