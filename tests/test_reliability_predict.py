@@ -219,3 +219,30 @@ def test_load_model_takes_the_same_dtype_names_as_the_pipeline():
     assert next(net.backbone.parameters()).dtype == torch.bfloat16
     with pytest.raises(ConfigError, match="unknown dtype"):
         handvis.load_model("synth", dtype="fp8")
+
+
+def test_a_video_whose_stored_results_are_corrupt_fails_alone_on_resume(tmp_path, model_dir, capsys):
+    from tests.test_video import make_video
+
+    vids = tmp_path / "vids"
+    vids.mkdir()
+    for name in ("a.avi", "b.avi"):
+        make_video(vids / name, n=4)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "a.jsonl").write_text('{"frame": 0, "hands": []}\nnot json\n{"frame": 2, "hands": []}\n')
+    cli, args = _predict_args([vids / "a.avi", vids / "b.avi"], out, model=model_dir, detector="whole",
+                              resume=True, no_video=True)
+    assert cli.run(args) == 1
+    err = capsys.readouterr().err
+    assert "a.jsonl" in err and "line 2 is not a results line" in err
+    assert len((out / "b.jsonl").read_text().splitlines()) == 4  # the other video went on
+
+
+def test_an_unknown_model_name_lists_the_models_not_the_weight_files():
+    from handvis import load_model
+    from handvis.errors import WeightsNotFoundError
+
+    with pytest.raises(WeightsNotFoundError, match="unknown model 'litte'; the models are lite, synth") as exc:
+        load_model("litte")
+    assert "best.pt, best_hamer.pt" not in str(exc.value)

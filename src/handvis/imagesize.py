@@ -142,8 +142,8 @@ def check_pixels(data: bytes, max_pixels: int, *, name: str | Path | None = None
     if w <= 0 or h <= 0:
         raise ImageReadError(f"the header says {w}x{h} pixels", path=name)
     if w * h > max_pixels:
-        raise ImageReadError(f"the image is {w}x{h} = {w * h / 1e6:.1f} megapixels; the limit is "
-                             f"{max_pixels / 1e6:.1f} ({hint} or ${MAX_PIXELS_ENV})", path=name)
+        raise ImageReadError(f"the image is {w}x{h} = {w * h / 1e6:.3g} megapixels; the limit is "
+                             f"{max_pixels / 1e6:.3g} ({hint} or ${MAX_PIXELS_ENV})", path=name)
     return size
 
 

@@ -11,7 +11,6 @@ import cv2
 import numpy as np
 
 from handvis.atomic import atomic_path, ensure_writable_dir, write_json
-from handvis.devices import resolve_device, resolve_dtype
 from handvis.errors import ConfigError, ImageReadError
 from handvis.joints import VISIBLE_THRESHOLD
 
@@ -76,8 +75,14 @@ def collect_inputs(paths: list[str]) -> tuple[list[Path], list[Path], list[str]]
         if p.is_dir():
             files = sorted(f for f in p.iterdir() if f.is_file())
             found = [f for f in files if f.suffix.lower() in IMAGE_EXTS or is_video(f)]
+            subfolders = sum(1 for f in p.iterdir() if f.is_dir() and not f.name.startswith("."))
             if not found:
-                problems.append(f"{p}: no images or videos in this folder")
+                problems.append(f"{p}: no images or videos in this folder"
+                                + (f" ({subfolders} subfolder(s) are not searched: give them as paths)"
+                                   if subfolders else ""))
+            elif subfolders:
+                print(f"handvis predict: note: {p}: {subfolders} subfolder(s) not searched (give them as paths)",
+                      file=sys.stderr)
             for f in found:
                 (videos if is_video(f) else images).append(f)
         elif p.is_file():
@@ -264,6 +269,7 @@ def run(args: argparse.Namespace) -> int:
 
     from handvis import distributed  # noqa: PLC0415
     from handvis.crop import crop_hands  # noqa: PLC0415
+    from handvis.devices import resolve_device, resolve_dtype  # noqa: PLC0415
     from handvis.imagesize import max_pixels_from  # noqa: PLC0415
     from handvis.video import process_video, settings_file, video_info  # noqa: PLC0415
     from handvis.viz import draw_hands  # noqa: PLC0415
@@ -306,6 +312,9 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--out {out} is an input folder: its overlays would be read as images on the next run; "
                           "choose another folder", field="--out")
     crop_dirs = {(out / f"{n.as_posix()}_crops").resolve() for n in image_names.values()}
+    if args.save_crops and videos and distributed.is_main():
+        print("handvis predict: note: --save-crops writes the crops of images only, not of video frames",
+              file=sys.stderr)
     if args.save_crops and any(p.resolve().parent in crop_dirs for p in images + videos):
         raise ConfigError("--save-crops would overwrite an input in a *_crops folder; choose another --out",
                           field="--out")
@@ -364,7 +373,7 @@ def run(args: argparse.Namespace) -> int:
             info = video_info(path)
             if info.width * info.height > max_pixels:
                 raise ImageReadError(f"frames of {info.width}x{info.height} pixels are over the limit of "
-                                     f"{max_pixels / 1e6:.1f} megapixels (--max-pixels or $HANDVIS_MAX_PIXELS)",
+                                     f"{max_pixels / 1e6:.3g} megapixels (--max-pixels or $HANDVIS_MAX_PIXELS)",
                                      path=path)
             vpipe = build_pipeline(args, video=True)  # a fresh detector: MediaPipe tracks within one video
             if _unlisted(vpipe.detector, path.name, video=True):
@@ -380,6 +389,11 @@ def run(args: argparse.Namespace) -> int:
         except ImageReadError as exc:
             print(f"handvis predict: {exc}", file=sys.stderr)
             failed += 1
+        except ConfigError as exc:  # this video's stored results cannot be resumed: the other inputs go on
+            if exc.field not in ("frame", "--resume"):
+                raise
+            print(f"handvis predict: {exc}", file=sys.stderr)
+            failed += 1
     # The merged summary: every rank's counts, reported once.
     *counts, failed = distributed.all_reduce_sum([*totals.values(), failed])
     totals, failed = dict(zip(totals, map(int, counts))), int(failed)
@@ -392,7 +406,7 @@ def run(args: argparse.Namespace) -> int:
                      + (f" ({totals['empty']} with no hands found)" if totals["empty"] else ""))
     if given["videos"]:
         parts.append(f"{totals['videos']} video{'s' if totals['videos'] != 1 else ''}")
-    _say(f"handvis predict: {'; '.join(parts)}; results in {out}" + (f"; {failed} input(s) failed" if failed else ""))
-    if failed:
-        print(f"handvis predict: {failed} input(s) failed", file=sys.stderr)
+    wrote = totals["images"] or totals["videos"]
+    _say(f"handvis predict: {'; '.join(parts)}; " + (f"results in {out}" if wrote else "no results written")
+         + (f"; {failed} input(s) failed" if failed else ""))
     return 1 if failed else 0

@@ -268,6 +268,7 @@ def load_model(name_or_path: str | Path = DEFAULT_MODEL, *, head: str | Path | N
     try:
         bb_name = canonical_name(name)
     except ValueError:  # not a backbone name: the model is a head file
+        _known_model_or_file(name)
         return _finish(load_published(name, **opts), device, dtype)
     if head is None:
         head = BACKBONES[bb_name].published_head
@@ -280,6 +281,20 @@ def load_model(name_or_path: str | Path = DEFAULT_MODEL, *, head: str | Path | N
                                   path=head)
         return _finish(net, device, dtype)
     return _finish(load_published(head, expect_backbone=bb_name, **opts), device, dtype)
+
+
+def _known_model_or_file(name: str) -> None:
+    """Refuse a model name that is none of the models, naming the models (not the weight files)."""
+    from handvis.cache import REGISTRY, local_path
+    from handvis.errors import WeightsNotFoundError
+
+    looks_like_a_path = "/" in name or "\\" in name or Path(name).suffix != ""
+    if looks_like_a_path or Path(name).expanduser().exists() or name in REGISTRY or local_path(name).exists():
+        return
+    published = ", ".join(b for b, spec in sorted(BACKBONES.items()) if spec.published_head)
+    raise WeightsNotFoundError(f"unknown model {name!r}; the models are {', '.join(SHIPPED)} (shipped with handvis), "
+                               f"{published} (published heads, downloaded once), a model folder (model.safetensors "
+                               "+ config.json) or a head file (best.pt)")
 
 
 def load_shipped(name: str, **opts) -> VisibilityNet:
