@@ -242,6 +242,15 @@ def test_offline_message_names_file_hub_id_and_local_path():
     assert str(hub.local_path("hamer.ckpt")) in msg and "offline" in msg
     with pytest.raises(WeightsNotFoundError, match="ryhara/hand-visibility-detector"):
         load_model("wilor")
+    assert "run `handvis download hamer.ckpt` with network access" in msg  # the advice where weights are needed
+
+
+def test_the_download_command_itself_advises_unsetting_offline_and_copying_the_file():
+    with pytest.raises(WeightsNotFoundError) as e:
+        hub.download("hamer.ckpt", asked=True)
+    msg = str(e.value)
+    assert "unset it to download" in msg and f"Copy it to {hub.local_path('hamer.ckpt')}" in msg
+    assert "run `handvis download" not in msg and "Set HANDVIS_OFFLINE" not in msg
 
 
 def test_cache_sidecar_detects_changes_and_known_prefix(tmp_path):

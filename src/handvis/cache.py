@@ -147,17 +147,21 @@ def verify(path: str | Path, entry: HubFile | None) -> str:
     return digest
 
 
-def not_found(name: str, why: str = "") -> WeightsNotFoundError:
+def not_found(name: str, why: str = "", *, asked: bool = False) -> WeightsNotFoundError:
+    """The error for a weight file that is not here; ``asked``: the user ran `handvis download`,
+    so the advice is where to put a copy, not to run that command."""
     entry = REGISTRY.get(name)
     where = " or ".join(s.describe() for s in entry.sources) if entry else "(no known source)"
-    msg = (f"weight file '{name}' is not available locally{(' (' + why + ')') if why else ''}. "
-           f"Source: {where}. Put it at {local_path(name)} (or set HANDVIS_CACHE), "
-           f"or run `handvis download {name}` with network access.")
+    fix = (f"Copy it to {local_path(name)} (or into the folder HANDVIS_CACHE names) from a machine with network "
+           f"access, where `handvis download {name}` fetches it." if asked else
+           f"Put it at {local_path(name)} (or set HANDVIS_CACHE), or run `handvis download {name}` with network access.")
+    msg = f"weight file '{name}' is not available locally{(' (' + why + ')') if why else ''}. Source: {where}. {fix}"
     return WeightsNotFoundError(msg, path=local_path(name))
 
 
-def download(name: str, *, force: bool = False) -> Path:
-    """Fetch the named file into the cache (verified) and return its path."""
+def download(name: str, *, force: bool = False, asked: bool = False) -> Path:
+    """Fetch the named file into the cache (verified) and return its path; ``asked``: called by
+    `handvis download` itself (its errors then advise accordingly)."""
     if name not in REGISTRY:
         raise WeightsNotFoundError(f"unknown weight name {name!r}; known: {', '.join(sorted(REGISTRY))}")
     entry = REGISTRY[name]
@@ -166,7 +170,8 @@ def download(name: str, *, force: bool = False) -> Path:
         verify(dest, entry)
         return dest
     if is_offline():
-        raise not_found(name, "offline mode: HF_HUB_OFFLINE or HANDVIS_OFFLINE is set")
+        raise not_found(name, "offline mode: HF_HUB_OFFLINE or HANDVIS_OFFLINE is set"
+                        + ("; unset it to download" if asked else ""), asked=asked)
     errors = []
     for src in entry.sources:
         unreachable = _unreachable(src)
@@ -186,8 +191,8 @@ def download(name: str, *, force: bool = False) -> Path:
                 Path(tmp).unlink()
         verify(dest, entry)
         return dest
-    raise not_found(name, "download failed: " + "; ".join(errors) + ". Offline? Set HANDVIS_OFFLINE=1 to skip "
-                    "downloads")
+    hint = "" if asked else ". Offline? Set HANDVIS_OFFLINE=1 to skip downloads"
+    raise not_found(name, "download failed: " + "; ".join(errors) + hint, asked=asked)
 
 
 def _host(src: Source) -> tuple[str, int]:

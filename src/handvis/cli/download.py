@@ -29,6 +29,6 @@ def run(args: argparse.Namespace) -> int:
         return 0
     names = hub.expand_names(args.names)
     for name in names:
-        path = hub.download(name, force=args.force)
+        path = hub.download(name, force=args.force, asked=True)
         print(f"{name}: {path}")
     return 0
