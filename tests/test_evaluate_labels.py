@@ -81,6 +81,8 @@ def test_tables_report_the_rates_per_subset_and_overall(renders, tmp_path):
     assert "by the renderer's label" in md
     visible = [table["per_model"][m]["X"]["called_visible_by_label"]["visible"]["called_visible"] for m in "ab"]
     assert f"{100 * np.mean(visible):.1f} %" in md
+    for model in "ab":  # two models: each one's own row, not only their mean
+        assert f"| {model} | X | " in md and f"{table['per_model'][model]['X']['mAP']:.3f}" in md
     # Without labels (real data) the section is left out, not filled with zeros.
     plain = metrics_table(result)
     assert "called_visible_by_label" not in plain["per_model"]["a"]["X"]

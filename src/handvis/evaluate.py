@@ -218,6 +218,13 @@ def write_tables(table: dict[str, Any], out: Path, name: str = "metrics") -> lis
         lines.append(f"| {subset} | {agg['n_samples']} | " +
                      " | ".join(_fmt(agg[k]["mean"], agg[k]["std"], len(table["models"]) > 1)
                                 for k in METRIC_KEYS) + " |")
+    if len(table["models"]) > 1:  # different models are compared row by row (the mean is for seeds)
+        lines += ["", "Per model:", "", "| model | subset | n | " + " | ".join(METRIC_KEYS) + " |",
+                  "|---" * (len(METRIC_KEYS) + 3) + "|"]
+        for model, rows in table["per_model"].items():
+            for subset, row in rows.items():
+                lines.append(f"| {model} | {subset} | {row['n_samples']} | "
+                             + " | ".join(_fmt(row[k], 0.0, False) for k in METRIC_KEYS) + " |")
     lines += _called_visible_lines(table)
     write_text(out / f"{name}.md", "\n".join(lines) + "\n")
     return [out / f"{name}.{ext}" for ext in ("json", "csv", "md")]
