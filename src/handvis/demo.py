@@ -48,9 +48,12 @@ def render_demo(out: str | Path = "handvis-demo", scenes: int = 24, views: int =
 
     Returns the visibility metrics and the triangulation rows (what ``results.json`` holds).
     """
+    from handvis.errors import ConfigError
+
+    if scenes < 1:
+        raise ConfigError(f"must be >= 1, got {scenes}", field="scenes")
     if not 2 <= views <= 8:
-        from handvis.errors import ConfigError
-        raise ConfigError(f"--views must be 2-8, got {views}", field="views")
+        raise ConfigError(f"must be 2-8, got {views}", field="views")
     import cv2
 
     from handvis.atomic import atomic_path, write_json
@@ -153,13 +156,17 @@ def _print_summary(comparison, vm, F, V, in_view, out: Path, seconds: float) -> 
 
 def demo_image(image_path: str | Path, out: str | Path, boxes: str | Path | None = None, model: str = "lite",
                device: str = "cpu", threshold: float = VISIBLE_THRESHOLD) -> list:
-    """Run the pipeline on one image file; write ``<stem>.png`` (overlay) and ``<stem>.json`` under ``out``."""
-    from handvis.data.base import read_image_rgb
-    from handvis.pipeline import HandVisibilityPipeline
-    from handvis.viz import draw_hands
-    from handvis.atomic import atomic_path, write_json
-    from handvis.detectors import make_detector, default_detector_kind
+    """Run the pipeline on one image file; write ``<stem>.png`` (overlay) and ``<stem>.json`` under ``out``.
+
+    The JSON is the one ``handvis predict`` writes for an image (docs/json_schema.md).
+    """
     import cv2
+
+    from handvis.atomic import atomic_path, write_json
+    from handvis.data.base import read_image_rgb
+    from handvis.detectors import default_detector_kind, make_detector
+    from handvis.pipeline import HandVisibilityPipeline, image_record
+    from handvis.viz import draw_hands
 
     image = read_image_rgb(image_path)
     kind = "boxes" if boxes else default_detector_kind()
@@ -170,8 +177,8 @@ def demo_image(image_path: str | Path, out: str | Path, boxes: str | Path | None
     stem = Path(image_path).stem
     with atomic_path(out / f"{stem}.png") as tmp:
         cv2.imwrite(str(tmp), draw_hands(image, hands, threshold=threshold)[..., ::-1])
-    write_json(out / f"{stem}.json", {"file": str(image_path), "width": image.shape[1], "height": image.shape[0],
-                                      "detector": kind, "hands": [h.to_dict(threshold) for h in hands]})
+    write_json(out / f"{stem}.json", image_record(Path(image_path).name, image, hands, model=str(model),
+                                                  threshold=threshold))
     print(f"{len(hands)} hand(s) in {image_path} (detector: {kind}); wrote {out / (stem + '.png')}")
     for i, h in enumerate(hands):
         print(f"  hand {i}: {'right' if h.is_right else 'left'}, visible joints "

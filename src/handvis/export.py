@@ -23,6 +23,9 @@ from .atomic import atomic_path
 from .errors import ConfigError, HandvisError
 
 FORMATS = ("torchscript", "pt2", "onnx")
+# The file name ending `handvis export` gives each format, and the endings that mean one format only.
+SUFFIXES = {"torchscript": ".torchscript.pt", "pt2": ".pt2", "onnx": ".onnx"}
+FORMAT_OF_SUFFIX = {".pt2": "pt2", ".onnx": "onnx", ".pt": "torchscript"}
 # onnx 1.23+ needs protobuf>=6, which breaks MediaPipe 0.10.14 (protobuf<5); 1.22 works with protobuf 4.25.
 ONNX_INSTALL = ('pip install "onnx>=1.17,<1.23" onnxscript onnxruntime '
                 '(in a handvis checkout: pip install -e ".[onnx]")')
@@ -99,11 +102,24 @@ def probability_difference(expected, got) -> float:
                for a, b in zip(exp, out))
 
 
+def check_output(path: str | Path, fmt: str, *, field: str = "path") -> None:
+    """ConfigError for an output the export cannot write or would mislabel: an unknown format, a
+    folder, or a name ending in another format's suffix (``lite.onnx`` holding a pt2 program)."""
+    if fmt not in FORMATS:
+        raise ConfigError(f"unknown format {fmt!r}; choose one of {FORMATS}", field="format")
+    path = Path(path)
+    if path.is_dir():
+        raise ConfigError("is a folder; give a file name", path=path, field=field)
+    named = FORMAT_OF_SUFFIX.get(path.suffix.lower())
+    if named is not None and named != fmt:
+        raise ConfigError(f"the suffix {path.suffix} is that of {named} files, not {fmt}; name it "
+                          f"{path.stem}{SUFFIXES[fmt]}, or export as {named}", path=path, field=field)
+
+
 def export_model(net, path: str | Path, fmt: str = "pt2", *, batch: int = 2, atol: float = 1e-4) -> Path:
     """Write ``net`` to ``path`` in ``fmt``; raise if the exported model's probabilities differ from
     the eager model's by more than ``atol``."""
-    if fmt not in FORMATS:
-        raise ConfigError(f"unknown format {fmt!r}; choose one of {FORMATS}", field="format")
+    check_output(path, fmt)
     module = _Exportable(net.eval()).eval()
     # crops as float in 0..255 (what the exported model takes; uint8 crops .float() first)
     example = torch.rand(batch, 3, 256, 256, generator=torch.Generator().manual_seed(0)) * 255

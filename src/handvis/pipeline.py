@@ -81,6 +81,14 @@ class HandResult:
                    visibility_raw=None if d.get("visibility_raw") is None else np.asarray(d["visibility_raw"]))
 
 
+def image_record(name: str, image_rgb: np.ndarray, hands: Sequence[HandResult], *, model: str,
+                 threshold: float = VISIBLE_THRESHOLD) -> dict[str, Any]:
+    """The per-image JSON object that `handvis predict` and `handvis demo --image` write
+    (docs/json_schema.md)."""
+    return {"file": name, "width": int(image_rgb.shape[1]), "height": int(image_rgb.shape[0]),
+            "model": model, "threshold": threshold, "hands": [h.to_dict(threshold) for h in hands]}
+
+
 class HandVisibilityPipeline:
     """Detect hands, crop them and predict per-joint visibility.
 

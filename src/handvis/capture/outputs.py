@@ -124,6 +124,24 @@ def write_error_plot(result, path: Path) -> Path | None:
     return path
 
 
+def draw_caption(img: np.ndarray, text: str, *, margin: int = 4, largest: float = 1.0) -> None:
+    """White text on a filled black box at the top left of ``img``, shrunk to fit its width.
+
+    A box, not an outline: a thick black stroke under a thin white one does not line up with it
+    in OpenCV's Hershey fonts, and on a busy frame the two read as garbled text.
+    """
+    import cv2
+
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    scale = largest
+    # shrunk step by step: Hershey glyph advances are rounded, so width is not proportional to scale
+    while scale > 0.1 and cv2.getTextSize(text, font, scale, 1)[0][0] > img.shape[1] - 2 * margin:
+        scale *= 0.95
+    (w, h), baseline = cv2.getTextSize(text, font, scale, 1)
+    cv2.rectangle(img, (0, 0), (w + 2 * margin, h + baseline + 2 * margin), (0, 0, 0), -1)
+    cv2.putText(img, text, (margin, margin + h), font, scale, (255, 255, 255), 1, cv2.LINE_AA)
+
+
 def write_overlays(result, videos: Sequence[Path], rig, out_dir: Path, *, scale: float = 0.5,
                    progress: bool = True) -> list[Path]:
     """One overlay video per view: used detections (dots) and the reprojected 3D hands (bones)."""
@@ -166,9 +184,8 @@ def write_overlays(result, videos: Sequence[Path], rig, out_dir: Path, *, scale:
                         p = proj[f, v, h, j] * scale
                         if np.all(np.isfinite(p)):
                             cv2.circle(img, tuple(int(x) for x in p), r, col, 1, cv2.LINE_AA)
-                label = f"{name} frame {f}  orange=left blue=right  dots=detections used, rings=3D reprojected"
-                cv2.putText(img, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
-                cv2.putText(img, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+                draw_caption(img, f"{name} frame {f}  orange=left blue=right  dots=detections used, "
+                                  "rings=3D reprojected")
                 writer.write(img)
                 bar.update(1)
             if writer is not None:

@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
+from handvis.errors import ConfigError
 from handvis.joints import VISIBLE_THRESHOLD
 
 
@@ -14,7 +16,7 @@ EXAMPLES = """  handvis demo                                  # 24 rendered scen
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="handvis-demo", help="output folder (default: ./handvis-demo)")
-    p.add_argument("--scenes", type=int, default=24, help="number of rendered multi-view scenes (default 24)")
+    p.add_argument("--scenes", type=int, default=24, help="number of rendered multi-view scenes, >= 1 (default 24)")
     p.add_argument("--views", type=int, default=6, help="cameras per scene, 2-8 (default 6)")
     p.add_argument("--seed", type=int, default=0, help="seed of the rendered scenes and the simulated detector")
     p.add_argument("--model", default="lite", help="model name or folder (default: the embedded 'lite')")
@@ -24,9 +26,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--boxes", default=None, help="with --image: a boxes JSON (see docs/json_schema.md)")
 
 
+def check_arguments(args: argparse.Namespace) -> None:
+    """Refuse values that would crash the demo or give a table of NaN, before anything is written."""
+    if not 0.0 <= args.threshold <= 1.0:  # also refuses NaN
+        raise ConfigError(f"must be in [0, 1], got {args.threshold}", field="--threshold")
+    if args.image:
+        for flag, path in (("--image", args.image), ("--boxes", args.boxes)):
+            if path and not Path(path).is_file():
+                raise ConfigError(f"no such file: {path}", field=flag)
+        return
+    if args.scenes < 1:
+        raise ConfigError(f"must be >= 1, got {args.scenes}", field="--scenes")
+    if not 2 <= args.views <= 8:
+        raise ConfigError(f"must be 2-8, got {args.views}", field="--views")
+
+
 def run(args: argparse.Namespace) -> int:
+    from handvis.atomic import ensure_writable_dir
     from handvis.demo import demo_image, render_demo
 
+    check_arguments(args)
+    ensure_writable_dir(args.out, field="--out")
     common = dict(out=args.out, model=args.model, device=args.device, threshold=args.threshold)
     if args.image:
         demo_image(args.image, boxes=args.boxes, **common)

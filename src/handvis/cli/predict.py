@@ -124,12 +124,6 @@ def write_image(path: str | Path, image_rgb: np.ndarray) -> None:
         tmp.write_bytes(buf.tobytes())
 
 
-def image_record(name: str, image_rgb: np.ndarray, hands, *, model: str, threshold: float) -> dict:
-    """The per-image JSON object (docs/json_schema.md)."""
-    return {"file": name, "width": int(image_rgb.shape[1]), "height": int(image_rgb.shape[0]),
-            "model": model, "threshold": threshold, "hands": [h.to_dict(threshold) for h in hands]}
-
-
 def _unique(paths: list[Path]) -> list[Path]:
     seen, out = set(), []
     for p in paths:
@@ -270,6 +264,7 @@ def run(args: argparse.Namespace) -> int:
     from handvis import distributed  # noqa: PLC0415
     from handvis.crop import crop_hands  # noqa: PLC0415
     from handvis.devices import resolve_device, resolve_dtype  # noqa: PLC0415
+    from handvis.pipeline import image_record  # noqa: PLC0415
     from handvis.imagesize import max_pixels_from  # noqa: PLC0415
     from handvis.video import process_video, settings_file, video_info  # noqa: PLC0415
     from handvis.viz import draw_hands  # noqa: PLC0415

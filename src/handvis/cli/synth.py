@@ -5,6 +5,7 @@ import argparse
 import os
 import re
 
+from handvis.atomic import ensure_writable_dir
 from handvis.errors import ConfigError
 
 HELP = "render synthetic hands with exact visibility labels (HInt layout and multi-view scenes)"
@@ -65,7 +66,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"letters, digits and '-' only, got {args.name!r}", field="--name")
     if args.n == 0 and args.multiview_scenes == 0:
         raise ConfigError("nothing to do: give --n and/or --multiview-scenes", field="--n")
+    if args.workers < 0:
+        raise ConfigError(f"must be >= 0 (0 = all cores), got {args.workers}", field="--workers")
     workers = args.workers if args.workers > 0 else (os.cpu_count() or 1)
+    ensure_writable_dir(args.out, field="--out")
 
     from handvis.synth import writer as synth_writer  # heavy imports only when the verb runs
 

@@ -26,35 +26,62 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--root", help="dataset root (for multiview: the scene folder)")
     parser.add_argument("--predictions", help="predictions NPZ aligned with the dataset's frames")
     parser.add_argument("--simulate", type=int, metavar="N", help="run the synthetic study with N frames per setting")
-    parser.add_argument("--views", type=int, default=8, help="cameras in the synthetic rig (default 8)")
+    parser.add_argument("--views", type=int, default=8, help="cameras in the synthetic rig, >= 2 (default 8)")
     parser.add_argument("--auc", type=float, nargs="+", default=[0.67, 0.8, 0.94, 1.0],
-                        help="visibility AUCs of the synthetic settings")
+                        help="ROC-AUCs of the simulated visibility against the true one, each in [0.5, 1] "
+                             "(0.5 = chance, 1 = perfect)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--method", choices=METHODS, default="svd",
-                        help="DLT solver (default svd; fast = closed-form normal equations, same points)")
+    parser.add_argument("--method", choices=METHODS, default="fast",
+                        help="DLT solver (default fast, the library's: closed-form normal equations; svd and eigh "
+                             "give the same points)")
     parser.add_argument("--depth-reweight", action="store_true", help="second DLT pass with rows / depth")
-    parser.add_argument("--min-views", type=int, default=2)
-    parser.add_argument("--occluded-weight", type=float, default=0.02, help="oracle weight of occluded joints")
+    parser.add_argument("--min-views", type=int, default=2,
+                        help="fewest views with a detection for a joint to be triangulated, >= 2")
+    parser.add_argument("--occluded-weight", type=float, default=0.02,
+                        help="oracle weight of occluded joints, in [0, 1] (visible joints weigh 1)")
     parser.add_argument("--frame-step", type=int, default=1, help="use every k-th dataset frame")
     parser.add_argument("--no-plot", action="store_true", help="skip the box plot")
 
 
-def run(args: argparse.Namespace) -> int:
-    from handvis.triangulation import study
-
-    kw = dict(method=args.method, depth_reweight=args.depth_reweight, min_views=args.min_views,
-              occluded_weight=args.occluded_weight)
+def check_arguments(args: argparse.Namespace) -> None:
+    """Refuse values that would crash the DLT or quietly give all-NaN tables, before any work."""
     modes = sum(x is not None for x in (args.predictions_npz, args.dataset, args.simulate))
     if modes != 1:
         raise ConfigError("give exactly one of: PRED.npz, --dataset (with --root and --predictions), --simulate N",
                           field="arguments")
+    if args.dataset is not None and not (args.root and args.predictions):
+        raise ConfigError("--dataset needs --root and --predictions", field="--dataset")
+    if args.min_views < 2:
+        raise ConfigError(f"must be >= 2 (a point needs two views), got {args.min_views}", field="--min-views")
+    if not 0.0 <= args.occluded_weight <= 1.0:  # also refuses NaN
+        raise ConfigError(f"must be in [0, 1], got {args.occluded_weight}", field="--occluded-weight")
+    if args.frame_step < 1:
+        raise ConfigError(f"must be >= 1, got {args.frame_step}", field="--frame-step")
+    if args.simulate is None:
+        return
+    if args.simulate < 1:
+        raise ConfigError(f"must be >= 1, got {args.simulate}", field="--simulate")
+    if args.views < 2:
+        raise ConfigError(f"must be >= 2 (a point needs two views), got {args.views}", field="--views")
+    if args.min_views > args.views:
+        raise ConfigError(f"{args.min_views} is more than the {args.views} --views: every joint would be NaN",
+                          field="--min-views")
+    for auc in args.auc:
+        if not 0.5 <= auc <= 1.0:  # an AUC under 0.5 is a visibility worse than chance
+            raise ConfigError(f"each must be in [0.5, 1], got {auc}", field="--auc")
+
+
+def run(args: argparse.Namespace) -> int:
+    from handvis.atomic import ensure_writable_dir
+    from handvis.triangulation import study
+
+    check_arguments(args)
+    ensure_writable_dir(args.out, field="--out")
+    kw = dict(method=args.method, depth_reweight=args.depth_reweight, min_views=args.min_views,
+              occluded_weight=args.occluded_weight)
     if args.simulate is not None:
-        if args.simulate < 1:
-            raise ConfigError("must be >= 1", field="--simulate")
         comps = study.run_simulation(args.simulate, num_views=args.views, seed=args.seed, aucs=args.auc, **kw)
     elif args.dataset is not None:
-        if not args.root or not args.predictions:
-            raise ConfigError("--dataset needs --root and --predictions", field="--dataset")
         reader_kwargs = {} if args.dataset == "multiview" else {"frame_step": args.frame_step}
         comps = [study.run_dataset(args.dataset, args.root, args.predictions, reader_kwargs=reader_kwargs, **kw)]
     else:
