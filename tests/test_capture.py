@@ -375,3 +375,12 @@ def test_capture_weights_auto_keeps_the_weighting_this_recording_prefers(world):
     assert chosen == {True: "visibility", False: "uniform"}
     with pytest.raises(ConfigError, match="weights"):
         reconstruct(dets, rig, offsets=[0, 0, 0, 0], weights="median")
+
+
+def test_sync_description_says_when_no_other_shift_could_be_scored():
+    from handvis.capture.sync import SyncResult
+
+    sync = SyncResult(offsets=np.array([0, 2]), shifts=np.arange(-2, 3), costs=np.zeros((2, 5)),
+                      clarity=np.array([np.nan, np.inf]), reference=0)
+    text = sync.describe(["a", "b"])
+    assert "b 2 (the only shift that could be scored)" in text and "inf" not in text

@@ -48,8 +48,10 @@ class SyncResult:
         for v, name in enumerate(names):
             if v == self.reference:
                 parts.append(f"{name} {self.offsets[v]} (reference)")
-            else:
+            elif np.isfinite(self.clarity[v]):
                 parts.append(f"{name} {self.offsets[v]} (next best shift {self.clarity[v]:.1f}x the cost)")
+            else:  # no other shift could be scored (too few frames or bodies)
+                parts.append(f"{name} {self.offsets[v]} (the only shift that could be scored)")
         return "offsets: " + ", ".join(parts)
 
 
