@@ -25,6 +25,7 @@ KEYPOINT_SOURCES = ("auto", "detector", "model", "none")
 # Where the embedded models read each joint (HandVisibilityPipeline, `score_at=`).
 SCORE_AT = ("keypoints", "model")
 
+
 @dataclass
 class HandResult:
     """One hand's prediction.
