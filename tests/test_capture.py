@@ -384,3 +384,24 @@ def test_sync_description_says_when_no_other_shift_could_be_scored():
                       clarity=np.array([np.nan, np.inf]), reference=0)
     text = sync.describe(["a", "b"])
     assert "b 2 (the only shift that could be scored)" in text and "inf" not in text
+
+
+def test_two_views_give_a_summary_without_nan(world):
+    from handvis.capture.outputs import summary_table
+
+    rig, body, hands = world
+    dets, _ = detections(rig, body, hands, seed=5)
+    res = reconstruct(dets[:2], rig.subset([0, 1]), offsets=[0, 0], weights="auto")
+    table = summary_table(res)
+    assert "nan" not in table.lower() and "n/a (needs joints seen by 3 or more views)" in table
+    assert res.figures["joints_output"] > 0  # two views still triangulate
+
+
+def test_a_video_with_no_camera_is_named(world):
+    from handvis.capture.run import match_cameras
+    from handvis.errors import CalibrationError
+
+    rig = world[0].subset([0, 1, 2])
+    videos = [Path(f"{n}.mp4") for n in world[0].names]  # 4 videos, the last one's camera is not in the rig
+    with pytest.raises(CalibrationError, match=rf"\['{world[0].names[3]}'\] name no camera"):
+        match_cameras(videos, rig)

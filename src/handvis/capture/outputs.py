@@ -61,26 +61,35 @@ def write_trc(points_3d: np.ndarray, sides: Sequence[str], fps: float, units: st
     return path
 
 
+def _num(value: float, fmt: str, scale: float = 1.0) -> str:
+    """A figure for the summary; "n/a" where the recording cannot give it (NaN)."""
+    return format(scale * value, fmt) if np.isfinite(value) else "n/a"
+
+
 def summary_table(result) -> str:
     """The Markdown table printed at the end of ``handvis capture``."""
     fig = result.figures
     u = fig.get("units", "")
+    loo = (f"{_num(fig['leave_one_out_mean_px'], '.1f')} / {_num(fig['leave_one_out_median_px'], '.1f')}"
+           if np.isfinite(fig["leave_one_out_median_px"]) else "n/a (needs joints seen by 3 or more views)")
+    both = (f"{_num(fig['both_hands_fraction'], '.0f', 100)} % of {fig['both_hands_frames_seen']}"
+            if fig["both_hands_frames_seen"] else "n/a (no frame sees both hands in 2 or more views)")
     rows = [("frames x views", f"{fig['frames']} x {fig['views']}"),
             ("offsets", ", ".join(f"{n}={o}" for n, o in zip(result.camera_names, result.offsets))),
-            ("joints output (of frames x 2 x 21)", f"{fig['joints_output']} ({fig['views_per_joint']:.2f} views each)"),
+            ("joints output (of frames x 2 x 21)", f"{fig['joints_output']} ({_num(fig['views_per_joint'], '.2f')} "
+                                                   "views each)"),
             ("reprojection error mean / median (px)",
-             f"{fig['reprojection_mean_px']:.1f} / {fig['reprojection_median_px']:.1f}"),
-            ("leave-one-view-out error mean / median (px)",
-             f"{fig['leave_one_out_mean_px']:.1f} / {fig['leave_one_out_median_px']:.1f}"),
-            ("both hands output (frames both seen by >= 2 views)",
-             f"{100 * fig['both_hands_fraction']:.0f} % of {fig['both_hands_frames_seen']}"),
-            ("left / right hand output", f"{100 * fig['left_fraction']:.0f} % / {100 * fig['right_fraction']:.0f} %"),
-            (f"wrist to body-pose wrist, median ({u})", f"{fig['wrist_to_body_median']:.1f}"),
-            ("sides set by the body's wrists", f"{100 * fig['sides_from_body']:.0f} %")]
+             f"{_num(fig['reprojection_mean_px'], '.1f')} / {_num(fig['reprojection_median_px'], '.1f')}"),
+            ("leave-one-view-out error mean / median (px)", loo),
+            ("both hands output (frames both seen by >= 2 views)", both),
+            ("left / right hand output", f"{_num(fig['left_fraction'], '.0f', 100)} % / "
+                                         f"{_num(fig['right_fraction'], '.0f', 100)} %"),
+            (f"wrist to body-pose wrist, median ({u})", _num(fig["wrist_to_body_median"], ".1f")),
+            ("sides set by the body's wrists", f"{_num(fig['sides_from_body'], '.0f', 100)} %")]
     if "weights" in fig:
         compared = fig.get("weights_compared")
         rows.append(("weights", fig["weights"] + ("" if not compared else " (leave-one-view-out median: " + ", ".join(
-            f"{k} {v:.1f} px" for k, v in compared.items()) + ")")))
+            f"{k} {_num(v, '.1f')} px" for k, v in compared.items()) + ")")))
     if result.timings:
         rows.append(("time (s)", ", ".join(f"{k} {v:.1f}" for k, v in result.timings.items())))
     w = max(len(r[0]) for r in rows)

@@ -69,8 +69,10 @@ def match_cameras(videos: Sequence[Path], rig: CameraRig) -> list[int]:
     if all(s in names for s in stems) and len(set(stems)) == len(stems):
         return [names.index(s) for s in stems]
     if len(videos) != len(rig):
-        raise CalibrationError(f"{len(videos)} videos but {len(rig)} cameras, and the video names "
-                               f"{stems} do not name cameras {names}", field="cameras")
+        unnamed = [s for s in stems if s not in names]
+        which = (f"the video(s) {unnamed} name no camera of {names}" if unnamed
+                 else f"the video names {stems} repeat a camera of {names}")
+        raise CalibrationError(f"{len(videos)} videos but {len(rig)} cameras, and {which}", field="cameras")
     return list(range(len(videos)))
 
 
@@ -260,8 +262,12 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
         key = "leave_one_out_median_px"
         a, b = by_vis.figures[key], uniform.figures[key]
         best = uniform if (np.isfinite(b) and not a <= b) else by_vis
-        log(f"weights: {best.figures['weights']} (leave-one-view-out median {a:.2f} px weighted by visibility, "
-            f"{b:.2f} px uniform)")
+        if np.isfinite(a) or np.isfinite(b):
+            log(f"weights: {best.figures['weights']} (leave-one-view-out median {a:.2f} px weighted by visibility, "
+                f"{b:.2f} px uniform)")
+        else:  # leaving a view out needs a joint seen by 3 or more views
+            log("weights: visibility (no joint is seen by 3 or more views, so the two cannot be compared by "
+                "leaving a view out)")
         best.figures["weights_compared"] = {"visibility": a, "uniform": b}
         best.sync = by_vis.sync
         best.timings = {k: by_vis.timings.get(k, 0.0) + uniform.timings.get(k, 0.0) for k in by_vis.timings}
