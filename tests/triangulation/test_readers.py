@@ -180,3 +180,17 @@ def test_multiview_scene_json(tmp_path):
     (tmp_path / "scene.json").write_text(json.dumps(scene))
     with pytest.raises(CalibrationError, match=r"camera 'cam1'.*|field 't'"):
         list(read_multiview(tmp_path))
+
+
+def test_predictions_files_that_are_not_predictions_say_what_they_are(tmp_path):
+    from handvis.triangulation.study import load_predictions
+
+    text = tmp_path / "notes.npz"
+    text.write_text("not an archive")
+    with pytest.raises(AnnotationError, match="not an NPZ file"):
+        load_predictions(text)
+    capture = tmp_path / "hands3d.npz"
+    np.savez(capture, points_2d=np.zeros((3, 4, 2, 21, 2)), points_3d=np.zeros((3, 2, 21, 3)),
+             views_used=np.zeros((3, 4, 2, 21), bool))
+    with pytest.raises(AnnotationError, match="`handvis capture`'s output"):
+        load_predictions(capture)

@@ -29,6 +29,10 @@ def load_predictions(path: str | Path, *, need_cameras: bool = True) -> dict[str
     """Read and check a predictions NPZ; returns arrays and ``cameras`` (CameraRig or projections)."""
     path = Path(path)
     try:
+        with open(path, "rb") as f:
+            magic = f.read(4)
+        if not magic.startswith(b"PK"):  # an NPZ is a zip archive
+            raise AnnotationError("not an NPZ file (it is not a zip archive; see docs/multiview_format.md)", path=path)
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
     except OSError as exc:
@@ -38,6 +42,10 @@ def load_predictions(path: str | Path, *, need_cameras: bool = True) -> dict[str
     if "points_2d" not in data:
         raise AnnotationError("missing", path=path, field="points_2d")
     pts = np.asarray(data["points_2d"], dtype=np.float64)
+    if pts.ndim == 5 and "points_3d" in data and "views_used" in data:
+        raise AnnotationError("this is `handvis capture`'s output (points_2d (F, V, hands, 21, 2)); its 3D hands are "
+                              "already in points_3d. `handvis triangulate` takes predictions (F, V, J, 2): "
+                              "docs/multiview_format.md", path=path, field="points_2d")
     if pts.ndim != 4 or pts.shape[-1] != 2:
         raise AnnotationError(f"expected (F, V, J, 2), got {pts.shape}", path=path, field="points_2d")
     F, V, J, _ = pts.shape
