@@ -15,7 +15,7 @@ from handvis import cli
 from handvis.data import build_dataset
 from handvis.data.base import DatasetWarning
 from handvis.data.coco_wholebody import CocoWholeBodyHands
-from handvis.errors import AnnotationError
+from handvis.errors import AnnotationError, ConfigError
 from handvis.cli.evaluate import default_subsets
 
 
@@ -98,6 +98,10 @@ def test_evaluate_defaults_to_the_test_subsets_that_exist(tmp_path, model_dir, c
     for name in ("TEST_ego4d_img", "TEST_epick_img", "TEST_newdays_img"):
         write_task(root, name, 2, seed=2)
     assert default_subsets("hint", root) == ["TEST_ego4d_img", "TEST_epick_img", "TEST_newdays_img"]
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ConfigError, match="holds no subset") as exc:
+        default_subsets("hint", tmp_path / "empty")
+    assert exc.value.field == "--root"
 
 
 # ------------------------------------------------------------------------- COCO-WholeBody, per hand

@@ -58,7 +58,12 @@ def default_subsets(kind: str, root) -> list:
     if all(s in found for s in HINT_TEST):
         return list(HINT_TEST)
     tests = [s for s in found if s.upper().startswith("TEST")]
-    return tests or found or list(HINT_TEST)
+    if not found:
+        from handvis.errors import ConfigError
+
+        raise ConfigError(f"{root} holds no subset (a folder of images with their annotations, HInt layout); "
+                          "give the folder that holds them, e.g. one `handvis synth --out DIR` wrote", field="--root")
+    return tests or found
 
 
 def resolve_model_path(spec: str) -> str:
