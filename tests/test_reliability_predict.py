@@ -246,3 +246,20 @@ def test_an_unknown_model_name_lists_the_models_not_the_weight_files():
     with pytest.raises(WeightsNotFoundError, match="unknown model 'litte'; the models are lite, synth") as exc:
         load_model("litte")
     assert "best.pt, best_hamer.pt" not in str(exc.value)
+
+
+def test_a_broken_video_gives_handvis_line_without_ffmpegs_own(tmp_path):
+    import subprocess
+
+    good = tmp_path / "good.mp4"
+    writer = cv2.VideoWriter(str(good), cv2.VideoWriter_fourcc(*"mp4v"), 10, (64, 48))
+    for i in range(5):
+        writer.write(np.full((48, 64, 3), 40 * i, np.uint8))
+    writer.release()
+    broken = tmp_path / "broken.mp4"
+    broken.write_bytes(good.read_bytes()[:40])  # the header without its index ("moov atom not found")
+    env = {k: v for k, v in os.environ.items() if k != "OPENCV_FFMPEG_LOGLEVEL"}
+    run = subprocess.run([sys.executable, "-m", "handvis", "predict", str(broken), "--out", str(tmp_path / "o")],
+                         capture_output=True, text=True, env=env, timeout=120)
+    assert run.returncode == 1 and "broken.mp4: cannot open this video" in run.stderr
+    assert "moov atom" not in run.stderr and "@ 0x" not in run.stderr

@@ -188,6 +188,8 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "_run", None):
         parser.print_help()
         return 0
+    # FFmpeg's own lines ("moov atom not found") before handvis's one-line error on a broken video
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
     try:
         if args.verb in THREADED_VERBS:
             configure_threads(getattr(args, "threads", None))
