@@ -80,7 +80,7 @@ def _check(name: str, arr: Any, shape: tuple[int, ...]) -> np.ndarray | None:
 def compare_schemes(points_2d: Any, cameras: Any, *, visibility: Any = None, view_conf: Any = None,
                     gt_visibility: Any = None, gt_points_2d: Any = None, gt_joints_3d: Any = None,
                     occluded_weight: float = 0.02, dataset: str = "", min_views: int = 2,
-                    method: str = "svd", depth_reweight: bool = False, mm_per_unit: float = 1000.0,
+                    method: str = "fast", depth_reweight: bool = False, mm_per_unit: float = 1000.0,
                     extra_schemes: dict[str, Any] | None = None) -> SchemeComparison:
     """Triangulate points_2d (F, V, J, 2) with every available scheme and score each.
 
