@@ -263,3 +263,19 @@ def test_a_broken_video_gives_handvis_line_without_ffmpegs_own(tmp_path):
                          capture_output=True, text=True, env=env, timeout=120)
     assert run.returncode == 1 and "broken.mp4: cannot open this video" in run.stderr
     assert "moov atom" not in run.stderr and "@ 0x" not in run.stderr
+
+
+def test_a_name_that_still_collides_gets_a_number_not_an_error(tmp_path, model_dir):
+    src = tmp_path / "names"
+    entries = {}
+    for i, name in enumerate(["x.JPG", "x.png", "x_jpg.jpg"]):  # x.JPG -> x_jpg (beside x_png), as x_jpg.jpg
+        img, boxes, sides = scene(i, n_hands=2 if i == 0 else 1)
+        write(src / name, img)
+        entries[name] = entry(boxes, sides)
+    out = tmp_path / "out"
+    cli, args = _predict_args([src], out, model=model_dir, boxes=boxes_json(tmp_path, entries))
+    assert cli.run(args) == 0
+    records = {p.name: json.loads(p.read_text()) for p in out.glob("*.json")}
+    assert sorted(records) == ["x_jpg.json", "x_jpg_2.json", "x_png.json"]
+    assert records["x_jpg.json"]["file"] == "x.JPG" and records["x_jpg_2.json"]["file"] == "x_jpg.jpg"
+    assert [len(records[n]["hands"]) for n in ("x_jpg.json", "x_png.json", "x_jpg_2.json")] == [2, 1, 1]

@@ -145,7 +145,8 @@ def output_names(paths: list[Path]) -> dict[Path, Path]:
     The stem by default (``photo.jpg`` -> ``photo``). Inputs whose stems collide
     (case-insensitively, as on macOS and Windows) keep their folders relative to
     their common parent (``a/x``, ``b/x``), and the extension where they share a
-    folder too (``a/x_jpg``, ``a/x_png``). A collision that remains is a ConfigError.
+    folder too (``a/x_jpg``, ``a/x_png``). A name that still repeats (``x.JPG`` -> ``x_jpg``
+    beside ``x_jpg.jpg``) gets ``_2``, ``_3``, ... in input order.
     """
     groups: dict[str, list[Path]] = {}
     for p in paths:
@@ -165,13 +166,16 @@ def output_names(paths: list[Path]) -> dict[Path, Path]:
             same_folder = sum(1 for f in folders if str(f).lower() == str(folder).lower()) > 1
             stem = f"{m.stem}_{m.suffix.lstrip('.').lower()}" if same_folder else m.stem
             names[m] = folder / stem
-    seen: dict[str, Path] = {}
-    for p, name in names.items():
-        key = name.as_posix().lower()
-        if key in seen:
-            raise ConfigError(f"{seen[key]} and {p} would write the same output {name}; rename one of them",
-                              field="PATH")
-        seen[key] = p
+    taken: set[str] = set()
+    for p in paths:  # input order, so the first keeps its name
+        if p not in names:
+            continue
+        name, k = names[p], 1
+        while (name.as_posix().lower()) in taken:
+            k += 1
+            name = names[p].with_name(f"{names[p].name}_{k}")
+        names[p] = name
+        taken.add(name.as_posix().lower())
     return names
 
 
