@@ -489,3 +489,35 @@ def test_the_embedded_model_reads_each_joint_at_the_detectors_keypoints(is_right
         HandVisibilityPipeline(net, None, score_at="detector")
     with pytest.raises(ConfigError, match="keypoints must be"):
         HandVisibilityPipeline(net, None).predict_crops(np.zeros((2, 256, 256, 3), np.uint8), np.zeros((2, 21)))
+
+
+def test_api_inputs_that_would_give_silently_wrong_results_are_refused():
+    from handvis.errors import BoxError, ShapeError
+
+    net = tiny_net()
+    img = np.full((120, 160, 3), 90, np.uint8)
+    box = [40.0, 30.0, 100.0, 100.0]
+    for bad, what in ((img.astype(np.float32) / 255, "uint8"), (img[..., 0], r"\(H, W, 3\)"),
+                      (img.tolist(), "numpy arrays")):
+        with pytest.raises(ConfigError, match=what):  # a float image in 0..1 used to crop to black
+            net.predict(bad, [box], True)
+    with pytest.raises(ConfigError, match="batch_size"):
+        net.predict(img, [box], True, batch_size=0)  # used to return no rows
+    pipe = HandVisibilityPipeline(net, None)
+    with pytest.raises(ShapeError, match="scores") as exc:
+        pipe.predict_boxes(img, [box, box], True, scores=[1.0])  # used to drop the second hand
+    assert exc.value.field == "scores"
+    with pytest.raises(ShapeError, match="scores"):
+        pipe.predict_boxes(img, [box], True, scores=[float("nan")])
+    with pytest.raises(ShapeError, match="is_right"):
+        pipe.predict_boxes(img, [box, box, box], [True, False])
+    with pytest.raises(ShapeError, match=r"boxes must be \(N, 4\)"):
+        pipe.predict_boxes(img, [1.0, 2.0, 3.0], True)
+    with pytest.raises(ShapeError, match="one list of detections per image"):
+        pipe.predict_detections([img, img], [[]])
+    with pytest.raises(ConfigError, match="conf must be a number"):
+        HandVisibilityPipeline(net, None, conf="high")
+    with pytest.warns(UserWarning, match="more than 4 times"):  # its crop canvas would take 43 GB
+        assert pipe.predict_boxes(img, [[0, 0, 1e5, 1e5]], True) == []
+    with pytest.raises(BoxError, match="more than 4 times"):
+        net.predict(img, [[0, 0, 1e5, 1e5]], True)

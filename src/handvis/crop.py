@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 import torch
 
-from .errors import BoxError
+from .errors import BoxError, ConfigError, ShapeError
 
 CROP_SIZE = 256
 EXPAND = 1.25
@@ -46,11 +46,42 @@ class CropWindow:
     is_right: bool
 
 
+MAX_BOX_RATIO = 4.0  # a box side this many times the image's larger side is a mistake (its crop canvas is huge)
+
+
+def check_image(image_rgb) -> None:
+    """ConfigError (field ``image``) unless ``image_rgb`` is an (H, W, 3) uint8 RGB array: a float
+    image in 0..1 would silently crop to black."""
+    if not isinstance(image_rgb, np.ndarray):
+        raise ConfigError(f"images must be (H, W, 3) uint8 RGB numpy arrays, got {type(image_rgb).__name__}",
+                          field="image")
+    if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
+        raise ConfigError(f"images must be (H, W, 3) uint8 RGB arrays, got shape {image_rgb.shape} (grayscale: "
+                          "np.repeat(img[..., None], 3, -1); RGBA: img[..., :3])", field="image")
+    if image_rgb.dtype != np.uint8:
+        raise ConfigError(f"images must be (H, W, 3) uint8 RGB arrays in 0..255, got {image_rgb.dtype} (a float image in 0..1: "
+                          "(img * 255).round().astype(np.uint8))", field="image")
+
+
+def boxes_and_sides(boxes, is_right) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes (N, 4) xyxy float64 and sides (N,) bool from what a caller passes (one box, a list of
+    boxes; one side for all or one per box); ShapeError naming ``boxes`` / ``is_right`` otherwise."""
+    b = np.asarray(boxes, dtype=np.float64)
+    if b.size % 4 or (b.ndim > 1 and b.shape[-1] != 4):
+        raise ShapeError(f"boxes must be (N, 4) x0 y0 x1 y1, got shape {b.shape}", field="boxes")
+    b = b.reshape(-1, 4)
+    sides = np.asarray(is_right, dtype=bool).reshape(-1)
+    if sides.size not in (1, len(b)):
+        raise ShapeError(f"is_right must be one side or one per box ({len(b)}), got {sides.size}", field="is_right")
+    return b, np.broadcast_to(sides, (len(b),)).copy()
+
+
 def validate_box(box, image_shape: tuple[int, ...] | None = None, *, min_side: float = 1.0) -> np.ndarray:
     """Return ``box`` as float64 (4,) xyxy, or raise BoxError if it is unusable.
 
     A box is unusable when it is not 4 finite numbers, has x1 <= x0 or y1 <= y0
-    (or a side below ``min_side``), or lies entirely outside an image of ``image_shape``.
+    (or a side below ``min_side``), or lies entirely outside an image of ``image_shape``, or is
+    more than ``MAX_BOX_RATIO`` times the image's larger side.
     """
     b = np.asarray(box, dtype=np.float64).reshape(-1)
     if b.size != 4 or not np.all(np.isfinite(b)):
@@ -62,6 +93,8 @@ def validate_box(box, image_shape: tuple[int, ...] | None = None, *, min_side: f
         h, w = image_shape[:2]
         if x1 <= 0 or y1 <= 0 or x0 >= w or y0 >= h:
             raise BoxError(f"box {b.tolist()} lies entirely outside the {w}x{h} image", field="box")
+        if max(x1 - x0, y1 - y0) > MAX_BOX_RATIO * max(h, w, 1):
+            raise BoxError(f"box {b.tolist()} is more than {MAX_BOX_RATIO:g} times the {w}x{h} image", field="box")
     return b
 
 
@@ -88,8 +121,7 @@ def crop_hand(image_rgb: np.ndarray, box, is_right: bool = True, *, size: int = 
     Returns:
         crop (size, size, 3) uint8 and the CropWindow to map points back.
     """
-    if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
-        raise BoxError(f"expected an (H, W, 3) RGB image, got shape {image_rgb.shape}", field="image")
+    check_image(image_rgb)
     height, width = image_rgb.shape[:2]
     win = crop_window(box, image_rgb.shape, is_right=is_right, size=size, expand=expand)
     x0, y0, x1, y1 = validate_box(box)

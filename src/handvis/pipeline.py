@@ -14,9 +14,9 @@ import numpy as np
 import torch
 
 from .devices import DTYPES, resolve_device, resolve_dtype  # noqa: F401 (DTYPES re-exported)
-from .crop import crop_hands, crop_to_image, image_to_crop, to_tensor, validate_box
+from .crop import boxes_and_sides, check_image, crop_hands, crop_to_image, image_to_crop, to_tensor, validate_box
 from .detectors.base import Detection
-from .errors import BoxError, ConfigError
+from .errors import BoxError, ConfigError, ShapeError
 from .joints import JOINT_NAMES, NUM_JOINTS, VISIBLE_THRESHOLD
 from .models.net import DEFAULT_MODEL
 
@@ -140,7 +140,10 @@ class HandVisibilityPipeline:
         if score_at not in SCORE_AT:
             raise ConfigError(f"score_at must be one of {', '.join(SCORE_AT)}, got {score_at!r}", field="score_at")
         self.score_at = score_at
-        self.conf = float(conf)
+        try:
+            self.conf = float(conf)
+        except (TypeError, ValueError):
+            raise ConfigError(f"conf must be a number in [0, 1], got {conf!r}", field="conf") from None
         if batch_size < 1:
             raise ConfigError(f"batch_size must be at least 1, got {batch_size}", field="batch_size")
         self.batch_size = int(batch_size)
@@ -185,9 +188,12 @@ class HandVisibilityPipeline:
     def predict_detections(self, images: Sequence[np.ndarray], detections: Sequence[Sequence[Detection]]
                            ) -> list[list[HandResult]]:
         """Visibility for given detections per image (no detector involved)."""
+        if len(images) != len(detections):
+            raise ShapeError(f"one list of detections per image: {len(images)} images, {len(detections)} lists",
+                             field="detections")
         crops, windows, given = [], [], []
         for img, dets in zip(images, detections):
-            _check_image(img)
+            check_image(img)
             if dets:
                 boxes = np.stack([d.box for d in dets])
                 sides = np.array([d.is_right for d in dets])
@@ -222,9 +228,11 @@ class HandVisibilityPipeline:
 
     def predict_boxes(self, image_rgb: np.ndarray, boxes, is_right, scores=None) -> list[HandResult]:
         """Visibility for hand boxes (N, 4) xyxy with sides (N,), skipping the detector."""
-        boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
-        sides = np.broadcast_to(np.asarray(is_right, bool), (len(boxes),))
-        scores = np.ones(len(boxes)) if scores is None else np.asarray(scores, np.float64)
+        boxes, sides = boxes_and_sides(boxes, is_right)
+        scores = np.ones(len(boxes)) if scores is None else np.asarray(scores, np.float64).reshape(-1)
+        if len(scores) != len(boxes) or not np.all((scores >= 0) & (scores <= 1)):  # (NaN fails too)
+            raise ShapeError(f"scores must be one confidence in [0, 1] per box ({len(boxes)}), got "
+                             f"{scores.tolist()}", field="scores")
         dets = self._usable([Detection(b, s, sc) for b, s, sc in zip(boxes, sides, scores)], image_rgb.shape, None)
         return self.predict_detections([image_rgb], [dets])[0]
 
@@ -279,8 +287,3 @@ class HandVisibilityPipeline:
         joints = np.concatenate(lms).astype(np.float64) if lms and len(lms) == len(vis) else None
         return np.concatenate(vis).astype(np.float64), presence, joints
 
-
-def _check_image(img: np.ndarray) -> None:
-    if not (isinstance(img, np.ndarray) and img.ndim == 3 and img.shape[2] == 3 and img.dtype == np.uint8):
-        raise ConfigError(f"images must be (H, W, 3) uint8 RGB arrays, got "
-                          f"{getattr(img, 'shape', type(img))} {getattr(img, 'dtype', '')}", field="image")

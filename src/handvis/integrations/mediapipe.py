@@ -59,7 +59,8 @@ from ..detectors.mediapipe_hands import detection_from_landmarks
 from ..errors import BoxError, ConfigError, ShapeError
 from ..joints import NUM_JOINTS, VISIBLE_THRESHOLD
 from ..models.net import DEFAULT_MODEL
-from ..pipeline import HandResult, HandVisibilityPipeline, _check_image
+from ..crop import check_image
+from ..pipeline import HandResult, HandVisibilityPipeline
 
 __all__ = ["MediaPipeVisibility", "OnePassTracker", "add_visibility", "parse_results", "MediaPipeHand",
            "torch_threads"]
@@ -141,8 +142,8 @@ class MediaPipeVisibility:
     Args:
         model: "lite" (the embedded default, offline), any name or folder ``handvis.load_model`` accepts,
             or a ready VisibilityNet / nn.Module.
-        threshold: the cut for ``HandResult.visible()`` and ``extra["visible"]`` (the
-            MediaPipe fields get the probabilities, not the cut).
+        threshold: the cut for each hand's ``extra["visible"]`` (``HandResult.visible(t)`` takes
+            its own, default 0.5; the MediaPipe fields get the probabilities, not the cut).
         device, dtype: where and in which precision the network runs.
         labels: how to read MediaPipe's handedness labels, "selfie" (mp.solutions) or
             "image" (Tasks API); None picks by the results' form (see module doc).
@@ -193,14 +194,16 @@ class MediaPipeVisibility:
         One forward pass for all hands of the frame.  A hand whose landmark box lies
         entirely outside the image gets visibility and presence 0 (with a warning).
         """
-        _check_image(image_rgb)
+        check_image(image_rgb)
         hands, dets = self.detections(image_rgb, results)
         usable = []
         for i, d in enumerate(dets):
             try:
                 validate_box(d.box, image_rgb.shape)
             except BoxError as exc:
-                warnings.warn(f"MediaPipe hand {i}: {exc}; its joints are all outside the image", stacklevel=2)
+                why = ("its joints are all outside the image" if "outside" in str(exc)
+                       else "its landmarks give no usable box")
+                warnings.warn(f"MediaPipe hand {i}: {exc}; {why}: visibility and presence 0", stacklevel=2)
                 continue
             usable.append(i)
         with torch_threads(self.num_threads):
@@ -322,7 +325,7 @@ class OnePassTracker:
 
     def __call__(self, image_rgb: np.ndarray) -> list[HandResult]:
         """One frame -> tracked hands (keypoints from the ported network, visibility, presence)."""
-        _check_image(image_rgb)
+        check_image(image_rgb)
         due = self.redetect_every > 0 and self.frame % self.redetect_every == 0
         if (not self.tracks or due) and self.detect is not None:
             _, dets = self.addon.detections(image_rgb, self.detect(image_rgb))

@@ -157,8 +157,9 @@ class VisibilityNet(nn.Module):
         """
         from handvis import crop
 
-        boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-        sides = np.broadcast_to(np.asarray(is_right, dtype=bool), (len(boxes),))
+        if int(batch_size) < 1:
+            raise ConfigError(f"batch_size must be at least 1, got {batch_size}", field="batch_size")
+        boxes, sides = crop.boxes_and_sides(boxes, is_right)
         if len(boxes) == 0:
             return np.zeros((0, 21), dtype=np.float32)
         if keypoints is not None:
@@ -169,7 +170,7 @@ class VisibilityNet(nn.Module):
         self.eval()
         try:
             out = []
-            for i in range(0, len(boxes), max(int(batch_size), 1)):
+            for i in range(0, len(boxes), int(batch_size)):
                 crops, windows = crop.crop_hands(image_rgb, boxes[i:i + batch_size], sides[i:i + batch_size])
                 x = crop.to_tensor(crops)
                 if keypoints is not None and self.reads_keypoints:
