@@ -175,6 +175,19 @@ def test_multiview_scene_json(tmp_path):
     (tmp_path / "scene.json").write_text(json.dumps(scene))
     with pytest.raises(AnnotationError, match=r"frames\[0\].hands\[0\].views"):
         list(read_multiview(tmp_path))
+    import copy
+
+    for bad, where in ((lambda sc: sc["frames"].__setitem__(0, 5), r"frames\[0\]"),
+                       (lambda sc: sc["frames"][0].__setitem__("hands", 5), r"frames\[0\].hands"),
+                       (lambda sc: sc["frames"][0]["hands"].__setitem__(0, None), r"frames\[0\].hands\[0\]"),
+                       (lambda sc: sc["frames"][0]["hands"][0]["views"].__setitem__(0, None),
+                        r"frames\[0\].hands\[0\].views\[0\]")):
+        broken = copy.deepcopy(scene)
+        broken["frames"][0]["hands"][0]["views"] = copy.deepcopy(views)
+        bad(broken)
+        (tmp_path / "scene.json").write_text(json.dumps(broken))
+        with pytest.raises(AnnotationError, match=where):  # wrongly typed entries: named, not a traceback
+            list(read_multiview(tmp_path))
     cams[1]["t"] = [0, "x", 0]
     scene["cameras"] = cams
     (tmp_path / "scene.json").write_text(json.dumps(scene))
@@ -194,3 +207,13 @@ def test_predictions_files_that_are_not_predictions_say_what_they_are(tmp_path):
              views_used=np.zeros((3, 4, 2, 21), bool))
     with pytest.raises(AnnotationError, match="`handvis capture`'s output"):
         load_predictions(capture)
+    good = tmp_path / "p.npz"
+    np.savez(good, points_2d=np.zeros((3, 4, 21, 2)), visibility=np.full((3, 4, 21), 0.5))
+    truncated = tmp_path / "cut.npz"
+    truncated.write_bytes(good.read_bytes()[:100])
+    with pytest.raises(AnnotationError, match="malformed"):
+        load_predictions(truncated, need_cameras=False)
+    np.savez(good, points_2d=np.zeros((3, 4, 21, 2)), visibility=np.full((3, 4, 21), -0.5))
+    with pytest.raises(AnnotationError, match="probabilities in") as exc:
+        load_predictions(good, need_cameras=False)
+    assert exc.value.field == "visibility" and str(good) in str(exc.value)

@@ -7,6 +7,8 @@ and ``triangulation.png`` (box plot of reprojection errors per scheme and datase
 """
 from __future__ import annotations
 
+import zipfile
+
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -37,7 +39,7 @@ def load_predictions(path: str | Path, *, need_cameras: bool = True) -> dict[str
             data = {k: z[k] for k in z.files}
     except OSError as exc:
         raise AnnotationError(f"cannot read predictions ({exc})", path=path) from None
-    except ValueError as exc:
+    except (ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise AnnotationError(f"malformed or pickled NPZ ({exc})", path=path) from None
     if "points_2d" not in data:
         raise AnnotationError("missing", path=path, field="points_2d")
@@ -58,6 +60,8 @@ def load_predictions(path: str | Path, *, need_cameras: bool = True) -> dict[str
             if a.shape != shape:
                 raise AnnotationError(f"expected shape {shape} to match points_2d, got {a.shape}", path=path,
                                       field=key)
+            if key in ("visibility", "view_conf") and not np.all(np.isnan(a) | ((a >= 0) & (a <= 1))):
+                raise AnnotationError("must be probabilities in [0, 1] (NaN where missing)", path=path, field=key)
             out[key] = a
     cams: Any = None
     if "P" in data:
@@ -101,10 +105,11 @@ def run_dataset(name: str, root: str | Path, predictions: str | Path, *, reader_
         raise AnnotationError(f"no frames found for dataset '{name}'", path=root)
     st = stack_frames(frames)
     d = load_predictions(predictions, need_cameras=False)
-    F, V = d["points_2d"].shape[:2]
-    if F != len(frames) or V != st["P"].shape[1]:
-        raise AnnotationError(f"points_2d is (F={F}, V={V}) but the dataset has {len(frames)} frames and "
-                              f"{st['P'].shape[1]} views", path=predictions, field="points_2d")
+    F, V, J = d["points_2d"].shape[:3]
+    joints = st["gt_points_2d"].shape[2] if st["gt_points_2d"] is not None else J
+    if F != len(frames) or V != st["P"].shape[1] or J != joints:
+        raise AnnotationError(f"points_2d is (F={F}, V={V}, J={J}) but the dataset has {len(frames)} frames, "
+                              f"{st['P'].shape[1]} views and {joints} joints", path=predictions, field="points_2d")
     gt = {k: st[k] for k in ("gt_points_2d", "gt_joints_3d", "gt_visibility") if st[k] is not None}
     for k in gt:
         d.setdefault(k, gt[k])

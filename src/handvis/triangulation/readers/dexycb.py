@@ -5,6 +5,8 @@ CalibrationError naming the file and the field.
 """
 from __future__ import annotations
 
+import zipfile
+
 import re
 from pathlib import Path
 from typing import Iterable, Iterator, Sequence
@@ -88,6 +90,9 @@ def read_dexycb(root: str | Path, *, split: str = "s0_test", subjects: Iterable[
         for key in ("serials", "num_frames", "extrinsics"):
             if key not in meta:
                 raise AnnotationError("missing", path=meta_path, field=key)
+        if not isinstance(meta["serials"], list) or not meta["serials"]:
+            raise AnnotationError(f"must be a list of camera serials, got {meta['serials']!r}", path=meta_path,
+                                  field="serials")
         serials = [str(s) for s in meta["serials"]]
         rig = dexycb_rig(root, str(meta["extrinsics"]), serials)
         side = (meta.get("mano_sides") or ["right"])[0]
@@ -107,7 +112,7 @@ def read_dexycb(root: str | Path, *, split: str = "s0_test", subjects: Iterable[
                         lab = dict(lab)
                 except OSError as exc:
                     raise AnnotationError(f"cannot read labels ({exc})", path=lab_path) from None
-                except ValueError as exc:
+                except (ValueError, EOFError, zipfile.BadZipFile) as exc:
                     raise AnnotationError(f"malformed npz ({exc})", path=lab_path) from None
                 j3 = field_array(lab, "joint_3d", (1, J, 3), lab_path)[0]
                 j2 = field_array(lab, "joint_2d", (1, J, 2), lab_path)[0]

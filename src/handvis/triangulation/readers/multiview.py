@@ -37,12 +37,19 @@ def read_multiview(scene: str | Path) -> Iterator[MultiViewFrame]:
     if not isinstance(frames, list):
         raise AnnotationError("must be a list", path=path, field="frames")
     for fi, fr in enumerate(frames):
-        for hi, hand in enumerate(fr.get("hands") or []):
+        _need(isinstance(fr, dict), "must be an object with 'hands'", path, f"frames[{fi}]")
+        hands = fr.get("hands") or []
+        _need(isinstance(hands, list), "must be a list of hands", path, f"frames[{fi}].hands")
+        for hi, hand in enumerate(hands):
             where = f"frames[{fi}].hands[{hi}]"
+            _need(isinstance(hand, dict), "must be an object with 'views'", path, where)
             views = hand.get("views") or []
+            _need(isinstance(views, list), "must be a list (one per camera)", path, f"{where}.views")
             if len(views) != V:
                 raise AnnotationError(f"has {len(views)} views but there are {V} cameras", path=path,
                                       field=f"{where}.views")
+            for v, view in enumerate(views):
+                _need(isinstance(view, dict), "must be an object", path, f"{where}.views[{v}]")
             j3 = hand.get("joints_3d")
             if j3 is not None:
                 j3 = field_array(hand, "joints_3d", (J, 3), path, f"{where}.joints_3d")
@@ -62,3 +69,9 @@ def read_multiview(scene: str | Path) -> Iterator[MultiViewFrame]:
                                  "right" if hand.get("is_right", True) else "left", rig, images,
                                  gt_joints_3d=j3, gt_points_2d=gt2d,
                                  gt_visibility=None if np.all(np.isnan(gvis)) else gvis)
+
+
+def _need(ok: bool, message: str, path, field: str) -> None:
+    """AnnotationError naming the file and the field unless ``ok`` (a malformed scene.json entry)."""
+    if not ok:
+        raise AnnotationError(message, path=path, field=field)
