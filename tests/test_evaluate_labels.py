@@ -88,3 +88,13 @@ def test_tables_report_the_rates_per_subset_and_overall(renders, tmp_path):
     assert "called_visible_by_label" not in plain["per_model"]["a"]["X"]
     write_tables(plain, tmp_path / "plain")
     assert "renderer" not in (tmp_path / "plain" / "metrics.md").read_text()
+
+
+def test_models_of_the_same_folder_name_are_told_apart_by_their_parents(tmp_path):
+    from handvis.cli.evaluate import model_labels
+
+    for run in ("run2", "run3"):
+        (tmp_path / run / "seed0").mkdir(parents=True)
+    a, b = str(tmp_path / "run2" / "seed0"), str(tmp_path / "run3" / "seed0")
+    assert model_labels([a, b, "lite"]) == ["run2/seed0", "run3/seed0", "lite"]
+    assert model_labels(["lite", "lite"]) == ["lite", "lite_"]

@@ -98,6 +98,9 @@ def test_evaluate_defaults_to_the_test_subsets_that_exist(tmp_path, model_dir, c
     for name in ("TEST_ego4d_img", "TEST_epick_img", "TEST_newdays_img"):
         write_task(root, name, 2, seed=2)
     assert default_subsets("hint", root) == ["TEST_ego4d_img", "TEST_epick_img", "TEST_newdays_img"]
+    code = cli.main(["evaluate", str(model_dir), "--root", str(root), "--subsets", "TEST_synth_img", "--out",
+                     str(tmp_path / "eval70"), "--workers", "0", "--examples", "0", "--quiet", "--min-box", "70"])
+    assert code == 2 and "small_box=6" in capsys.readouterr().err  # the 60 px wide boxes are left out
     (tmp_path / "empty").mkdir()
     with pytest.raises(ConfigError, match="holds no subset") as exc:
         default_subsets("hint", tmp_path / "empty")

@@ -269,3 +269,13 @@ def test_video_opens_on_a_frame_with_hands_and_says_how_many_frames(keypoint_ser
         assert "first 4 of 6 frames" in status and "--max-frames" in status and "hands in 2 of them" in status
     finally:
         page.close()
+
+
+def test_the_whole_image_label_names_the_side_the_page_chose():
+    pipe = HandVisibilityPipeline(fixed_net(), WholeImageDetector())
+    app = DemoApp(pipe, detector_label="the whole image as one right hand (enter a box to choose one)")
+    img = cv2.imdecode(np.frombuffer(png_bytes(), np.uint8), cv2.IMREAD_COLOR)[..., ::-1].copy()
+    (hand,), label = app._hands(img, "a.png", None, False)
+    assert not hand.is_right and "one left hand" in label
+    (hand,), label = app._hands(img, "a.png", None, True)
+    assert hand.is_right and "one right hand" in label

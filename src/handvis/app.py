@@ -167,7 +167,8 @@ class DemoApp:
                 raise UploadError(HTTPStatus.BAD_REQUEST, str(exc)) from None
         if isinstance(self.pipeline.detector, WholeImageDetector):  # the page's side choice applies
             dets = [WholeImageDetector(is_right=is_right)(image)]
-            return self.pipeline.predict_detections([image], dets)[0], self.detector_label
+            label = self.detector_label.replace("one right hand", f"one {'right' if is_right else 'left'} hand")
+            return self.pipeline.predict_detections([image], dets)[0], label
         return self.pipeline(image, name=name), self.detector_label
 
     def _image(self, data: bytes, name: str, box, is_right: bool) -> dict[str, Any]:

@@ -54,7 +54,8 @@ def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, devic
     """Extract (or reuse) the feature cache of one split. Training splits get ``augment_copies`` copies.
 
     A split of several subsets gets one cache per subset, ``folder/<subset>``, read as one
-    (features.CacheUnion): adding a subset to the config extracts only the new one.
+    (features.CacheUnion): adding a subset to the config extracts only the new one. A split of one
+    subset keeps its cache in ``folder`` itself (so going from one subset to two extracts both).
     """
     from .features import CacheUnion
 
@@ -65,9 +66,9 @@ def prepare_cache(net, cfg: ExperimentConfig, split: str, folder: Path, *, devic
         raise ConfigError(f"a subset is listed twice: {subsets}", field=f"data.{split}_subsets")
     if distributed.is_main() and (folder / "manifest.json").is_file():
         size = sum(f.stat().st_size for f in folder.glob("shard_*")) / 1e9
-        warnings.warn(f"{folder} holds a cache of all {len(subsets)} subsets in one folder, the layout before "
-                      f"caches per subset; it is not used (delete its manifest.json and shard_* files to free "
-                      f"{size:.1f} GB)", stacklevel=2)
+        warnings.warn(f"{folder} holds a cache in one folder (a split of one subset, or the layout before caches "
+                      f"per subset); with {len(subsets)} subsets each gets its own, so it is not used (delete its "
+                      f"manifest.json and shard_* files to free {size:.1f} GB)", stacklevel=2)
     parts = [_prepare_part(net, cfg, split, [name], folder / re.sub(r"[^A-Za-z0-9._-]", "_", name),
                            device=device, progress=progress, shard_size=shard_size) for name in subsets]
     return CacheUnion(folder, parts)

@@ -272,7 +272,8 @@ class Trainer:
                     self.save(self.out / "best", epoch)
                 self.save(self.out / "last", epoch)
             if self.progress:
-                shown = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}
+                # 4 significant digits: the learning rate of warm-up and the cosine's tail is 1e-5 and less
+                shown = {k: (float(f"{v:.4g}") if isinstance(v, float) else v) for k, v in row.items()}
                 tqdm.write(json.dumps(shown))
         distributed.barrier()  # no rank returns before rank 0 wrote the last checkpoint
         return {"best": self.best, "history": self.history}
@@ -383,7 +384,9 @@ def _train_locked(cfg: ExperimentConfig, seed: int, root: Path, out: Path, devic
     trainer = Trainer(net, cfg, out, forward=forward, device=device, progress=progress)
     trainer.train_forward = wrap(net, forward)
     if resume and trainer.try_resume() and trainer.progress:
-        tqdm.write(f"resuming {out} at epoch {trainer.start_epoch + 1}")
+        done = trainer.start_epoch >= cfg.train.epochs
+        tqdm.write(f"{out}: all {cfg.train.epochs} epochs are done (--no-resume trains again)" if done
+                   else f"resuming {out} at epoch {trainer.start_epoch + 1} of {cfg.train.epochs}")
     trainer.fit(train_batches, num_batches, val_batches if cfg.data.val_subsets else None)
     return out
 

@@ -22,6 +22,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "TEST_ego4d_img,TEST_epick_img,TEST_newdays_img or TEST_synth_img)")
     p.add_argument("--out", default="runs/eval", help="output folder")
     p.add_argument("--threshold", type=float, default=VISIBLE_THRESHOLD)
+    p.add_argument("--min-box", type=float, default=20.0,
+                   help="hands whose box is narrower or lower than this many pixels are left out (default 20, the "
+                        "paper's; real photos' far-away hands are 10-30 px)")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--device", default="cpu")
@@ -66,6 +69,24 @@ def default_subsets(kind: str, root) -> list:
     return tests or found
 
 
+def model_labels(specs: list[str]) -> list[str]:
+    """A table label per model: a folder's name, with as many parent folders as tell it apart
+    (``run2/seed0``, ``run3/seed0``); a name as given."""
+    from pathlib import Path
+
+    parts = [Path(s).parts if Path(s).exists() else (s,) for s in specs]
+    labels = []
+    for i, p in enumerate(parts):
+        k = 1
+        while k < len(p) and sum(q[-k:] == p[-k:] for q in parts) > 1:
+            k += 1
+        label = "/".join(p[-k:])
+        while label in labels:  # the same model given twice
+            label += "_"
+        labels.append(label)
+    return labels
+
+
 def resolve_model_path(spec: str) -> str:
     from pathlib import Path
 
@@ -91,22 +112,20 @@ def run(args: argparse.Namespace) -> int:
     if not 0.0 <= args.threshold <= 1.0:
         raise ConfigError(f"must be in [0, 1], got {args.threshold}", field="--threshold")
     for flag, value, low in (("--batch-size", args.batch_size, 1), ("--workers", args.workers, 0),
-                             ("--examples", args.examples, 0)):
+                             ("--examples", args.examples, 0), ("--min-box", args.min_box, 1)):
         if value < low:
             raise ConfigError(f"must be at least {low}, got {value}", field=flag)
     out = ensure_writable_dir(args.out, field="--out")
     names = {}
-    for spec in args.models:
+    for spec, label in zip(args.models, model_labels(args.models)):
         path = resolve_model_path(spec)
-        label = Path(spec).name if Path(spec).exists() else spec
-        while label in names:
-            label += "_"
         names[label] = with_flag_hint(load_model, path, device=args.device, trust_checkpoint=args.trust_checkpoint)
     subsets = ([s.strip() for s in args.subsets.split(",") if s.strip()] if args.subsets
                else default_subsets(args.data, Path(args.root)))
     datasets = {}
     for s in subsets:
-        datasets[s or "all"] = build_dataset(args.data, args.root, subsets=[s] if s else None, augment="none")
+        datasets[s or "all"] = build_dataset(args.data, args.root, subsets=[s] if s else None, augment="none",
+                                             min_bbox_side=args.min_box)
     result = predict_subsets(names, datasets, batch_size=args.batch_size, num_workers=args.workers,
                              device=args.device, progress=not args.quiet)
     table = metrics_table(result, threshold=args.threshold,

@@ -46,8 +46,11 @@ def run(args: argparse.Namespace) -> int:
         summary = json.loads(best.read_text()).get("provenance", {}) if best.exists() else {}
         value = summary.get("best_" + metric)
         shown = f"{value:.3f}" if isinstance(value, (int, float)) else "n/a (no epoch improved it)"
+        what = f"best {metric} = {shown}"
+        if not cfg.data.val_subsets and isinstance(value, (int, float)):  # no validation: selected by training loss
+            what = f"no validation split: best = the lowest training loss, {-value:.3f}"
         if distributed.is_main():  # under torchrun every rank trains; one reports
-            print(f"seed {seed}: {out} (best {metric} = {shown})")
+            print(f"seed {seed}: {out} ({what})")
     if cfg.ensemble and distributed.is_main():
         write_ensemble(cfg)
     return 0
