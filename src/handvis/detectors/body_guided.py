@@ -18,11 +18,13 @@ Each frame:
    wrists (a hand large enough for the palm detector); the rest (feet, knees) are dropped;
 4. the same hand found twice is kept once (the higher score);
 5. a hand at one of the person's wrists takes that wrist's side (``body_side``): MediaPipe Hands'
-   handedness is read from the hand's look alone and often flips on a hand seen from the back
-   (pose2sim-demo, against the sides ``handvis capture`` settles by multi-view geometry: wrong on
-   51 % of cam01's 134 hand views and 6-18 % of the others', where the nearest body wrist was never
-   wrong), and a wrong side mirrors the embedded model's crop the wrong way (held-out renders: mAP
-   0.917 -> 0.839, within-hand ROC-AUC 0.854 -> 0.731).
+   handedness is read from the hand's look alone and often flips on a hand seen from the back,
+   and a wrong side mirrors the embedded model's crop the wrong way (held-out renders: mAP 0.917
+   -> 0.839, within-hand ROC-AUC 0.854 -> 0.731). ``benchmarks/hand_sides.py`` on pose2sim-demo,
+   against the sides ``handvis capture`` settles by multi-view geometry (525 hand views): the
+   handedness is wrong on 111 (51 % of cam01's), this rule on 57; MediaPipe Pose itself swaps the
+   person's sides in 45 of cam02's views (a frontal pose, one arm raised), where the handedness
+   was right.
 
 ``whole_frame="fallback"`` (what ``handvis capture`` uses) runs step 3 only on frames where the
 body gives no wrist crop, as capture rejects wrong hands later by multi-view geometry.
