@@ -279,3 +279,16 @@ def test_the_whole_image_label_names_the_side_the_page_chose():
     assert not hand.is_right and "one left hand" in label
     (hand,), label = app._hands(img, "a.png", None, True)
     assert hand.is_right and "one right hand" in label
+
+
+def test_other_methods_get_json_errors_not_html(server):
+    for method in ("PUT", "DELETE"):
+        req = urllib.request.Request(f"{server}/api/predict", data=b"x", method=method)
+        with pytest.raises(urllib.error.HTTPError) as exc:
+            urllib.request.urlopen(req, timeout=10)
+        assert exc.value.code == 405 and "is not supported" in json.loads(exc.value.read())["error"]
+    with pytest.raises(urllib.error.HTTPError) as exc:
+        urllib.request.urlopen(f"{server}/api/predict", timeout=10)  # a GET of the POST endpoint
+    assert exc.value.code == 405 and "POST the file" in json.loads(exc.value.read())["error"]
+    with urllib.request.urlopen(urllib.request.Request(f"{server}/api/info", method="HEAD"), timeout=10) as r:
+        assert r.status == 200 and r.headers["Content-Type"] == "application/json"

@@ -285,8 +285,26 @@ def make_handler(app: DemoApp):
                 self._json(HTTPStatus.OK, app.info())
             elif route == "/favicon.ico":
                 self._send(HTTPStatus.NO_CONTENT, b"", "image/x-icon")
+            elif route == "/api/predict":
+                self._json(HTTPStatus.METHOD_NOT_ALLOWED, {"error": "POST the file to /api/predict?name=FILE"})
             else:
                 self._json(HTTPStatus.NOT_FOUND, {"error": f"no such page: {route}"})
+
+        def _not_allowed(self) -> None:  # the documented {"error": ...} JSON, not http.server's HTML page
+            self.close_connection = True  # a body it may have sent is not read
+            self._json(HTTPStatus.METHOD_NOT_ALLOWED, {"error": f"{self.command} is not supported: GET the page "
+                                                                "or /api/info, POST to /api/predict"})
+
+        do_PUT = do_DELETE = do_PATCH = do_OPTIONS = _not_allowed  # noqa: N815
+
+        def do_HEAD(self):  # noqa: N802 (headers only: the status and type a GET would give)
+            route = urlparse(self.path).path
+            ok = route in ("/", "/index.html", "/api/info")
+            self.send_response(HTTPStatus.OK if ok else HTTPStatus.NOT_FOUND)
+            self.send_header("Content-Type", "text/html; charset=utf-8" if route in ("/", "/index.html")
+                             else "application/json")
+            self.send_header("Content-Length", "0")
+            self.end_headers()
 
         def do_POST(self):  # noqa: N802
             url = urlparse(self.path)
