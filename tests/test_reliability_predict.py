@@ -25,6 +25,16 @@ def entry(boxes, sides):
     return [{"box": [float(v) for v in b], "is_right": bool(s)} for b, s in zip(boxes, sides)]
 
 
+def _named_inputs(tmp_path, src, out, model_dir, hands_per_name: dict):
+    """Drawn images under ``src`` with the given names and hand counts, and predict's arguments for them."""
+    entries = {}
+    for i, (name, n) in enumerate(hands_per_name.items()):
+        img, boxes, sides = scene(i, n_hands=n)
+        write(src / name, img)
+        entries[name] = entry(boxes, sides)
+    return _predict_args([src], out, model=model_dir, boxes=boxes_json(tmp_path, entries))
+
+
 def test_out_equal_to_the_input_folder_never_overwrites_an_input(tmp_path, model_dir):
     src = tmp_path / "photos"
     img, boxes, sides = scene(0)
@@ -163,14 +173,8 @@ def test_a_video_over_the_pixel_limit_is_refused_before_decoding(tmp_path, model
 
 def test_dotted_file_names_keep_their_whole_stem(tmp_path, model_dir):
     """``clip.flv_000040_l.jpg`` and ``..._r.jpg`` (Panoptic's names) each get their own outputs."""
-    src = tmp_path / "src"
-    entries = {}
-    for i, name in enumerate(["ex2_2.flv_000040_l.jpg", "ex2_2.flv_000040_r.jpg"]):
-        img, boxes, sides = scene(i, n_hands=1 + i)
-        write(src / name, img)
-        entries[name] = entry(boxes, sides)
-    out = tmp_path / "out"
-    cli, args = _predict_args([src], out, model=model_dir, boxes=boxes_json(tmp_path, entries))
+    src, out = tmp_path / "src", tmp_path / "out"
+    cli, args = _named_inputs(tmp_path, src, out, model_dir, {"ex2_2.flv_000040_l.jpg": 1, "ex2_2.flv_000040_r.jpg": 2})
     assert cli.run(args) == 0
     records = {p.name: json.loads(p.read_text()) for p in out.glob("*.json")}
     assert sorted(records) == ["ex2_2.flv_000040_l.json", "ex2_2.flv_000040_r.json"]
@@ -266,14 +270,9 @@ def test_a_broken_video_gives_handvis_line_without_ffmpegs_own(tmp_path):
 
 
 def test_a_name_that_still_collides_gets_a_number_not_an_error(tmp_path, model_dir):
-    src = tmp_path / "names"
-    entries = {}
-    for i, name in enumerate(["x.JPG", "x.png", "x_jpg.jpg"]):  # x.JPG -> x_jpg (beside x_png), as x_jpg.jpg
-        img, boxes, sides = scene(i, n_hands=2 if i == 0 else 1)
-        write(src / name, img)
-        entries[name] = entry(boxes, sides)
-    out = tmp_path / "out"
-    cli, args = _predict_args([src], out, model=model_dir, boxes=boxes_json(tmp_path, entries))
+    src, out = tmp_path / "names", tmp_path / "out"
+    # x.JPG -> x_jpg (beside x_png), the name x_jpg.jpg has too
+    cli, args = _named_inputs(tmp_path, src, out, model_dir, {"x.JPG": 2, "x.png": 1, "x_jpg.jpg": 1})
     assert cli.run(args) == 0
     records = {p.name: json.loads(p.read_text()) for p in out.glob("*.json")}
     assert sorted(records) == ["x_jpg.json", "x_jpg_2.json", "x_png.json"]

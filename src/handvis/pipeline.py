@@ -13,7 +13,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from .devices import DTYPES, resolve_device, resolve_dtype  # noqa: F401 (DTYPES re-exported)
+from .devices import resolve_device, resolve_dtype
 from .crop import boxes_and_sides, check_image, crop_hands, crop_to_image, image_to_crop, to_tensor, validate_box
 from .detectors.base import Detection
 from .errors import BoxError, ConfigError, ShapeError

@@ -313,8 +313,9 @@ def process_video(pipeline: HandVisibilityPipeline, path: str | Path, out_dir: s
                         emit(index, frame, hands)
                         warm_up = (warm_up + [frame])[max(0, len(warm_up) + 1 - WARM_UP_FRAMES):]
                         continue
-                    for old in warm_up:  # the detector's own tracking picks up where the stored run was
-                        pipeline.detect(old)
+                    if pipeline.detector is not None:  # its own tracking picks up where the stored run was
+                        for old in warm_up:  # (the detector alone: keypoint sources and filters keep no state)
+                            pipeline.detector(old)
                     warm_up = []
                     pending.append((index, frame))
                     if len(pending) >= batch_frames:
