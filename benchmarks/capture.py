@@ -46,7 +46,7 @@ def plain_detections(video: Path, cache: Path, max_frames: int | None) -> np.nda
     from tqdm import tqdm
 
     from handvis.detectors.mediapipe_hands import detection_from_landmarks
-    from handvis.video import read_frames
+    from handvis.inference.video import read_frames
 
     hands = mp.solutions.hands.Hands(static_image_mode=False, max_num_hands=2, model_complexity=1,
                                      min_detection_confidence=0.3)

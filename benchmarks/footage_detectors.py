@@ -35,7 +35,7 @@ def main() -> None:
 
     from handvis.detectors import make_detector
     from handvis.detectors.body_guided import BODY_WRIST
-    from handvis.video import read_frames
+    from handvis.inference.video import read_frames
 
     videos = sorted(args.footage.glob("cam*.mp4"))
     if not videos:

@@ -156,10 +156,10 @@ def main(argv=None) -> int:
 
 
 def run(args, kwargs: dict, work: Path) -> int:
-    from handvis.config import load_config
+    from handvis.training.config import load_config
     from handvis.data import build_dataset
-    from handvis.features import ExtractSettings, extract_features
-    from handvis.train import Trainer, cached_batches
+    from handvis.training.feature_cache import ExtractSettings, extract_features
+    from handvis.training.trainer import Trainer, cached_batches
 
     cuda = args.device.startswith("cuda")
     device_name = torch.cuda.get_device_name() if cuda else f"CPU ({torch.get_num_threads()} threads)"

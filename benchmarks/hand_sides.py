@@ -27,7 +27,7 @@ HERE = Path(__file__).resolve().parent
 def footage_table(footage: Path, frames: int | None) -> None:
     from handvis.capture.run import run_capture
     from handvis.detectors.body_guided import BodyGuidedHandsDetector, body_side
-    from handvis.video import read_frames
+    from handvis.inference.video import read_frames
 
     videos = sorted(footage.glob("cam*.mp4"))
     calib = next(iter(sorted(footage.glob("*.qca.txt")) + sorted(footage.glob("*.toml"))))

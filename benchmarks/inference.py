@@ -59,7 +59,7 @@ def build_full_net(device: str, backbone_weights: str | None, head: str | None):
     with torch.device("meta"):
         net = build_model(cfg, pretrained=False)
     if backbone_weights:
-        from handvis.weights import load_wilor_vit
+        from handvis.models.backbones.hand_vit import load_wilor_vit
 
         net.backbone.to_empty(device="cpu")   # buffers/params are replaced by assign=True below
         load_wilor_vit(net.backbone.encoder, backbone_weights, assign=True)
@@ -78,7 +78,7 @@ def build_full_net(device: str, backbone_weights: str | None, head: str | None):
             for b in net.buffers():
                 b.normal_()
     if head:
-        from handvis.weights import load_strict, read_hvd_checkpoint
+        from handvis.io.weights import load_strict, read_hvd_checkpoint
 
         load_strict(net.head, read_hvd_checkpoint(head).head_state, path=head, what="the head")
     return net.to(device).eval()

@@ -41,10 +41,10 @@ import cv2
 import numpy as np
 import torch
 
-from handvis.config import load_config
-from handvis.features import ExtractSettings, extract_features
+from handvis.training.config import load_config
+from handvis.training.feature_cache import ExtractSettings, extract_features
 from handvis.models.net import ModelConfig, build_model
-from handvis.train import Batch, Trainer, _collate, cached_batches
+from handvis.training.trainer import Batch, Trainer, _collate, cached_batches
 
 PAPER_CROPS = 25_000      # ~ HInt TRAIN_* pairs (reference section 4: 48,196 files / 2) + merged VAL_*
 PAPER_EPOCHS = 100

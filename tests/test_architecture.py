@@ -95,3 +95,47 @@ def test_no_module_over_500_lines_without_a_reason_at_its_top():
         if text.count("\n") > MAX_LINES and not REASON.search(text[:600]):
             long.append(f"{path.relative_to(ROOT)} ({text.count(chr(10))} lines)")
     assert not long, f"split these or say why in their first lines ('# Over 500 lines: ...'): {long}"
+
+
+# The groups, lowest first: a module may import its own group and the groups before it, never one after
+# (docs/architecture.md draws the same order). "ground" is the modules directly in src/handvis/.
+LAYERS = ["ground", "io", "triangulation", "models", "detectors", "synth", "data", "inference", "integrations",
+          "training", "evaluation", "capture", "web", "cli"]
+GROUND_FLOOR_MAX = 12
+
+
+def _group(module: str) -> str:
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 and (ROOT / parts[1]).is_dir() else "ground"
+
+
+def upward_imports(graph: dict[str, set[str]]) -> list[str]:
+    """'a -> b' for every import from a group to a later group in LAYERS (the entry point __main__ aside)."""
+    rank = {name: i for i, name in enumerate(LAYERS)}
+    bad = []
+    for module, targets in graph.items():
+        if module in ("handvis", "handvis.__main__"):
+            continue
+        for target in targets:
+            if target != "handvis" and rank[_group(target)] > rank[_group(module)]:
+                bad.append(f"{module} -> {target}")
+    return sorted(bad)
+
+
+def test_the_layer_check_finds_an_upward_import():
+    graph = {"handvis.io.atomic": {"handvis.inference.pipeline"}, "handvis.inference.pipeline": {"handvis.io.atomic"}}
+    assert upward_imports(graph) == ["handvis.io.atomic -> handvis.inference.pipeline"]
+
+
+def test_every_group_is_in_the_layer_order_and_every_import_runs_down():
+    groups = {p.name for p in ROOT.iterdir() if p.is_dir() and (p / "__init__.py").exists()}
+    assert groups == set(LAYERS) - {"ground"}, "add the new group to LAYERS (and docs/architecture.md)"
+    assert upward_imports(import_graph()) == []
+
+
+def test_the_ground_floor_stays_small_and_holds_no_re_export_shims():
+    ground = sorted(p.name for p in ROOT.glob("*.py"))
+    assert len(ground) <= GROUND_FLOOR_MAX, ground
+    shims = [str(p.relative_to(ROOT)) for p in ROOT.rglob("*.py")
+             if re.search(r"old imports|kept so .* imports work", p.read_text()[:800], re.IGNORECASE)]
+    assert shims == [], f"modules that only re-export under an old name: {shims}"

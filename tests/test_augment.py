@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from handvis import augment as A
+from handvis.data import augment as A
 
 
 def _crop(seed=0, size=64):

@@ -74,7 +74,7 @@ def test_body_is_the_default_detector_when_mediapipe_is_installed():
 @pytest.mark.skipif(not (DEMO / "cam02.mp4").is_file(), reason="pose2sim-demo footage not in /work/shared/data")
 def test_small_hands_of_full_body_footage_are_found_at_the_wrists():
     """Real 1080x1920 footage: the whole-frame detector finds a foot there, the body-guided one the hands."""
-    from handvis.video import read_frames
+    from handvis.inference.video import read_frames
 
     frames = [f for _, f in read_frames(DEMO / "cam02.mp4", max_frames=21)]
     body_det, whole_det = make_detector("body"), make_detector("mediapipe")
@@ -131,7 +131,7 @@ def test_a_hand_at_a_body_wrist_takes_that_wrists_side():
 def test_sides_of_real_hands_seen_from_the_back_come_from_the_body():
     """cam01 of pose2sim-demo sees the person's hands from the back, where MediaPipe Hands'
     handedness flips; the detector's side is the body wrist's the hand is at."""
-    from handvis.video import read_frames
+    from handvis.inference.video import read_frames
 
     det = make_detector("body", video=True)
     flipped = at_wrist = 0

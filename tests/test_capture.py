@@ -16,7 +16,7 @@ from handvis.capture.outputs import write_all, write_trc
 from handvis.capture.run import reconstruct
 from handvis.capture.sync import apply_offsets, estimate_offsets_hands, parse_offsets
 from handvis.errors import ConfigError
-from handvis.triangulation.cameras import Camera, CameraRig
+from handvis.triangulation.rig import Camera, CameraRig
 
 DEMO = Path("/work/shared/data/pose2sim-demo")
 W, H, FPS = 1080, 1920, 60.0
@@ -219,7 +219,7 @@ def test_overlay_videos_are_h264_and_show_every_frame(world, tmp_path):
     import cv2
 
     from handvis.capture.outputs import write_overlays
-    from handvis.video import VideoWriter
+    from handvis.inference.video import VideoWriter
 
     rig, body, hands = world
     dets, _ = detections(rig, body, hands, seed=5)

@@ -36,7 +36,7 @@ def a_file(tmp_path: Path) -> Path:
 
 def tiny_videos(tmp_path: Path, fps: float = 30.0, size: tuple[int, int] = (64, 48)) -> list[str]:
     """Two 3-frame videos cam01.mp4 and cam02.mp4 (read for their frame rate and size only)."""
-    from handvis.video import VideoWriter
+    from handvis.inference.video import VideoWriter
 
     paths = []
     for name in ("cam01", "cam02"):
@@ -186,7 +186,7 @@ def test_export_refuses_an_out_inside_a_file_before_exporting(tmp_path, capsys):
 
 
 def test_export_to_a_folder_writes_model_ext_inside_it(tmp_path, monkeypatch, capsys):
-    import handvis.export
+    import handvis.inference.export
     import handvis.models.net
 
     class Net:
@@ -195,7 +195,7 @@ def test_export_to_a_folder_writes_model_ext_inside_it(tmp_path, monkeypatch, ca
 
     written = []
     monkeypatch.setattr(handvis.models.net, "load_model", lambda name, **kw: Net())
-    monkeypatch.setattr(handvis.export, "export_model", lambda net, path, fmt: written.append((Path(path), fmt)))
+    monkeypatch.setattr(handvis.inference.export, "export_model", lambda net, path, fmt: written.append((Path(path), fmt)))
     folder = tmp_path / "exports"
     folder.mkdir()
     assert main(["export", "lite", "--format", "onnx", "--out", str(folder)]) == 0

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from handvis.augment import AugmentConfig
+from handvis.data.augment import AugmentConfig
 from handvis.crop import crop_hand, to_tensor
 from handvis.data import build_dataset
 from handvis.data.base import DatasetWarning, collate, stable_id

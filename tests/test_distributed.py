@@ -17,9 +17,9 @@ import pytest
 import torch
 import yaml
 
-from handvis import distributed
+from handvis.training import distributed
 from handvis.cli import main
-from handvis.train_distributed import RankBatches
+from handvis.training.ddp import RankBatches
 
 from tests.colour_task import write_task
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from handvis.data import build_dataset
-from handvis.evaluate import (SubsetPredictions, called_visible_by_label, metrics_table, renderer_labels,
+from handvis.evaluation.evaluate import (SubsetPredictions, called_visible_by_label, metrics_table, renderer_labels,
                               write_tables)
 from handvis.synth.writer import write_hint_dataset
 from tests.colour_task import write_task

@@ -4,7 +4,7 @@ import torch
 
 import handvis
 from handvis.errors import ConfigError
-from handvis.export import export_model
+from handvis.inference.export import export_model
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +30,7 @@ def test_unknown_format_is_a_clear_error(net, tmp_path):
 
 
 def test_exports_are_checked_on_probabilities():
-    from handvis.export import probability_difference
+    from handvis.inference.export import probability_difference
 
     logits = torch.tensor([[8.0, 0.0, -6.0]])
     # A kernel's rounding on a confident logit moves the probability by almost nothing: accepted.

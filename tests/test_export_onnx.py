@@ -11,7 +11,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from handvis.export import export_model, prepadded_convs
+from handvis.inference.export import export_model, prepadded_convs
 from handvis.models.mediapipe_hand import SameConv2d
 
 

@@ -12,7 +12,7 @@ import torch
 from handvis.errors import ConfigError, ShapeError
 from handvis.integrations import mediapipe as mpi
 from handvis.models.net import ModelConfig, build_model
-from handvis.pipeline import HandVisibilityPipeline
+from handvis.inference.pipeline import HandVisibilityPipeline
 from tests.helpers import tiny_net
 
 pytestmark = pytest.mark.filterwarnings("ignore:SymbolDatabase.GetPrototype")  # protobuf 4.25 + mediapipe

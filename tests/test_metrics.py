@@ -192,7 +192,7 @@ def test_shape_errors():
 # ---------------------------------------------------------------- plots
 def test_plots_write_files(tmp_path):
     pytest.importorskip("matplotlib")
-    from handvis import plots
+    from handvis.evaluation import plots
 
     probs, targets, mask = _data(7, n=120)
     curves = {"a": (probs[:60], targets[:60], mask[:60]), "b": (probs[60:], targets[60:], mask[60:]),
@@ -215,14 +215,14 @@ def test_plots_write_files(tmp_path):
 
 
 def test_thin_curves():
-    from handvis.plots import thin
+    from handvis.evaluation.plots import thin
     x = np.arange(5000.0)
     (a, b) = thin(x, -x)
     assert len(a) <= 300 and a[0] == 0 and a[-1] == 4999 and np.array_equal(b, -a)
 
 
 def test_example_panels(tmp_path):
-    from handvis import plots
+    from handvis.evaluation import plots
 
     crops = np.full((3, 64, 64, 3), 30, np.uint8)
     targets = np.zeros((3, 21))
@@ -231,7 +231,7 @@ def test_example_panels(tmp_path):
     panel = plots.draw_gt_pred(crops[0], targets[0], probs[0])
     assert panel.shape == (64, 128, 3)
     band = panel[-2]  # the strip of joint cells at the bottom
-    from handvis.viz import OCCLUDED_COLOR, VISIBLE_COLOR
+    from handvis.inference.overlays import OCCLUDED_COLOR, VISIBLE_COLOR
 
     assert tuple(band[1]) == VISIBLE_COLOR             # GT joint 0 visible
     assert tuple(band[63]) == OCCLUDED_COLOR           # GT joint 20 occluded

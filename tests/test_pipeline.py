@@ -15,7 +15,7 @@ from handvis.detectors import (BoxesFileDetector, Detection, WholeImageDetector,
 from handvis.detectors.mediapipe_hands import detection_from_landmarks
 from handvis.errors import AnnotationError, ConfigError, WeightsNotFoundError
 from handvis.joints import JOINT_NAMES
-from handvis.pipeline import HandResult, HandVisibilityPipeline
+from handvis.inference.pipeline import HandResult, HandVisibilityPipeline
 from tests.helpers import tiny_net
 
 
@@ -342,7 +342,7 @@ def test_degenerate_box_in_predict_cli_is_a_warning_not_a_crash(tmp_path, model_
 
 def test_pipeline_on_rendered_hands_with_keypoints(tmp_path):
     from handvis.synth import samples as synthetic
-    from handvis.viz import draw_hands
+    from handvis.inference.overlays import draw_hands
 
     rng = np.random.default_rng(5)
     samples = [synthetic.render_hand_sample(rng, size=160) for _ in range(3)]

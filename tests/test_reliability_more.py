@@ -17,8 +17,8 @@ from handvis.models.net import ModelConfig, build_model, load_model
 
 def test_a_second_train_on_the_same_run_folder_is_refused(tmp_path):
     from tests.test_reliability_data import config
-    from handvis.config import load_config
-    from handvis.train import run_training
+    from handvis.training.config import load_config
+    from handvis.training.trainer import run_training
 
     root = tmp_path / "data"
     write_task(root, "TRAIN_x_img", 4, seed=0)
@@ -66,7 +66,7 @@ def test_the_same_input_twice_is_predicted_once(tmp_path, model_dir, capsys):
 
 
 def test_a_broken_feature_cache_names_the_fix(tmp_path):
-    from handvis.features import FeatureCache
+    from handvis.training.feature_cache import FeatureCache
 
     (tmp_path / "manifest.json").write_text('{"complete": tr')
     with pytest.raises(CacheMismatchError, match="delete the folder"):
@@ -106,8 +106,8 @@ def test_a_full_disk_during_a_checkpoint_keeps_the_previous_one(tmp_path, monkey
 
     import safetensors.torch
     from tests.test_reliability_data import config
-    from handvis.config import load_config
-    from handvis.train import run_training
+    from handvis.training.config import load_config
+    from handvis.training.trainer import run_training
 
     root = tmp_path / "data"
     write_task(root, "TRAIN_x_img", 8, seed=0)

@@ -17,10 +17,10 @@ import cv2
 import numpy as np
 import pytest
 
-from handvis.app import DemoApp, make_server, public_message
+from handvis.web.server import DemoApp, make_server, public_message
 from handvis.detectors import WholeImageDetector
-from handvis.imagesize import image_size, max_pixels_from
-from handvis.pipeline import HandVisibilityPipeline
+from handvis.io.imagesize import image_size, max_pixels_from
+from handvis.inference.pipeline import HandVisibilityPipeline
 from tests.test_web import fixed_net, png_bytes
 
 MAX_PIXELS = 1_000_000

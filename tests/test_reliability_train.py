@@ -22,7 +22,7 @@ import yaml
 from safetensors.torch import load_file
 
 from tests.colour_task import write_task
-from handvis.config import load_config
+from handvis.training.config import load_config
 from handvis.errors import CheckpointError, ConfigError
 
 EPOCHS = 12
@@ -50,7 +50,7 @@ def task(tmp_path_factory):
 @pytest.fixture(scope="module")
 def reference(task, tmp_path_factory):
     """An uninterrupted run, in this process (one thread, as the subprocesses use)."""
-    from handvis.train import run_training
+    from handvis.training.trainer import run_training
 
     torch.set_num_threads(1)
     base = tmp_path_factory.mktemp("reference")
@@ -133,8 +133,8 @@ def test_killed_training_resumes_to_identical_weights_without_leftovers(task, re
 
 def test_a_crash_inside_a_checkpoint_save_resumes_to_the_same_weights(task, reference, tmp_path, monkeypatch):
     """In process and deterministic: the two moments that broke resuming before the fix."""
-    from handvis import atomic
-    from handvis.train import run_training
+    from handvis.io import atomic
+    from handvis.training.trainer import run_training
 
     torch.set_num_threads(1)
 
@@ -171,7 +171,7 @@ def test_a_crash_inside_a_checkpoint_save_resumes_to_the_same_weights(task, refe
 
 
 def test_a_truncated_trainer_state_names_the_way_out(task, tmp_path):
-    from handvis.train import run_training
+    from handvis.training.trainer import run_training
 
     cfg_path = write_config(tmp_path / "t", task, tmp_path / "t" / "run", epochs=2)
     run = run_training(load_config(cfg_path), progress=False)

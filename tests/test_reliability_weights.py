@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from handvis import cli
-from handvis import weights as W
+from handvis.io import weights as W
 from handvis.errors import CheckpointError, ConfigError, UnsafeCheckpointError
 from handvis.models.heads import VisibilityHead
 from handvis.models.net import ModelConfig, build_model, load_model
@@ -137,7 +137,9 @@ def test_wrong_types_in_a_checkpoint_config_name_the_field(tmp_path, key, value)
 def test_an_unreachable_network_fails_fast_without_the_hub_client(tmp_path, monkeypatch):
     import socket
 
-    from handvis import cache, hub
+    from handvis.io import weight_cache as cache
+
+    from handvis.models import hub
     from handvis.errors import WeightsNotFoundError
 
     monkeypatch.setenv("HANDVIS_CACHE", str(tmp_path))

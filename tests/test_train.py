@@ -7,9 +7,9 @@ import pytest
 import torch
 
 import handvis
-from handvis.config import load_config
+from handvis.training.config import load_config
 from handvis.errors import CacheMismatchError
-from handvis.train import Trainer, lr_factor, run_training
+from handvis.training.trainer import Trainer, lr_factor, run_training
 
 from tests.colour_task import write_task
 
@@ -82,8 +82,8 @@ def test_resume_after_interruption_gives_the_same_weights(task, tmp_path, monkey
 
 
 def test_feature_cache_resumes_and_refuses_mismatch(task, tmp_path):
-    from handvis.features import FeatureCache
-    from handvis.train import build_net, prepare_cache
+    from handvis.training.feature_cache import FeatureCache
+    from handvis.training.trainer import build_net, prepare_cache
 
     torch.manual_seed(0)
     cfg = config(task, tmp_path / "c", "train.epochs=1")
@@ -111,7 +111,7 @@ def test_feature_cache_resumes_and_refuses_mismatch(task, tmp_path):
 
 def test_cached_features_equal_backbone_output(task, tmp_path):
     from handvis.data import build_dataset
-    from handvis.train import build_net, prepare_cache
+    from handvis.training.trainer import build_net, prepare_cache
 
     torch.manual_seed(0)
     cfg = config(task, tmp_path / "d", "train.cache_dtype=float16")
@@ -129,7 +129,7 @@ def test_on_the_fly_training_updates_and_saves_the_backbone(task, tmp_path):
     """The fine-tuned-backbone row trains without a cache: backbone weights change and are saved."""
     from safetensors.torch import load_file
 
-    from handvis.train import build_net, init_seed
+    from handvis.training.trainer import build_net, init_seed
 
     cfg = config(task, tmp_path / "ft", "train.epochs=1", "train.cache=false", "model.freeze_backbone=false",
                  "model.pretrained=false", "data.augment=hint")
@@ -145,8 +145,8 @@ def test_on_the_fly_training_updates_and_saves_the_backbone(task, tmp_path):
 
 
 def test_split_of_several_subsets_caches_each_subset_once(tmp_path):
-    from handvis.features import CacheUnion, FeatureCache
-    from handvis.train import build_datasets, build_net, prepare_cache
+    from handvis.training.feature_cache import CacheUnion, FeatureCache
+    from handvis.training.trainer import build_datasets, build_net, prepare_cache
 
     root = tmp_path / "data"
     for name, n, seed in (("TRAIN_a_img", 20, 3), ("TRAIN_b_img", 12, 4), ("TRAIN_c_img", 8, 5), ("VAL_gen_img", 6, 6)):

@@ -11,9 +11,9 @@ import torch
 
 from handvis.detectors import BoxesFileDetector, Detection
 from handvis.errors import ConfigError, ImageReadError
-from handvis.pipeline import HandResult, HandVisibilityPipeline
-from handvis.tracking import HandTracker, box_iou, logit
-from handvis.video import VideoDecodeError, process_video, read_frames, read_jsonl
+from handvis.inference.pipeline import HandResult, HandVisibilityPipeline
+from handvis.inference.tracking import HandTracker, box_iou, logit
+from handvis.inference.video import VideoDecodeError, process_video, read_frames, read_jsonl
 from tests.helpers import tiny_net
 
 N_FRAMES = 16
@@ -176,9 +176,9 @@ def test_a_resumed_video_matches_an_uninterrupted_run_for_a_tracking_detector(cl
 
 
 def test_a_resumed_run_shows_the_detector_the_last_stored_frames_only(clip, tmp_path, monkeypatch):
-    import handvis.video
+    import handvis.inference.video
 
-    monkeypatch.setattr(handvis.video, "WARM_UP_FRAMES", 4)
+    monkeypatch.setattr(handvis.inference.video, "WARM_UP_FRAMES", 4)
     path, boxes = clip
     det = CountingDetector(boxes)
     pipe = HandVisibilityPipeline(BrightnessNet(), det)
@@ -334,7 +334,7 @@ def test_overlay_video_is_h264_with_pyav_and_mp4v_with_a_warning_without(clip, t
         stream = c.streams.video[0]
         assert stream.codec_context.name == "h264" and stream.codec_context.pix_fmt == "yuv420p"
         assert sum(1 for _ in c.decode(stream)) == 4
-    from handvis import video
+    from handvis.inference import video
 
     monkeypatch.setattr(video, "pyav_available", lambda: False)
     with pytest.warns(UserWarning, match="pip install av"):

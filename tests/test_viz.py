@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from handvis.pipeline import HandResult
-from handvis.viz import (BOX_COLOR, OCCLUDED_COLOR, OUTLINE_COLOR, OUTSIDE_COLOR, VISIBLE_COLOR, _Sizes,
+from handvis.inference.pipeline import HandResult
+from handvis.inference.overlays import (BOX_COLOR, OCCLUDED_COLOR, OUTLINE_COLOR, OUTSIDE_COLOR, VISIBLE_COLOR, _Sizes,
                          draw_hands, draw_joint_bars, draw_legend, legend_rows, place_panel, vis_color)
 
 # Machado et al. 2009, severity 1, in linear RGB: what deuteranopes and protanopes see.
@@ -153,7 +153,7 @@ def test_bars_never_cover_a_neighbouring_hand():
     boxes = [(10, 60, 90, 140), (95, 60, 175, 140), (180, 60, 260, 140)]
     hands = [_hand(np.full(21, 0.8), None, box=b) for b in boxes]
     img = np.zeros((300, 270, 3), np.uint8)
-    from handvis.viz import _overlaps, bars_size
+    from handvis.inference.overlays import _overlaps, bars_size
 
     rects = []
     for i, b in enumerate(boxes):

@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 import torch
 
-from handvis.app import DemoApp, make_server, sniff
+from handvis.web.server import DemoApp, make_server, sniff
 from handvis.detectors import WholeImageDetector
 from handvis.models.net import ModelConfig, build_model
-from handvis.pipeline import HandVisibilityPipeline
+from handvis.inference.pipeline import HandVisibilityPipeline
 
 CHROMIUM = os.environ.get("HANDVIS_CHROMIUM", "/usr/bin/chromium")
 LAUNCH_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
@@ -231,7 +231,7 @@ def test_threshold_slider_redraws_the_overlay(keypoint_server, browser, tmp_path
     img.write_bytes(png_bytes())
     x, y = _grid_keypoints()[20].astype(int)
     p20 = float(torch.sigmoid(LOGITS[20]))
-    from handvis.viz import vis_color
+    from handvis.inference.overlays import vis_color
 
     page = browser.new_page()
     try:

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from handvis import hub
-from handvis import weights as W
+from handvis.models import hub
+from handvis.io import weights as W
 from handvis.errors import CheckpointError, UnsafeCheckpointError, WeightsNotFoundError
 from handvis.models.backbones import build_backbone
 from handvis.models.heads import VisibilityHead

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import torch
 
-from handvis.viz import draw_hands
+from handvis.inference.overlays import draw_hands
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_SHARED = HERE.parent.parent / "shared" / "data"
@@ -61,8 +61,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
 
-    from handvis.atomic import atomic_path
-    from handvis.pipeline import HandVisibilityPipeline
+    from handvis.io.atomic import atomic_path
+    from handvis.inference.pipeline import HandVisibilityPipeline
     root = args.shared / "real-hands"
     rows = {json.loads(line)["image"]: json.loads(line)
             for line in (root / "hands.jsonl").read_text().splitlines() if line.strip()}

@@ -13,7 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from handvis.atomic import write_bytes
+from handvis.io.atomic import write_bytes
 from handvis.synth.samples import render_hand_sample
 
 

@@ -22,9 +22,9 @@ import numpy as np
 import torch
 
 import handvis
-from handvis.atomic import write_json
+from handvis.io.atomic import write_json
 from handvis.data import build_dataset
-from handvis.evaluate import called_visible_by_label, renderer_labels
+from handvis.evaluation.evaluate import called_visible_by_label, renderer_labels
 from handvis.metrics import visibility_metrics
 
 ASSETS = Path(handvis.__file__).parent / "assets"

@@ -19,8 +19,8 @@ _EXPORTS = {
     "build_model": "handvis.models.net",
     "ModelConfig": "handvis.models.net",
     "VisibilityNet": "handvis.models.net",
-    "HandVisibilityPipeline": "handvis.pipeline",
-    "HandResult": "handvis.pipeline",
+    "HandVisibilityPipeline": "handvis.inference.pipeline",
+    "HandResult": "handvis.inference.pipeline",
     "triangulate": "handvis.triangulation",
     "Camera": "handvis.triangulation",
     "CameraRig": "handvis.triangulation",
@@ -32,14 +32,17 @@ _EXPORTS = {
 
 __all__ = sorted(_EXPORTS) + ["__version__"]
 
+# `handvis.<name>` without an import statement, for the groups and the ground floor's modules
+_SUBMODULES = ("metrics", "crop", "joints", "geometry", "errors", "io", "models", "detectors", "inference", "data",
+               "synth", "training", "evaluation", "triangulation", "capture", "integrations")
+
 
 def __getattr__(name: str):
     if name in _EXPORTS:
         value = getattr(importlib.import_module(_EXPORTS[name]), name)
         globals()[name] = value
         return value
-    if name in ("metrics", "crop", "joints", "triangulation", "pipeline", "models", "weights", "errors",
-                "integrations", "data"):
+    if name in _SUBMODULES:
         return importlib.import_module(f"handvis.{name}")
     raise AttributeError(f"module 'handvis' has no attribute {name!r}")
 

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 import torch
 
-from .errors import BoxError, ConfigError, ShapeError
+from handvis.errors import BoxError, ConfigError, ShapeError
 
 CROP_SIZE = 256
 EXPAND = 1.25

@@ -1,6 +1,6 @@
 """Rotations and small shared 3D maths (numpy, float64), in one place.
 
-Every function is pure; shapes are in the docstrings. Cameras live in :mod:`handvis.camera`.
+Every function is pure; shapes are in the docstrings. Cameras live in :mod:`handvis.triangulation.camera`.
 """
 from __future__ import annotations
 

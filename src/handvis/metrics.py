@@ -28,8 +28,8 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from .errors import ShapeError
-from .joints import VISIBLE_THRESHOLD
+from handvis.errors import ShapeError
+from handvis.joints import VISIBLE_THRESHOLD
 
 DEFAULT_THRESHOLDS = np.arange(0.1, 0.91, 0.05)
 METRIC_KEYS = ("mAP", "f1", "precision", "recall", "accuracy", "roc_auc", "pr_auc", "within_hand_auc")

@@ -12,8 +12,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from handvis import hub
-from handvis import weights as W
+from handvis.models import hub
+from handvis.io import weights as W
 from handvis.crop import crop_hands, to_tensor
 from handvis.errors import ConfigError
 from handvis.models.backbones import BACKBONES, IMAGENET_MEAN, IMAGENET_STD, build_backbone
@@ -197,7 +197,7 @@ def test_shipped_models_give_the_old_probabilities(name):
 # --------------------------------------------------------------------------- one model config
 
 def test_experiment_model_section_is_the_model_config(tmp_path):
-    from handvis.config import BUNDLED_CONFIGS, load_config, save_config
+    from handvis.training.config import BUNDLED_CONFIGS, load_config, save_config
 
     for path in sorted(BUNDLED_CONFIGS.rglob("*.yaml")):
         cfg = load_config(path)
@@ -217,7 +217,7 @@ def test_experiment_model_section_is_the_model_config(tmp_path):
 
 def test_one_collate_drops_unreadable_samples_and_names_them():
     from handvis.data.base import collate
-    from handvis.train import _collate as train_collate
+    from handvis.training.trainer import _collate as train_collate
 
     good = {"image": torch.zeros(3, 4, 4, dtype=torch.uint8), "target": np.ones(21, np.float32),
             "mask": np.ones(21, np.float32), "meta": {"id": "a"}}
@@ -242,10 +242,10 @@ def test_bfloat16_backbones_normalise_with_float32_constants():
 
 
 def test_config_and_cache_import_without_torch():
-    """config.py reads the model section with ModelConfig, yet stays light (CLI start-up, --help)."""
+    """training/config.py reads the model section with ModelConfig, yet stays light (CLI start-up, --help)."""
     import subprocess
     import sys
 
-    code = "import sys, handvis.config, handvis.cache; print('torch' in sys.modules)"
+    code = "import sys, handvis.training.config, handvis.io.weight_cache; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

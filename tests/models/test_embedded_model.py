@@ -74,7 +74,7 @@ def test_evaluation_reports_visible_and_presence(held_out):
     """Both outputs are evaluated; 'visible' keeps the paper's meaning (occluded or outside = 0)."""
     from sklearn.metrics import average_precision_score
 
-    from handvis.evaluate import metrics_table, predict_subsets
+    from handvis.evaluation.evaluate import metrics_table, predict_subsets
 
     result = predict_subsets({"synth": handvis.load_model("synth")}, {"TEST": held_out}, progress=False)
     pred = result["synth"]["TEST"]

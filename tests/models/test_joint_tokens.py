@@ -119,7 +119,7 @@ def test_built_model_trains_on_tokens():
 
 
 def test_config_layer_knows_every_head():
-    from handvis.config import HEAD_KINDS
+    from handvis.training.config import HEAD_KINDS
     from handvis.models.heads import HEADS
 
     assert set(HEAD_KINDS) == set(HEADS)
@@ -127,7 +127,7 @@ def test_config_layer_knows_every_head():
 
 @pytest.mark.parametrize("name", ["lite", "lite-hint", "lite-upright"])
 def test_shipped_configs_build_the_lite_architecture(name):
-    from handvis.config import load_config
+    from handvis.training.config import load_config
 
     cfg = load_config(name, [])
     assert cfg.model.backbone.startswith("mediapipe_joints") and cfg.model.head == "joint"
@@ -207,9 +207,9 @@ def test_upright_min_flag_leaves_crops_without_a_found_hand_unturned():
 
 def test_upright_training_cache_turns_the_true_joints_with_the_crop(tmp_path):
     """lite-upright's true-joint copy: the render's joints, turned by the same rotation as its crop."""
-    from handvis.config import load_config
+    from handvis.training.config import load_config
     from handvis.synth.writer import write_hint_dataset
-    from handvis.train import build_net, prepare_cache
+    from handvis.training.trainer import build_net, prepare_cache
 
     write_hint_dataset(tmp_path / "data", 6, seed=5, val_frac=0.0, test_frac=0.0)
     common = [f"data.root={tmp_path / 'data'}", "data.train_subsets=TRAIN_synth_img", "data.num_workers=0",
@@ -273,9 +273,9 @@ def test_jitter_is_per_sample_and_sized_by_the_hand():
 
 def test_training_cache_of_both_holds_each_hand_on_predicted_and_on_true_joints(tmp_path):
     """data.landmarks=both: copy 0 = the backbone's own tokens (as a plain cache), copy 1 = tokens on the truth."""
-    from handvis.config import load_config
+    from handvis.training.config import load_config
     from handvis.synth.writer import write_hint_dataset
-    from handvis.train import build_net, prepare_cache
+    from handvis.training.trainer import build_net, prepare_cache
 
     write_hint_dataset(tmp_path / "data", 10, seed=4, val_frac=0.0, test_frac=0.0)
     common = [f"data.root={tmp_path / 'data'}", "data.train_subsets=TRAIN_synth_img", "data.num_workers=0"]
@@ -289,7 +289,7 @@ def test_training_cache_of_both_holds_each_hand_on_predicted_and_on_true_joints(
     a, b = both.load_all()[..., 0], plain.load_all()[..., 0]
     assert torch.equal(a[:n], b)
     # The true copy's joints sit (within the jitter) where the renderer put them; the network's do not.
-    from handvis.train import build_datasets
+    from handvis.training.trainer import build_datasets
 
     ds = build_datasets(load_config("lite", common), "train", augment=False)
     gt = torch.stack([ds[i]["keypoints"] for i in range(n)])                 # crop pixels
@@ -304,10 +304,10 @@ def test_true_landmarks_on_data_without_3d_joints_is_refused(tmp_path):
     """Renders written before joints_3d existed would train on the predicted landmarks twice: say so."""
     import json
 
-    from handvis.config import load_config
+    from handvis.training.config import load_config
     from handvis.errors import ConfigError
     from handvis.synth.writer import write_hint_dataset
-    from handvis.train import build_net, prepare_cache
+    from handvis.training.trainer import build_net, prepare_cache
 
     write_hint_dataset(tmp_path / "data", 4, seed=5, val_frac=0.0, test_frac=0.0)
     for f in (tmp_path / "data" / "TRAIN_synth_img").glob("*.json"):
@@ -356,7 +356,7 @@ def test_evaluate_runs_each_backbone_setting_on_its_own(tmp_path):
     share one feature pass in `handvis evaluate`."""
     import handvis
     from handvis.data import build_dataset
-    from handvis.evaluate import predict_subsets
+    from handvis.evaluation.evaluate import predict_subsets
     from handvis.synth.writer import write_hint_dataset
 
     write_hint_dataset(tmp_path / "data", 4, seed=6, val_frac=0.0, test_frac=0.0)

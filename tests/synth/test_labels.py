@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import handvis.synth.hand_model as hm
-from handvis.camera import Camera
+from handvis.triangulation.camera import Camera
 from handvis.synth.labels import OBJECT_BASE, joint_spheres
 from handvis.synth.primitives import Box, Material
 from handvis.synth.samples import pinhole, render_posed_hand

@@ -10,7 +10,7 @@ import pytest
 from handvis.errors import CalibrationError
 from handvis.triangulation import CameraRig, triangulate
 from handvis.triangulation.calibration import load_calibration, read_opencv, read_qualisys, read_toml
-from handvis.triangulation.dlt import _smallest_eigvec
+from handvis.triangulation.dlt_fast import smallest_eigvec
 from handvis.triangulation.simulate import ring_rig
 
 QCA = Path("/work/shared/data/pose2sim-demo/Calib.qca.txt")
@@ -85,7 +85,7 @@ def test_smallest_eigvec_on_triangulation_like_matrices():
     A += rng.normal(0, 2e-3, A.shape)                                      # "noise" (2 px at f = 1000)
     M = np.einsum("bri,brj->bij", A, A)
     iu = np.triu_indices(4)
-    y, ratio = _smallest_eigvec(M[:, iu[0], iu[1]].T, iterations=2)
+    y, ratio = smallest_eigvec(M[:, iu[0], iu[1]].T, iterations=2)
     evals, evecs = np.linalg.eigh(M)
     v = evecs[:, :, 0]
     np.testing.assert_allclose(y.T, v[:, :3] / v[:, 3:], rtol=1e-7, atol=1e-9)   # eigh itself is good to ~1e-9 here

@@ -58,7 +58,7 @@ def _module_name(path: Path) -> str:
 
 @pytest.mark.parametrize("name", ARRAY_LAYER)
 def test_array_layer_imports_no_camera_or_file_code(name):
-    forbidden = tuple(f"handvis.triangulation.{m}" for m in ABOVE) + ("handvis.camera",)
+    forbidden = tuple(f"handvis.triangulation.{m}" for m in ABOVE) + ("handvis.triangulation.camera",)
     bad = [m for m, _ in _imports(PKG / name) if m.startswith(forbidden)]
     assert bad == [], f"{name} imports {bad}"
     # nor does it test for camera types (an isinstance(x, CameraRig) needs the import it avoids)

@@ -11,7 +11,7 @@ import yaml
 from handvis.errors import AnnotationError, CalibrationError
 from handvis.joints import MANO_TO_OPENPOSE
 from handvis.triangulation import triangulate
-from handvis.triangulation.datasets import (read_dexycb, read_h2o, read_ho3d, read_multiview, safe_load_pickle,
+from handvis.triangulation.readers import (read_dexycb, read_h2o, read_ho3d, read_multiview, safe_load_pickle,
                                             stack_frames)
 from handvis.triangulation.simulate import random_hand, ring_rig
 

@@ -29,7 +29,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from handvis.atomic import atomic_path
+from handvis.io.atomic import atomic_path
 from handvis.errors import ImageReadError
 
 from handvis.detectors.body_guided import BODY_ELBOW, BODY_HAND_POINTS, BODY_WRIST  # noqa: F401 (re-exported)
@@ -126,7 +126,7 @@ def detect_view(video: str | Path, *, cache_dir: str | Path | None = None, crop_
     from handvis.crop import crop_hands, image_to_crop
     from handvis.detectors.body_guided import BodyGuidedHandsDetector
     from handvis.integrations.mediapipe import torch_threads
-    from handvis.video import read_frames, video_info
+    from handvis.inference.video import read_frames, video_info
 
     video = Path(video)
     info = video_info(video)
@@ -138,7 +138,7 @@ def detect_view(video: str | Path, *, cache_dir: str | Path | None = None, crop_
         if cached is not None:
             return cached
     if pipeline is None:
-        from handvis.pipeline import HandVisibilityPipeline
+        from handvis.inference.pipeline import HandVisibilityPipeline
         pipeline = HandVisibilityPipeline()  # the pipeline's default (embedded) model
     try:
         # Video mode: each side's MediaPipe Hands follows its wrist and tracks the hand (no palm

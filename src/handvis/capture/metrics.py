@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from handvis.triangulation.cameras import triangulate  # takes the rig (undistorts)
+from handvis.triangulation.rig import triangulate  # takes the rig (undistorts)
 
 __all__ = ["reprojection_errors", "leave_one_out_errors", "coverage", "wrist_distance", "hand_output"]
 

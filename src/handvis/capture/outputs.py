@@ -21,7 +21,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from handvis.atomic import atomic_path, write_text
+from handvis.io.atomic import atomic_path, write_text
 from handvis.joints import JOINT_NAMES
 
 __all__ = ["write_all", "write_npz", "write_trc", "write_overlays", "write_error_plot", "summary_table"]
@@ -157,7 +157,7 @@ def write_overlays(result, videos: Sequence[Path], rig, out_dir: Path, *, scale:
     import cv2
     from tqdm import tqdm
 
-    from handvis.video import VideoWriter, read_frames
+    from handvis.inference.video import VideoWriter, read_frames
 
     F, V, H = result.points_2d.shape[:3]
     proj = np.moveaxis(rig.project(result.points_3d), -3, 1)                     # (F, V, H, 21, 2)

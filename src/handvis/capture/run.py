@@ -15,14 +15,14 @@ from typing import Any, Sequence
 import numpy as np
 
 from handvis.errors import CalibrationError, ConfigError
-from handvis.triangulation.cameras import CameraRig
+from handvis.triangulation.rig import CameraRig
 
-from . import metrics
-from .associate import SIDES, associate
-from .body import triangulate_body
-from .detect import ViewDetections, detect_view
-from .filters import smooth
-from .sync import SyncResult, apply_offsets, estimate_offsets, estimate_offsets_hands
+from handvis.capture import metrics
+from handvis.capture.associate import SIDES, associate
+from handvis.capture.body import triangulate_body
+from handvis.capture.detect import ViewDetections, detect_view
+from handvis.capture.filters import smooth
+from handvis.capture.sync import SyncResult, apply_offsets, estimate_offsets, estimate_offsets_hands
 
 CAPTURE_WEIGHTS = ("auto", "visibility", "uniform")  # reconstruct(weights=...)
 
@@ -128,7 +128,7 @@ def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRi
                          ransac_px=ransac_px, pair_px=pair_px, add_px=add_px, units=units, weights=weights, log=log)
     result.timings = {**timings, **result.timings}
     if write and out is not None:
-        from . import outputs
+        from handvis.capture import outputs
         t0 = time.perf_counter()
         outputs.write_all(result, out, videos=videos, rig=rig, overlays=overlays, plot=plot,
                           overlay_scale=overlay_scale, progress=progress, log=log)
@@ -145,7 +145,7 @@ def _fit_to_videos(rig: CameraRig, dets: Sequence[ViewDetections], log) -> Camer
     hands (13.1 -> 12.7 px median), so that is what a small difference is taken to mean. A
     difference of more than 16 px is an error.
     """
-    from handvis.triangulation.cameras import Camera
+    from handvis.triangulation.rig import Camera
 
     cams = []
     for cam, d in zip(rig, dets):
@@ -192,7 +192,7 @@ def _detect_all(videos: list[Path], names: list[str], cache: Path | None, max_fr
 
     from tqdm import tqdm
 
-    from .detect import load_cached
+    from handvis.capture.detect import load_cached
 
     out: list[ViewDetections | None] = [load_cached(v, cache, max_frames) if cache is not None else None
                                         for v in videos]
@@ -250,7 +250,7 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
     weighting), "uniform" (every detected joint alike), or "auto": both, keeping the one with the
     lower leave-one-view-out median on this recording (on pose2sim-demo uniform: 12.5 against
     13.2 px). The output ``visibility`` is the model's either way."""
-    from handvis.triangulation.cameras import triangulate_ransac  # takes the rig (undistorts)
+    from handvis.triangulation.rig import triangulate_ransac  # takes the rig (undistorts)
 
     if weights not in CAPTURE_WEIGHTS:
         raise ConfigError(f"weights must be one of {', '.join(CAPTURE_WEIGHTS)}, got {weights!r}", field="--weights")

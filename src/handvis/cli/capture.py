@@ -81,7 +81,7 @@ def check_arguments(args: argparse.Namespace) -> None:
 
 def check_against_videos(args: argparse.Namespace) -> None:
     """The checks that need the videos' frame rate and size, read from their headers (no frame decoded)."""
-    from handvis.video import video_info
+    from handvis.inference.video import video_info
 
     for video in args.videos:
         if not Path(video).is_file():
@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
 
     os.environ.setdefault("GLOG_minloglevel", "2")        # MediaPipe's C++ log lines
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-    from handvis.atomic import ensure_writable_dir
+    from handvis.io.atomic import ensure_writable_dir
     from handvis.capture.outputs import summary_table
     from handvis.capture.run import run_capture
     from handvis.capture.sync import parse_offsets

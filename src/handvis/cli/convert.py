@@ -26,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from handvis.atomic import ensure_writable_dir
+    from handvis.io.atomic import ensure_writable_dir
     from handvis.models.net import load_model
 
     ensure_writable_dir(Path(args.out).expanduser().resolve().parent, field="--out")  # before a long load

@@ -1,4 +1,4 @@
-"""`handvis demo`: the method end to end offline on rendered scenes, or on one image (:mod:`handvis.demo`)."""
+"""`handvis demo`: the method end to end offline on rendered scenes, or on one image (:mod:`handvis.inference.demo`)."""
 from __future__ import annotations
 
 import argparse
@@ -42,8 +42,8 @@ def check_arguments(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from handvis.atomic import ensure_writable_dir
-    from handvis.demo import demo_image, render_demo
+    from handvis.io.atomic import ensure_writable_dir
+    from handvis.inference.demo import demo_image, render_demo
 
     check_arguments(args)
     ensure_writable_dir(args.out, field="--out")

@@ -9,7 +9,7 @@ EXAMPLES = """  handvis download --list
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from handvis import hub
+    from handvis.models import hub
 
     parser.add_argument("names", nargs="*", metavar="NAME",
                         help=f"weight names ({', '.join(sorted(hub.REGISTRY))}); a backbone name "
@@ -19,7 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from handvis import hub
+    from handvis.models import hub
 
     if args.list or not args.names:
         print(f"cache: {hub.cache_dir()}")

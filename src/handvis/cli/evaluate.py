@@ -50,7 +50,7 @@ def default_subsets(kind: str, root) -> list:
     exist in ``root`` (``handvis synth`` writes TEST_synth_img), else every subset there.
     Other formats: the whole file (``[None]``).
     """
-    from handvis.config import HINT_TEST
+    from handvis.training.config import HINT_TEST
     from handvis.data.hint import discover_subsets
 
     if kind != "hint":
@@ -102,11 +102,11 @@ def run(args: argparse.Namespace) -> int:
     import sys
 
     from handvis.data import build_dataset
-    from handvis.evaluate import (metrics_table, predict_subsets, renderer_labels, save_predictions, write_plots,
+    from handvis.evaluation.evaluate import (metrics_table, predict_subsets, renderer_labels, save_predictions, write_plots,
                                   write_tables)
     from handvis.models.net import load_model
 
-    from handvis.atomic import ensure_writable_dir
+    from handvis.io.atomic import ensure_writable_dir
     from handvis.errors import ConfigError
 
     if not 0.0 <= args.threshold <= 1.0:

@@ -1,4 +1,4 @@
-"""`handvis export`: a model as one self-contained file (:mod:`handvis.export`)."""
+"""`handvis export`: a model as one self-contained file (:mod:`handvis.inference.export`)."""
 from __future__ import annotations
 
 import argparse
@@ -11,7 +11,7 @@ EXAMPLES = """  handvis export lite --format pt2 --out lite.pt2
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from handvis.export import FORMATS  # noqa: PLC0415 (imports torch: only when this verb is used)
+    from handvis.inference.export import FORMATS  # noqa: PLC0415 (imports torch: only when this verb is used)
 
     p.add_argument("model", help="model name ('synth', 'wilor', ...) or folder")
     p.add_argument("--format", default="pt2", choices=FORMATS, help="pt2 (torch.export; default), torchscript (deprecated by PyTorch), onnx")
@@ -23,7 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def output_path(args: argparse.Namespace) -> Path:
     """The file to write: --out, or <model>.<ext> in --out when it is a folder (as `cp` does) or here."""
-    from handvis.export import SUFFIXES  # noqa: PLC0415
+    from handvis.inference.export import SUFFIXES  # noqa: PLC0415
 
     name = Path(args.model).name + SUFFIXES[args.format]
     if args.out is None:
@@ -33,8 +33,8 @@ def output_path(args: argparse.Namespace) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    from handvis.atomic import ensure_writable_dir  # noqa: PLC0415
-    from handvis.export import check_output, export_model  # noqa: PLC0415
+    from handvis.io.atomic import ensure_writable_dir  # noqa: PLC0415
+    from handvis.inference.export import check_output, export_model  # noqa: PLC0415
     from handvis.models.net import load_model
 
     # Refused before the model is loaded and exported (up to minutes), not when the file is renamed.

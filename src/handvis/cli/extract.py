@@ -19,11 +19,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from handvis import distributed
-    from handvis.config import load_config
+    from handvis.training import distributed
+    from handvis.training.config import load_config
     import torch
 
-    from handvis.train import build_net, check_data_root, init_seed, prepare_cache, resolve_device
+    from handvis.training.trainer import build_net, check_data_root, init_seed, prepare_cache, resolve_device
 
     from handvis.errors import ConfigError
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from handvis.atomic import atomic_path, ensure_writable_dir, write_json
+from handvis.io.atomic import atomic_path, ensure_writable_dir, write_json
 from handvis.errors import ConfigError, ImageReadError
 from handvis.joints import VISIBLE_THRESHOLD
 
@@ -67,7 +67,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def collect_inputs(paths: list[str]) -> tuple[list[Path], list[Path], list[str]]:
     """(images, videos, problems): folders are expanded (non-recursively, sorted)."""
-    from handvis.video import is_video  # noqa: PLC0415
+    from handvis.inference.video import is_video  # noqa: PLC0415
 
     images, videos, problems = [], [], []
     for raw in paths:
@@ -98,7 +98,7 @@ def read_image(path: str | Path, max_pixels: int | None = None) -> np.ndarray:
     The pixel count is read from the header first and refused above ``max_pixels``
     (default: $HANDVIS_MAX_PIXELS or 64e6), so a small file cannot decode to gigabytes.
     """
-    from handvis.imagesize import check_pixels, max_pixels_from  # noqa: PLC0415
+    from handvis.io.imagesize import check_pixels, max_pixels_from  # noqa: PLC0415
 
     path = Path(path)
     try:
@@ -220,7 +220,7 @@ class SizeGuard:
 def build_pipeline(args: argparse.Namespace, *, video: bool = False):
     """The pipeline for these arguments (detector, keypoint source, model)."""
     from handvis.detectors import make_detector  # noqa: PLC0415
-    from handvis.pipeline import HandVisibilityPipeline  # noqa: PLC0415
+    from handvis.inference.pipeline import HandVisibilityPipeline  # noqa: PLC0415
 
     detector = make_detector(args.detector, boxes=args.boxes, weights=args.detector_weights, device=args.device,
                              video=video)
@@ -265,13 +265,13 @@ def _say(line: str) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm  # noqa: PLC0415
 
-    from handvis import distributed  # noqa: PLC0415
+    from handvis.training import distributed  # noqa: PLC0415
     from handvis.crop import crop_hands  # noqa: PLC0415
-    from handvis.devices import resolve_device, resolve_dtype  # noqa: PLC0415
-    from handvis.pipeline import image_record  # noqa: PLC0415
-    from handvis.imagesize import max_pixels_from  # noqa: PLC0415
-    from handvis.video import process_video, settings_file, video_info  # noqa: PLC0415
-    from handvis.viz import draw_hands  # noqa: PLC0415
+    from handvis.io.devices import resolve_device, resolve_dtype  # noqa: PLC0415
+    from handvis.inference.pipeline import image_record  # noqa: PLC0415
+    from handvis.io.imagesize import max_pixels_from  # noqa: PLC0415
+    from handvis.inference.video import process_video, settings_file, video_info  # noqa: PLC0415
+    from handvis.inference.overlays import draw_hands  # noqa: PLC0415
 
     if not 0.0 <= args.smoothing < 1.0:
         raise ConfigError(f"must be in [0, 1), got {args.smoothing}", field="--smoothing")

@@ -34,10 +34,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from handvis.app import DemoApp, default_detector, make_server  # noqa: PLC0415
+    from handvis.web.server import DemoApp, default_detector, make_server  # noqa: PLC0415
     from handvis.errors import ConfigError  # noqa: PLC0415
-    from handvis.imagesize import max_pixels_from  # noqa: PLC0415
-    from handvis.pipeline import HandVisibilityPipeline  # noqa: PLC0415
+    from handvis.io.imagesize import max_pixels_from  # noqa: PLC0415
+    from handvis.inference.pipeline import HandVisibilityPipeline  # noqa: PLC0415
 
     max_pixels = max_pixels_from(args.max_pixels)
     for flag, value, low in (("--max-upload-mb", args.max_upload_mb, 1e-6), ("--max-frames", args.max_frames, 1),

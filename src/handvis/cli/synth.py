@@ -5,7 +5,7 @@ import argparse
 import os
 import re
 
-from handvis.atomic import ensure_writable_dir
+from handvis.io.atomic import ensure_writable_dir
 from handvis.errors import ConfigError
 
 HELP = "render synthetic hands with exact visibility labels (HInt layout and multi-view scenes)"

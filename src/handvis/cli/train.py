@@ -33,9 +33,9 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from handvis import distributed
-    from handvis.config import load_config
-    from handvis.train import run_training
+    from handvis.training import distributed
+    from handvis.training.config import load_config
+    from handvis.training.trainer import run_training
 
     cfg = load_config(None if args.config == "defaults" else args.config, args.overrides)
     seeds = parse_seeds(args.seeds) if args.seeds is not None else (cfg.seeds or [cfg.train.seed])

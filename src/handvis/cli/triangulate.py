@@ -72,7 +72,7 @@ def check_arguments(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from handvis.atomic import ensure_writable_dir
+    from handvis.io.atomic import ensure_writable_dir
     from handvis.triangulation import study
 
     check_arguments(args)

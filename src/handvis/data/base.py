@@ -29,10 +29,10 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..augment import AugmentConfig, augment_crop, jitter_box, resolve, rng_for
-from ..crop import CROP_SIZE, EXPAND, crop_hand, image_to_crop, to_tensor
-from ..errors import AnnotationError, BoxError, ImageReadError
-from ..joints import NUM_JOINTS
+from handvis.data.augment import AugmentConfig, augment_crop, jitter_box, resolve, rng_for
+from handvis.crop import CROP_SIZE, EXPAND, crop_hand, image_to_crop, to_tensor
+from handvis.errors import AnnotationError, BoxError, ImageReadError
+from handvis.joints import NUM_JOINTS
 
 MIN_BBOX_SIDE = 20.0
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".JPG", ".JPEG", ".PNG")
@@ -145,7 +145,7 @@ def read_image_rgb(path: str | Path) -> np.ndarray:
     An image whose header gives more pixels than $HANDVIS_MAX_PIXELS (default 64e6) is refused
     before decoding (a header this reader cannot parse is left to the decoder).
     """
-    from ..imagesize import image_size, max_pixels_from, read_header
+    from handvis.io.imagesize import image_size, max_pixels_from, read_header
 
     if Path(path).is_file():
         size = image_size(read_header(path))

@@ -37,9 +37,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..errors import AnnotationError
-from ..joints import NUM_JOINTS
-from .base import MIN_BBOX_SIDE, DatasetReport, DatasetWarning, HandCropDataset, HandRecord, float_array
+from handvis.errors import AnnotationError
+from handvis.joints import NUM_JOINTS
+from handvis.data.base import MIN_BBOX_SIDE, DatasetReport, DatasetWarning, HandCropDataset, HandRecord, float_array
 
 SIDES = (("right", True), ("left", False))
 FLAG_CONVENTIONS = ("auto", "coco", "score")

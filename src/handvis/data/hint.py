@@ -38,9 +38,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..errors import AnnotationError
-from ..joints import NUM_JOINTS
-from .base import (MIN_BBOX_SIDE, DatasetReport, HandCropDataset, HandRecord, check_box_xyxy, find_image,
+from handvis.errors import AnnotationError
+from handvis.joints import NUM_JOINTS
+from handvis.data.base import (MIN_BBOX_SIDE, DatasetReport, HandCropDataset, HandRecord, check_box_xyxy, find_image,
                    float_array)
 
 

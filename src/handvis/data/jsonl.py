@@ -20,9 +20,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..errors import AnnotationError
-from ..joints import NUM_JOINTS
-from .base import MIN_BBOX_SIDE, DatasetReport, HandCropDataset, HandRecord, check_box_xyxy, float_array
+from handvis.errors import AnnotationError
+from handvis.joints import NUM_JOINTS
+from handvis.data.base import MIN_BBOX_SIDE, DatasetReport, HandCropDataset, HandRecord, check_box_xyxy, float_array
 
 
 def _labels(obj: dict, key: str, where: str, default: np.ndarray | None) -> np.ndarray:

@@ -6,12 +6,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..errors import ConfigError
-from .base import Detection, Detector, KeypointSource, WholeImageDetector, cache_dir, resolve_weight_file
-from .body_guided import BodyGuidedHandsDetector
-from .boxes_file import BoxesFileDetector, load_boxes_file
-from .mediapipe_hands import MediaPipeHandsDetector, mediapipe_available
-from .yolo import YoloHandDetector, ultralytics_available
+from handvis.errors import ConfigError
+from handvis.detectors.base import Detection, Detector, KeypointSource, WholeImageDetector, cache_dir, resolve_weight_file
+from handvis.detectors.body_guided import BodyGuidedHandsDetector
+from handvis.detectors.boxes_file import BoxesFileDetector, load_boxes_file
+from handvis.detectors.mediapipe_hands import MediaPipeHandsDetector, mediapipe_available
+from handvis.detectors.yolo import YoloHandDetector, ultralytics_available
 
 DETECTORS = ("boxes", "body", "mediapipe", "yolo", "whole")
 
@@ -29,7 +29,7 @@ def default_detector_kind(boxes: str | Path | None = None) -> str:
         return "boxes"
     if mediapipe_available():
         return "body"
-    from .mediapipe_hands import INSTALL_COMMAND  # noqa: PLC0415
+    from handvis.detectors.mediapipe_hands import INSTALL_COMMAND  # noqa: PLC0415
 
     raise ConfigError("no hand detector available: pass --boxes boxes.json (see docs/json_schema.md), "
                       f"or install MediaPipe: {INSTALL_COMMAND}", field="detector")

@@ -73,18 +73,18 @@ class WholeImageDetector:
 
 
 def cache_dir() -> Path:
-    """handvis's cache folder (``$HANDVIS_CACHE`` or ``~/.cache/handvis``; the same as handvis.hub)."""
-    from ..hub import cache_dir as _hub_cache_dir  # noqa: PLC0415
+    """handvis's cache folder (``$HANDVIS_CACHE`` or ``~/.cache/handvis``; the same as handvis.models.hub)."""
+    from handvis.models.hub import cache_dir as _hub_cache_dir  # noqa: PLC0415
 
     return _hub_cache_dir()
 
 
 def resolve_weight_file(filename: str, explicit: str | Path | None = None, *, hint: str = "") -> Path:
-    """Find a weight file: an explicit path, else handvis.hub (cache, then download), else the cache.
+    """Find a weight file: an explicit path, else handvis.models.hub (cache, then download), else the cache.
 
     Raises WeightsNotFoundError naming the file and where to get it.
     """
-    from ..errors import WeightsNotFoundError
+    from handvis.errors import WeightsNotFoundError
 
     if explicit is not None:
         p = Path(explicit).expanduser()
@@ -92,7 +92,7 @@ def resolve_weight_file(filename: str, explicit: str | Path | None = None, *, hi
             return p
         raise WeightsNotFoundError(f"weight file not found. {hint}".strip(), path=p)
     try:  # the shared resolver: the cache, then a verified download (unless offline)
-        from .. import hub  # noqa: PLC0415
+        from handvis.models import hub  # noqa: PLC0415
     except ImportError:
         hub = None
     if hub is not None and filename in getattr(hub, "REGISTRY", {}):

@@ -33,8 +33,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import Detection
-from .mediapipe_hands import INSTALL_HINT, _import_hands, detection_from_landmarks, quiet_native_logs, \
+from handvis.detectors.base import Detection
+from handvis.detectors.mediapipe_hands import INSTALL_HINT, _import_hands, detection_from_landmarks, quiet_native_logs, \
     quiet_protobuf_deprecation
 
 __all__ = ["BodyGuidedHandsDetector", "wrist_crop", "crop_square", "dedupe_hands", "body_side", "BODY_WRIST",

@@ -22,8 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import AnnotationError
-from .base import Detection
+from handvis.errors import AnnotationError
+from handvis.detectors.base import Detection
 
 
 class BoxesFileDetector:

@@ -30,7 +30,7 @@ from contextlib import contextmanager
 
 import numpy as np
 
-from .base import Detection
+from handvis.detectors.base import Detection
 
 INSTALL_COMMAND = 'pip install "protobuf>=4.25.3,<5" attrs flatbuffers matplotlib && pip install --no-deps mediapipe==0.10.14'
 INSTALL_HINT = (f"MediaPipe is not installed; install it with `{INSTALL_COMMAND}` (in a handvis checkout: "

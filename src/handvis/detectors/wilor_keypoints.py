@@ -12,8 +12,8 @@ from typing import Sequence
 
 import numpy as np
 
-from ..errors import WeightsNotFoundError
-from .base import Detection, cache_dir
+from handvis.errors import WeightsNotFoundError
+from handvis.detectors.base import Detection, cache_dir
 
 MANO_HINT = ("WiLoR keypoints need the licensed MANO hand model MANO_RIGHT.pkl: register at "
              "https://mano.is.tue.mpg.de, download 'Models & Code', and pass --mano PATH or copy it to {cache}.")

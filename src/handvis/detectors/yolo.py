@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import Detection, cache_dir, resolve_weight_file
+from handvis.detectors.base import Detection, cache_dir, resolve_weight_file
 
 INSTALL_HINT = "the YOLO detector needs ultralytics; install it with `pip install handvis[detect]`"
 WEIGHT_HINT = ("Get it with `handvis download detector.pt` or from the Hugging Face repo warmshao/WiLoR-mini "

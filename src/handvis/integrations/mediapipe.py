@@ -53,14 +53,14 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-from ..crop import crop_hands, crop_to_image, to_tensor, validate_box
-from ..detectors.base import Detection
-from ..detectors.mediapipe_hands import detection_from_landmarks
-from ..errors import BoxError, ConfigError, ShapeError
-from ..joints import NUM_JOINTS, VISIBLE_THRESHOLD
-from ..models.net import DEFAULT_MODEL
-from ..crop import check_image
-from ..pipeline import HandResult, HandVisibilityPipeline
+from handvis.crop import crop_hands, crop_to_image, to_tensor, validate_box
+from handvis.detectors.base import Detection
+from handvis.detectors.mediapipe_hands import detection_from_landmarks
+from handvis.errors import BoxError, ConfigError, ShapeError
+from handvis.joints import NUM_JOINTS, VISIBLE_THRESHOLD
+from handvis.models.net import DEFAULT_MODEL
+from handvis.crop import check_image
+from handvis.inference.pipeline import HandResult, HandVisibilityPipeline
 
 __all__ = ["MediaPipeVisibility", "OnePassTracker", "add_visibility", "parse_results", "MediaPipeHand",
            "torch_threads"]

@@ -1,6 +1,6 @@
 """Network components: backbones, heads and the visibility network.
 
-Names are imported lazily so that ``handvis.models.config`` (used by handvis.config) needs no torch.
+Names are imported lazily so that ``handvis.models.config`` (used by handvis.training.config) needs no torch.
 """
 from __future__ import annotations
 

@@ -31,7 +31,7 @@ def assemble_ensemble(folders: list[str | Path], out: str | Path, *, provenance:
     Returns:
         ``out`` as a Path.
     """
-    from handvis import weights as W
+    from handvis.io import weights as W
     from handvis.models.heads import HeadEnsemble, build_head
     from handvis.models.net import load_model
 
@@ -82,7 +82,7 @@ def _already_an_ensemble(folder: Path) -> CheckpointError:
 
 def _model_config(saved: dict, folder: Path):
     """The architecture a folder's config.json describes (normalised: defaults filled in)."""
-    from handvis import weights as W
+    from handvis.io import weights as W
     from handvis.errors import ConfigError
     from handvis.models.config import ModelConfig
 

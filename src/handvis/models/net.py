@@ -185,7 +185,7 @@ class VisibilityNet(nn.Module):
 
     def save_pretrained(self, folder: str | Path, *, include_backbone: bool = False,
                         provenance: dict | None = None) -> Path:
-        from handvis.weights import save_pretrained
+        from handvis.io.weights import save_pretrained
 
         return save_pretrained(self, folder, include_backbone=include_backbone, provenance=provenance)
 
@@ -217,7 +217,7 @@ def build_model(config: ModelConfig | dict, *, pretrained: bool | None = None,
 
 
 def _finish(net: VisibilityNet, device, dtype) -> VisibilityNet:
-    from handvis.devices import resolve_device, resolve_dtype
+    from handvis.io.devices import resolve_device, resolve_dtype
 
     net.to(resolve_device(device))
     net.to_dtype(resolve_dtype(dtype))
@@ -246,10 +246,10 @@ def load_model(name_or_path: str | Path = DEFAULT_MODEL, *, head: str | Path | N
     path or hub name of a head checkpoint (best.pt layout or our folder).
     ``backbone_kwargs`` sets the encoder's size (tiny test models).
     ``dtype`` casts the backbone (torch.bfloat16 or "bf16", ...); the head stays float32.
-    ``device`` and ``dtype`` are checked before anything loads (handvis.devices).
+    ``device`` and ``dtype`` are checked before anything loads (handvis.io.devices).
     """
-    from handvis import weights as W
-    from handvis.devices import resolve_device, resolve_dtype
+    from handvis.io import weights as W
+    from handvis.io.devices import resolve_device, resolve_dtype
 
     resolve_device(device), resolve_dtype(dtype)  # fail before minutes of loading, naming the argument
 
@@ -286,7 +286,7 @@ def load_model(name_or_path: str | Path = DEFAULT_MODEL, *, head: str | Path | N
 
 def _known_model_or_file(name: str) -> None:
     """Refuse a model name that is none of the models, naming the models (not the weight files)."""
-    from handvis.cache import REGISTRY, local_path
+    from handvis.io.weight_cache import REGISTRY, local_path
     from handvis.errors import WeightsNotFoundError
 
     looks_like_a_path = "/" in name or "\\" in name or Path(name).suffix != ""
@@ -300,7 +300,7 @@ def _known_model_or_file(name: str) -> None:
 
 def load_shipped(name: str, **opts) -> VisibilityNet:
     """One of the models that ship inside handvis (:data:`SHIPPED`), on the CPU in float32."""
-    from handvis import weights as W
+    from handvis.io import weights as W
 
     folder = SHIPPED[name]
     if not W.is_pretrained_folder(folder):
@@ -317,8 +317,8 @@ def load_published(head: str | Path, *, expect_backbone: str | None = None, back
     backbone's default file; a full one carries it. ``expect_backbone`` refuses a head
     trained on another backbone.
     """
-    from handvis import hub
-    from handvis import weights as W
+    from handvis.models import hub
+    from handvis.io import weights as W
 
     head_path = hub.resolve(head)
     ck = W.read_hvd_checkpoint(head_path, trust_checkpoint=trust_checkpoint)
@@ -347,7 +347,7 @@ def load_published(head: str | Path, *, expect_backbone: str | None = None, back
 
 
 def _load_head(net: VisibilityNet, state: dict, path: Path) -> None:
-    from handvis import weights as W
+    from handvis.io import weights as W
 
     w = state.get("conv_in.weight", state.get("fc1.weight"))
     if isinstance(w, torch.Tensor) and w.ndim >= 2 and w.shape[1] != net.feat_dim:
@@ -359,7 +359,7 @@ def _load_head(net: VisibilityNet, state: dict, path: Path) -> None:
 
 def _not_a_model_folder(folder: Path) -> None:
     """CheckpointError for a folder that is not a model folder, saying what it lacks (or is instead)."""
-    from handvis import weights as W
+    from handvis.io import weights as W
 
     if (folder / "best" / W.CONFIG_FILE).is_file():
         raise CheckpointError(f"a training run folder, not a model folder: use {folder / 'best'} "
@@ -376,7 +376,7 @@ def load_folder(folder: Path, *, backbone: str | Path | None = None, trust_check
     Without stored backbone weights, the backbone comes from ``backbone`` or the file
     config.json names (checked against its recorded sha256).
     """
-    from handvis import weights as W
+    from handvis.io import weights as W
 
     config, state = W.read_pretrained(folder)
     try:

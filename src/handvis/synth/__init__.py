@@ -14,7 +14,7 @@ point. The modules, from the bottom up:
 - ``samples``: labelled single-hand samples and multi-view scenes;
 - ``writer``: the dataset writer (HInt layout, handvis-multiview scenes, in parallel).
 
-Cameras are :class:`handvis.camera.Camera`; rotations come from :mod:`handvis.geometry`.
+Cameras are :class:`handvis.triangulation.camera.Camera`; rotations come from :mod:`handvis.geometry`.
 """
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from handvis.camera import Camera
+from handvis.triangulation.camera import Camera
 from handvis.synth.primitives import Lighting, Primitive, Scene  # Lighting: re-exported here
 
 __all__ = ["NEAR", "Lighting", "Render", "window_rays", "rasterize", "shade", "finish_image", "render"]

@@ -2,7 +2,7 @@
 
 Each function draws its scene, renders it and labels every joint from the same z-buffer,
 drawing from the generator in a fixed order (a seed fixes the sample bit for bit).
-Camera convention: :class:`handvis.camera.Camera` (x_cam = R X + t, pixel (i, j) centred at (i, j)).
+Camera convention: :class:`handvis.triangulation.camera.Camera` (x_cam = R X + t, pixel (i, j) centred at (i, j)).
 """
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 import handvis.synth.hand_model as hm
-from handvis.camera import Camera
+from handvis.triangulation.camera import Camera
 from handvis.geometry import look_at_rotation, random_rotation
 from handvis.synth.appearance import random_background, random_light, random_skin
 from handvis.synth.labels import LABELS, OBJECT_BASE, VISIBLE, hand_box, joint_spheres, label_joints

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 import handvis.synth.hand_model as hm
-from handvis.camera import Camera
+from handvis.triangulation.camera import Camera
 from handvis.geometry import random_rotation
 from handvis.synth.appearance import object_material
 from handvis.synth.labels import SECOND_HAND_BASE

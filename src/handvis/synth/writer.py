@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from handvis import atomic
+from handvis.io import atomic
 from handvis.synth.samples import MultiviewSample, Sample, render_hand_sample, sample_multiview
 
 SPLITS: tuple[str, ...] = ("TRAIN", "VAL", "TEST")

@@ -8,7 +8,7 @@ dataset readers: ``readers``; ``compare_schemes`` runs the paper's comparison of
 """
 from __future__ import annotations
 
-from handvis.triangulation.cameras import (Camera, CameraRig, reprojection_error, triangulate, triangulate_irls,
+from handvis.triangulation.rig import (Camera, CameraRig, reprojection_error, triangulate, triangulate_irls,
                                           triangulate_ransac)
 from handvis.triangulation.dlt import TriangulationResult
 from handvis.triangulation.errors_stats import mpjpe, summarize

@@ -1,4 +1,4 @@
-"""Calibration readers returning a :class:`~handvis.triangulation.cameras.CameraRig`.
+"""Calibration readers returning a :class:`~handvis.triangulation.rig.CameraRig`.
 
 ``load_calibration(path)`` picks the reader from the file name: Qualisys ``.qca.txt``,
 Pose2Sim / aniposelib TOML, OpenCV YAML / JSON. The formats themselves are parsed in
@@ -12,7 +12,7 @@ from pathlib import Path
 
 from handvis.errors import CalibrationError
 from handvis.triangulation.calibration_formats import opencv_cameras, qualisys_cameras, toml_cameras
-from handvis.triangulation.cameras import CameraRig
+from handvis.triangulation.rig import CameraRig
 
 __all__ = ["load_calibration", "read_qualisys", "read_toml", "read_opencv"]
 

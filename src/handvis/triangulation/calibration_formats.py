@@ -1,4 +1,4 @@
-"""Calibration file formats -> lists of :class:`handvis.camera.Camera` (one implementation each).
+"""Calibration file formats -> lists of :class:`handvis.triangulation.camera.Camera` (one implementation each).
 
 Qualisys ``.qca.txt``, Pose2Sim / aniposelib TOML, OpenCV YAML / JSON, in handvis's convention
 (world-to-camera ``x_cam = R X + t``, OpenCV k1 k2 p1 p2 k3 distortion, units of the file).
@@ -24,7 +24,7 @@ import numpy as np
 
 from handvis._check import check_array
 from handvis._compat import tomllib
-from handvis.camera import Camera
+from handvis.triangulation.camera import Camera
 from handvis.errors import CalibrationError
 from handvis.geometry import rodrigues
 

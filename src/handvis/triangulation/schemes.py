@@ -16,7 +16,7 @@ import numpy as np
 
 from handvis._check import check_array
 from handvis.joints import JOINT_NAMES
-from handvis.triangulation.cameras import project_points, reprojection_error, triangulate
+from handvis.triangulation.rig import project_points, reprojection_error, triangulate
 from handvis.triangulation.errors_stats import mpjpe, split_by_visibility, summarize, summarize_per_joint
 
 __all__ = ["SchemeComparison", "compare_schemes", "COLUMNS"]

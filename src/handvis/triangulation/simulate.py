@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from handvis.atomic import atomic_path
+from handvis.io.atomic import atomic_path
 from handvis.geometry import random_rotations
 from handvis.joints import BONES, FINGERS, NUM_JOINTS
 

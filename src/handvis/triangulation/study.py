@@ -14,9 +14,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from handvis.atomic import atomic_path, write_json, write_text
+from handvis.io.atomic import atomic_path, write_json, write_text
 from handvis.errors import AnnotationError, HandvisError
-from handvis.triangulation.cameras import CameraRig
+from handvis.triangulation.rig import CameraRig
 from handvis.triangulation.readers import read_dataset, stack_frames
 from handvis.triangulation.schemes import COLUMNS, SchemeComparison, compare_schemes
 from handvis.triangulation.simulate import simulate

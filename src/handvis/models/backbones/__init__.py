@@ -7,14 +7,14 @@ its checkpoint key filter: ``hand_vit`` (WiLoR, HaMeR), ``resnet``, ``cspnext``,
 ``registry``; each backbone normalises its own input (the spec's mean/std).
 
 Published backbones are never silently random: ``build_backbone(name)`` loads
-pretrained weights (from ``weights=`` or the spec's default file, see handvis.hub)
+pretrained weights (from ``weights=`` or the spec's default file, see handvis.models.hub)
 and building without them needs an explicit ``pretrained=False``.
 
 State-dict layouts match the published HVD full checkpoints: wilor
 ``backbone.<vit key>``, hamer ``vit.<key>``, resnet ``body.{0..7}.*``, cspnext
 ``stem.*`` / ``stageN.*``, torchvision ViT ``vit.*``.
 """
-from handvis import weights as _weights
+from handvis.io import weights as _weights
 from handvis.models.backbones.registry import (ALIASES, BACKBONES, IMAGENET_MEAN, IMAGENET_STD, Backbone,
                                                BackboneSpec, backbone_names, backbones_with_width, build_backbone,
                                                canonical_name, published_models, register_backbone)

@@ -7,7 +7,7 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from handvis.cache import HubFile, Source
+from handvis.io.weight_cache import HubFile, Source
 from handvis.models.backbones.registry import Backbone, load_weight_file, register_backbone
 
 _MM = "https://download.openmmlab.com/mmdetection/v3.0/rtmdet/cspnext_rsb_pretrain/"

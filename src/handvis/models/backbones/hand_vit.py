@@ -10,7 +10,7 @@ Published layouts read here:
   ``mano.*`` and others that we ignore (and report as ignored).
 * HaMeR ``hamer.ckpt``: Lightning, ``state_dict``; the 389 ``backbone.*``
   tensors are the ViT.
-* Full HVD checkpoints (``best.pt`` layout, see handvis.weights): the net's
+* Full HVD checkpoints (``best.pt`` layout, see handvis.io.weights): the net's
   state dict holds ``backbone.backbone.<vit key>`` (WiLoR) or
   ``backbone.vit.<vit key>`` (HaMeR); the attribute names below give that layout.
 """
@@ -26,14 +26,14 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from handvis import cache
-from handvis import weights as W
-from handvis.cache import HubFile, Source
+from handvis.io import weight_cache as cache
+from handvis.io import weights as W
+from handvis.io.weight_cache import HubFile, Source
 from handvis.errors import CheckpointError
 from handvis.models.backbones.registry import Backbone, check_crop, register_backbone, weights_ref
 from handvis.models.vit import ViT, ViTConfig
 
-log = logging.getLogger("handvis.weights")
+log = logging.getLogger("handvis.io.weights")
 
 _HVD = "ryhara/hand-visibility-detector"
 _WM = "warmshao/WiLoR-mini"
@@ -51,7 +51,7 @@ MANO_MEAN = HubFile("mano_mean_params.npz", (Source(_WM, "pretrained_models/mano
 HAMER_CKPT = HubFile("hamer.ckpt", (Source("geopavlakos/HaMeR", "_DATA/hamer_ckpts/checkpoints/hamer.ckpt",
                                            "space"),),
                      what="HaMeR checkpoint (ViT-H backbone + MANO head), about 2.5 GB", licence="see HaMeR")
-# WiLoR's hand detector lives in the same repositories; it is not a backbone file (handvis.hub lists it).
+# WiLoR's hand detector lives in the same repositories; it is not a backbone file (handvis.models.hub lists it).
 DETECTOR_PT = HubFile("detector.pt", (Source(_WM, "pretrained_models/detector.pt"),
                                       Source(_WL_SPACE, "pretrained_models/detector.pt", "space")),
                       what="WiLoR hand detector (Ultralytics YOLO)", licence="CC-BY-NC-ND 4.0")

@@ -2,7 +2,7 @@
 
 A family module (``hand_vit.py``, ``resnet.py``, ...) declares its specs next to its
 builder with ``@register_backbone(...)``. Everything else is derived from the specs:
-the hub's list of weight files (``handvis.hub``), the ``handvis download`` bundles,
+the hub's list of weight files (``handvis.models.hub``), the ``handvis download`` bundles,
 the feature widths in error messages, and each backbone's input normalisation.
 
 Input contract of every backbone: crops (B, 3, H, W) as uint8 or float in 0..255
@@ -19,9 +19,9 @@ from typing import Callable
 import torch
 import torch.nn as nn
 
-from handvis import cache
-from handvis import weights as W
-from handvis.cache import HubFile
+from handvis.io import weight_cache as cache
+from handvis.io import weights as W
+from handvis.io.weight_cache import HubFile
 from handvis.errors import ShapeError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)

@@ -11,8 +11,8 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from handvis import weights as W
-from handvis.cache import HubFile, Source
+from handvis.io import weights as W
+from handvis.io.weight_cache import HubFile, Source
 from handvis.errors import CheckpointError
 from handvis.models.backbones.registry import Backbone, load_weight_file, register_backbone
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from handvis import weights as W
+from handvis.io import weights as W
 from handvis.errors import ConfigError
 from handvis.models.backbones.registry import Backbone, register_backbone
 

@@ -13,10 +13,10 @@ from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 
-from handvis.camera import Camera
+from handvis.triangulation.camera import Camera
 from handvis.errors import AnnotationError, CalibrationError
 from handvis.joints import NUM_JOINTS as J
-from handvis.triangulation.cameras import CameraRig
+from handvis.triangulation.rig import CameraRig
 from handvis.triangulation.readers._files import field_array, intrinsics, load_yaml
 from handvis.triangulation.readers.frame import MultiViewFrame
 

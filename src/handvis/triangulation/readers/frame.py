@@ -13,7 +13,7 @@ import numpy as np
 
 from handvis.errors import AnnotationError
 from handvis.joints import NUM_JOINTS as J
-from handvis.triangulation.cameras import CameraRig
+from handvis.triangulation.rig import CameraRig
 
 __all__ = ["MultiViewFrame", "stack_frames"]
 

@@ -7,10 +7,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Iterator, Sequence
 
-from handvis.camera import Camera
+from handvis.triangulation.camera import Camera
 from handvis.errors import AnnotationError, CalibrationError
 from handvis.joints import NUM_JOINTS as J
-from handvis.triangulation.cameras import CameraRig
+from handvis.triangulation.rig import CameraRig
 from handvis.triangulation.readers._files import intrinsics, numbers
 from handvis.triangulation.readers.frame import MultiViewFrame
 

@@ -11,11 +11,11 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
-from handvis.camera import Camera
+from handvis.triangulation.camera import Camera
 from handvis.errors import AnnotationError, CalibrationError
 from handvis.joints import NUM_JOINTS as J
 from handvis.joints import from_mano
-from handvis.triangulation.cameras import CameraRig
+from handvis.triangulation.rig import CameraRig
 from handvis.triangulation.readers._files import intrinsics, numbers
 from handvis.triangulation.readers.frame import MultiViewFrame
 from handvis.triangulation.readers.safe_pickle import safe_load_pickle

@@ -9,7 +9,7 @@ import numpy as np
 
 from handvis.errors import AnnotationError
 from handvis.joints import NUM_JOINTS as J
-from handvis.triangulation.cameras import CameraRig
+from handvis.triangulation.rig import CameraRig
 from handvis.triangulation.readers._files import field_array
 from handvis.triangulation.readers.frame import MultiViewFrame
 
