@@ -217,7 +217,7 @@ class Footage:
 
     def __init__(self, folder: Path, calibration: Path | None, offsets: str | None, frames: int | None,
                  detector: str = "pose-crops"):
-        from handvis.capture.run import match_cameras
+        from handvis.capture.inputs import match_cameras
         from handvis.capture.sync import parse_offsets
         from handvis.errors import HandvisError
         from handvis.triangulation.calibration import load_calibration
@@ -236,7 +236,7 @@ class Footage:
             calibration = found[0]
         try:
             rig = load_calibration(calibration)
-            self.rig = rig.subset(match_cameras(self.videos, rig))
+            self.rig = rig.subset(match_cameras(self.videos, rig.names))
         except HandvisError as exc:  # names the file and the field
             raise SystemExit(str(exc) if str(calibration) in str(exc) else f"{calibration}: {exc}") from None
         if offsets is None:

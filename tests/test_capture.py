@@ -14,7 +14,8 @@ from handvis.capture.detect import MAX_CANDIDATES, ViewDetections
 from handvis.capture.filters import butterworth, one_euro, smooth
 from handvis.capture.outputs import write_all, write_trc
 from handvis.capture.run import reconstruct
-from handvis.capture.sync import apply_offsets, estimate_offsets_hands, parse_offsets
+from handvis.capture.sync import estimate_offsets_hands, parse_offsets
+from handvis.capture.timestamps import gather_frames, table_from_offsets
 from handvis.errors import ConfigError
 from handvis.triangulation.rig import Camera, CameraRig
 
@@ -122,9 +123,9 @@ def world():
 def test_association_is_geometric_and_drops_false_hands(world):
     rig, body, hands = world
     dets, truth = detections(rig, body, hands, miss=0.15, false=0.3, seed=1)
-    cands, F = apply_offsets([d.hands for d in dets], np.zeros(4, int))
-    vis, _ = apply_offsets([d.hand_vis for d in dets], np.zeros(4, int))
-    lr, _ = apply_offsets([d.hand_looks_right for d in dets], np.zeros(4, int))
+    table = table_from_offsets([d.num_frames for d in dets], np.zeros(4, int))
+    cands, vis = gather_frames([d.hands for d in dets], table), gather_frames([d.hand_vis for d in dets], table)
+    lr = gather_frames([d.hand_looks_right for d in dets], table)
     wr = np.stack([body[:, 15], body[:, 16]], 1)
     res = associate(cands, vis, lr, rig.projections(), body_wrists=wr, scale=0.22)
     truth = np.stack(truth, 2)                                    # (F, 2, V)
@@ -403,5 +404,5 @@ def test_a_video_with_no_camera_is_named(world):
 
     rig = world[0].subset([0, 1, 2])
     videos = [Path(f"{n}.mp4") for n in world[0].names]  # 4 videos, the last one's camera is not in the rig
-    with pytest.raises(CalibrationError, match=rf"\['{world[0].names[3]}'\] name no camera"):
-        match_cameras(videos, rig)
+    with pytest.raises(CalibrationError, match=rf"{world[0].names[3]}.mp4 name\(s\) no camera"):
+        match_cameras(videos, rig.names)

@@ -34,7 +34,7 @@ from handvis.errors import ImageReadError
 
 from handvis.detectors.body_guided import BODY_ELBOW, BODY_HAND_POINTS, BODY_WRIST  # noqa: F401 (re-exported)
 
-__all__ = ["ViewDetections", "detect_view", "BODY_WRIST", "BODY_ELBOW", "BODY_HAND_POINTS", "MAX_CANDIDATES"]
+__all__ = ["ViewDetections", "detect_view", "detect_all", "BODY_WRIST", "BODY_ELBOW", "BODY_HAND_POINTS", "MAX_CANDIDATES"]
 
 MAX_CANDIDATES = 4            # hand candidates kept per frame and view (storage width; at most 2 are found)
 
@@ -78,12 +78,21 @@ class ViewDetections:
     @classmethod
     def load(cls, path: Path, key: str) -> "ViewDetections | None":
         """The cached detections if ``path`` exists and was made with ``key``, else None."""
+        import zipfile
+
         try:
             with np.load(path, allow_pickle=False) as z:
                 if str(z["key"]) != key:
                     return None
                 values = {fl.name: z[fl.name] for fl in fields(cls)}
-        except (OSError, KeyError, ValueError):
+        except FileNotFoundError:
+            return None
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            # a damaged cache file (a full disk, a copy cut short) is detected again, never fatal
+            import warnings
+
+            warnings.warn(f"{path}: damaged detection cache ({type(exc).__name__}); detecting this view again",
+                          stacklevel=2)
             return None
         values["width"], values["height"] = int(values["width"]), int(values["height"])
         values["fps"] = float(values["fps"])
@@ -201,3 +210,45 @@ def detect_view(video: str | Path, *, cache_dir: str | Path | None = None, crop_
     if cache_path is not None:
         out.save(cache_path, _cache_key(video, settings))
     return out
+
+
+def _detect_one(video: Path, cache: Path | None, max_frames: int | None) -> ViewDetections:
+    import os
+
+    os.environ.setdefault("GLOG_minloglevel", "2")
+    import torch
+
+    torch.set_num_threads(1)
+    return detect_view(video, cache_dir=cache, max_frames=max_frames, progress=False)
+
+
+def detect_all(videos: list[Path], names: list[str], cache: Path | None, max_frames: int | None, pipeline: Any,
+                progress: bool, workers: int | None) -> list[ViewDetections]:
+    """Detections of every view, in parallel processes when ``workers`` > 1 (views are independent)."""
+    import os
+
+    V = len(videos)
+    if workers is None:
+        workers = min(2, os.cpu_count() or 1, V)
+    if workers <= 1 or pipeline is not None:
+        return [detect_view(video, cache_dir=cache, max_frames=max_frames, pipeline=pipeline, progress=progress,
+                            desc=f"detect {names[v]} ({v + 1}/{V})") for v, video in enumerate(videos)]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tqdm import tqdm
+
+    out: list[ViewDetections | None] = [load_cached(v, cache, max_frames) if cache is not None else None
+                                        for v in videos]
+    todo = [v for v in range(V) if out[v] is None]
+    if not todo:
+        return out  # type: ignore[return-value]
+    ctx = multiprocessing.get_context("spawn")  # fresh interpreters: MediaPipe and torch do not like fork
+    with ProcessPoolExecutor(max_workers=min(int(workers), len(todo)), mp_context=ctx) as pool:
+        futures = {pool.submit(_detect_one, videos[v], cache, max_frames): v for v in todo}
+        from concurrent.futures import as_completed
+        for fut in tqdm(as_completed(futures), total=len(todo), desc=f"detect {len(todo)} views ({workers} processes)",
+                        unit="view",
+                        disable=None if progress else True):
+            out[futures[fut]] = fut.result()
+    return out  # type: ignore[return-value]

@@ -15,9 +15,45 @@ import numpy as np
 
 from handvis.errors import ConfigError
 
-__all__ = ["butterworth", "one_euro", "smooth", "FILTERS"]
+__all__ = ["butterworth", "one_euro", "smooth", "choose_filter", "FILTERS", "DEFAULT_CUTOFF_HZ"]
 
 FILTERS = ("butterworth", "one-euro", "none")
+# The default low-pass cut-off: hand and finger movement in everyday tasks lies mostly below it
+# (Pose2Sim's body default is 6 Hz). A recording must hold it well below its Nyquist frequency
+# for a low-pass there to remove noise rather than movement: at least MIN_FPS_FOR_DEFAULT fps.
+DEFAULT_CUTOFF_HZ = 8.0
+NYQUIST_FRACTION = 0.8
+MIN_FPS_FOR_DEFAULT = 2 * DEFAULT_CUTOFF_HZ / NYQUIST_FRACTION   # 20 fps
+
+
+def choose_filter(method: str, fps: float, cutoff_hz: float | None = None) -> tuple[str, float, str]:
+    """The filter a recording at ``fps`` gets: (method, cutoff_hz, why), ``why`` one line for the summary.
+
+    ``cutoff_hz`` None = the default: ``DEFAULT_CUTOFF_HZ`` where the frame rate holds it (>= 20 fps),
+    else no filter. Below 20 fps the frames are too far apart for a low-pass to tell noise from
+    movement (at 6 fps the Nyquist frequency is 3 Hz: a cut-off below it removes real hand movement,
+    one near it removes nothing), so the raw triangulation is kept. A ``cutoff_hz`` given by the user
+    must be below the Nyquist frequency (ConfigError naming --cutoff).
+    """
+    if method not in FILTERS:
+        raise ConfigError(f"unknown filter {method!r}; choose one of {', '.join(FILTERS)}", field="--filter")
+    nyquist = fps / 2.0
+    if method == "none":
+        return "none", float("nan"), "none (--filter none)"
+    if cutoff_hz is not None:
+        if not (np.isfinite(cutoff_hz) and cutoff_hz > 0):
+            raise ConfigError(f"must be a number > 0, got {cutoff_hz}", field="--cutoff")
+        if method == "butterworth" and cutoff_hz >= nyquist:
+            raise ConfigError(f"must be below {nyquist:g} Hz, the Nyquist frequency of this recording "
+                              f"({fps:g} fps), got {cutoff_hz:g}", field="--cutoff")
+        return method, float(cutoff_hz), f"{method}, {cutoff_hz:g} Hz (--cutoff)"
+    if method == "one-euro":   # speed-adaptive, works at any frame rate
+        return method, DEFAULT_CUTOFF_HZ, f"one-euro, min cut-off {DEFAULT_CUTOFF_HZ / 4:g} Hz (default)"
+    if fps >= MIN_FPS_FOR_DEFAULT:
+        return method, DEFAULT_CUTOFF_HZ, f"butterworth, {DEFAULT_CUTOFF_HZ:g} Hz (default at {fps:g} fps)"
+    return "none", float("nan"), (f"none: at {fps:g} fps (Nyquist {nyquist:g} Hz) a low-pass would remove hand "
+                                  f"movement, not noise; the default {DEFAULT_CUTOFF_HZ:g} Hz needs >= "
+                                  f"{MIN_FPS_FOR_DEFAULT:g} fps (give --cutoff X to filter anyway)")
 
 
 def _runs(finite: np.ndarray) -> list[tuple[int, int]]:

@@ -24,6 +24,8 @@ import numpy as np
 from handvis.io.atomic import atomic_path, write_text
 from handvis.joints import JOINT_NAMES
 
+UNIT_METRES = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}   # the units a TRC may name, in metres
+
 __all__ = ["write_all", "write_npz", "write_trc", "write_overlays", "write_error_plot", "summary_table"]
 
 SIDE_PREFIX = {"left": "L", "right": "R"}
@@ -84,7 +86,9 @@ def summary_table(result) -> str:
             ("both hands output (frames both seen by >= 2 views)", both),
             ("left / right hand output", f"{_num(fig['left_fraction'], '.0f', 100)} % / "
                                          f"{_num(fig['right_fraction'], '.0f', 100)} %"),
-            (f"wrist to body-pose wrist, median ({u})", _num(fig["wrist_to_body_median"], ".1f")),
+            ("wrist to body-pose wrist, median (cm)", _num(fig["wrist_to_body_median"], ".1f",
+                                                            100 * UNIT_METRES.get(u, float("nan")))),
+            ("units", f"{u}, {fig['units_how']}" if fig.get("units_how") else u),
             ("sides set by the body's wrists", f"{_num(fig['sides_from_body'], '.0f', 100)} %")]
     if "weights" in fig:
         compared = fig.get("weights_compared")

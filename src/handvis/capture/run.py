@@ -14,19 +14,24 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from handvis.errors import CalibrationError, ConfigError
+from handvis.errors import ConfigError
 from handvis.triangulation.rig import CameraRig
 
 from handvis.capture import metrics
 from handvis.capture.associate import SIDES, associate
 from handvis.capture.body import triangulate_body
-from handvis.capture.detect import ViewDetections, detect_view
-from handvis.capture.filters import smooth
-from handvis.capture.sync import SyncResult, apply_offsets, estimate_offsets, estimate_offsets_hands
+from handvis.capture.detect import ViewDetections, detect_all
+from handvis.capture.filters import choose_filter, smooth
+from handvis.capture.outputs import UNIT_METRES
+from handvis.capture.inputs import (NoHandsError, check_common_frames, check_detections, check_frame_rates, check_sizes,
+                                    fit_to_videos, match_cameras, read_headers)
+from handvis.capture.sync import (SyncResult, clearly_better, estimate_offsets, estimate_offsets_hands,
+                                  refine_by_leaving_out)
+from handvis.capture.timestamps import FrameTable, gather_frames, read_timestamps, table_from_offsets
 
 CAPTURE_WEIGHTS = ("auto", "visibility", "uniform")  # reconstruct(weights=...)
 
-__all__ = ["CaptureResult", "run_capture", "match_cameras"]
+__all__ = ["CaptureResult", "run_capture", "reconstruct", "match_cameras", "NoHandsError"]
 
 
 @dataclass
@@ -35,7 +40,8 @@ class CaptureResult:
 
     points_3d (F, H, 21, 3) calibration units; valid (F, H, 21); views_used (F, V, H, 21);
     points_2d (F, V, H, 21, 2) the detections each hand was built from (distorted px, NaN where
-    missing); visibility (F, V, H, 21); side (H,); fps; offsets (V,); camera_names (V,);
+    missing); visibility (F, V, H, 21); side (H,); fps; offsets (V,); frames (F, V) the video frame
+    of each capture frame and view (-1: that camera dropped it; ``k + offsets`` without timestamps); camera_names (V,);
     points_3d_raw the unfiltered triangulation; body_wrists (F, H, 3); seen_views (F, H) views
     whose body wrist is visible; sync (None when offsets were given); figures a dict of the
     summary figures; timings seconds per step.
@@ -56,31 +62,37 @@ class CaptureResult:
     reprojection: np.ndarray
     leave_one_out: np.ndarray
     sync: SyncResult | None = None
+    frames: np.ndarray | None = None
     figures: dict[str, Any] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
     units: str = ""
 
 
-def match_cameras(videos: Sequence[Path], rig: CameraRig) -> list[int]:
-    """Camera index of each video: by name when every video's stem names a camera (``cam01.mp4``
-    <-> camera ``cam01``), else in order."""
-    names = [c.name for c in rig]
-    stems = [Path(v).stem for v in videos]
-    if all(s in names for s in stems) and len(set(stems)) == len(stems):
-        return [names.index(s) for s in stems]
-    if len(videos) != len(rig):
-        unnamed = [s for s in stems if s not in names]
-        which = (f"the video(s) {unnamed} name no camera of {names}" if unnamed
-                 else f"the video names {stems} repeat a camera of {names}")
-        raise CalibrationError(f"{len(videos)} videos but {len(rig)} cameras, and {which}", field="cameras")
-    return list(range(len(videos)))
+# The adult wrist-to-middle-knuckle length (joint 0 to 9), about 9-10 cm: the ruler every hand carries
+HAND_WRIST_TO_MCP_M = 0.095
 
 
-def guess_units(rig: CameraRig) -> str:
-    """'mm' or 'm' from the size of the rig (camera centres further apart than 50 units -> mm)."""
+def guess_units(rig: CameraRig, points_3d: np.ndarray | None = None) -> tuple[str, str]:
+    """(units, how) of a calibration that does not say: from the hands' own size where there are hands.
+
+    points_3d (F, H, 21, 3) the triangulated hands, NaN where none: the median wrist-to-middle-knuckle
+    length is read in each of mm, cm and m, and the unit that makes it nearest (in ratio) to 9.5 cm is
+    taken; a unit off by 10x makes the hand 1 cm or 1 m long. Without hands, the rig's size decides
+    between mm and m (camera centres more than 50 units apart -> mm), which cannot tell cm.
+    """
+    if points_3d is not None:
+        with np.errstate(invalid="ignore"):
+            bone = np.linalg.norm(points_3d[..., 9, :] - points_3d[..., 0, :], axis=-1)
+        bone = bone[np.isfinite(bone) & (bone > 0)]
+        if bone.size >= 5:
+            length = float(np.median(bone))
+            unit = min(UNIT_METRES, key=lambda u: abs(np.log(length * UNIT_METRES[u] / HAND_WRIST_TO_MCP_M)))
+            return unit, (f"guessed from the hands' size (wrist to middle knuckle {length:.3g} units = "
+                          f"{100 * length * UNIT_METRES[unit]:.1f} cm in {unit}); --units sets it")
     C = rig.centers()
     spread = float(np.linalg.norm(C - C.mean(0), axis=1).mean())
-    return "mm" if spread > 50 else "m"
+    unit = "mm" if spread > 50 else "m"
+    return unit, f"guessed from the rig's size ({spread:.3g} units between cameras); --units sets it"
 
 
 def _undistort(rig: CameraRig, v: int, pts: np.ndarray) -> np.ndarray:
@@ -88,15 +100,21 @@ def _undistort(rig: CameraRig, v: int, pts: np.ndarray) -> np.ndarray:
 
 
 def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRig, out_dir: str | Path | None = None,
-                *, offsets: Sequence[int] | None = None, max_offset: int = 10, filter: str = "butterworth",
-                cutoff_hz: float = 8.0, ransac_px: float = 15.0, pair_px: float = 20.0, add_px: float = 25.0,
+                *, offsets: Sequence[int] | None = None, timestamps: str | Path | None = None, max_offset: int = 10,
+                filter: str = "butterworth", cutoff_hz: float | None = None, ransac_px: float = 15.0,
+                pair_px: float = 20.0, add_px: float = 25.0,
                 max_frames: int | None = None, progress: bool = True, pipeline: Any = None,
                 write: bool = True, overlays: bool = True, plot: bool = True, overlay_scale: float = 0.5,
                 units: str | None = None, workers: int | None = None, weights: str = "auto",
                 log=print) -> CaptureResult:
-    """3D hands from synchronised videos. ``offsets`` None = estimate them (see :mod:`.sync`).
+    """3D hands from synchronised videos. ``offsets`` None = estimate them (see :mod:`.sync`), unless
+    ``timestamps`` (a caliscope ``timestamps.csv``) says which frames were taken together.
+    ``cutoff_hz`` None = the filter that suits the frame rate (:func:`.filters.choose_filter`).
     ``weights``: see :func:`reconstruct` ("auto": visibility or uniform, whichever this
     recording's leave-one-view-out median prefers).
+
+    Everything the files' headers can tell (a camera missing, sizes, frame rates, offsets that leave
+    no common frame, timestamps naming unknown cameras) is checked before detection starts.
 
     workers: processes detecting views in parallel (default: 2 where there are >= 2 CPUs; each
     view is independent until synchronisation). A given ``pipeline`` runs in this process.
@@ -111,21 +129,33 @@ def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRi
     videos = [Path(v) for v in videos]
     if len(videos) < 2:
         raise ConfigError("give at least 2 videos", field="videos")
-    for v in videos:
-        if not v.is_file():
-            raise ConfigError("video not found", field=str(v))
+    if offsets is not None and timestamps is not None:
+        raise ConfigError("give either --offsets or --timestamps, not both", field="--timestamps")
+    headers = read_headers(videos)
     rig_all = calibration if isinstance(calibration, CameraRig) else load_calibration(calibration)
-    order = match_cameras(videos, rig_all)
+    source = getattr(rig_all[0], "source", None) if isinstance(calibration, CameraRig) else calibration
+    order = match_cameras(videos, rig_all.names, log)
     rig = rig_all.subset(order)
+    check_sizes(headers, list(rig), source)
+    fps = check_frame_rates(headers, have_timestamps=timestamps is not None)
+    choose_filter(filter, fps, cutoff_hz)                  # a bad --cutoff is refused now, not after detection
+    table = None
+    if timestamps is not None:
+        table = read_timestamps(timestamps, rig.names, [h.frames for h in headers], calibrated=rig_all.names)
+        if max_frames is not None:
+            table = table.first_frames(int(max_frames))
+    check_common_frames(headers, offsets, max_frames)
     out = Path(out_dir) if out_dir is not None else None
     cache = out / "cache" if (out is not None and write) else None
 
     t0 = time.perf_counter()
-    dets = _detect_all(videos, [c.name for c in rig], cache, max_frames, pipeline, progress, workers)
+    dets = detect_all(videos, [c.name for c in rig], cache, max_frames, pipeline, progress, workers)
     timings["detection"] = time.perf_counter() - t0
-    rig = _fit_to_videos(rig, dets, log)  # the overlays below need the same cameras as reconstruct
-    result = reconstruct(dets, rig, offsets=offsets, max_offset=max_offset, filter=filter, cutoff_hz=cutoff_hz,
-                         ransac_px=ransac_px, pair_px=pair_px, add_px=add_px, units=units, weights=weights, log=log)
+    check_detections(dets, headers, rig.names, max_frames, table, log)
+    rig = fit_to_videos(rig, dets, log)  # the overlays below need the same cameras as reconstruct
+    result = reconstruct(dets, rig, offsets=offsets, frame_table=table, max_offset=max_offset, filter=filter,
+                         cutoff_hz=cutoff_hz, ransac_px=ransac_px, pair_px=pair_px, add_px=add_px, units=units,
+                         weights=weights, log=log)
     result.timings = {**timings, **result.timings}
     if write and out is not None:
         from handvis.capture import outputs
@@ -135,79 +165,6 @@ def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRi
         result.timings["outputs"] = time.perf_counter() - t0
     result.timings["total"] = time.perf_counter() - t_start
     return result
-
-
-def _fit_to_videos(rig: CameraRig, dets: Sequence[ViewDetections], log) -> CameraRig:
-    """Cameras whose video is a few pixels smaller than the calibrated image: a centred crop.
-
-    pose2sim-demo's cam01/cam02 videos are 1080 wide for a 1088-wide calibration; shifting their
-    principal points by the half difference (4 px) lowers the leave-one-view-out error of the
-    hands (13.1 -> 12.7 px median), so that is what a small difference is taken to mean. A
-    difference of more than 16 px is an error.
-    """
-    from handvis.triangulation.rig import Camera
-
-    cams = []
-    for cam, d in zip(rig, dets):
-        if cam.width is None or (cam.width, cam.height) == (d.width, d.height):
-            cams.append(cam)
-            continue
-        dw, dh = cam.width - d.width, cam.height - d.height
-        if abs(dw) > 16 or abs(dh) > 16:
-            raise CalibrationError(f"camera '{cam.name}' is calibrated for {cam.width}x{cam.height} but "
-                                   f"its video is {d.width}x{d.height}", field="size")
-        K = cam.K.copy()
-        K[0, 2] -= dw / 2.0
-        K[1, 2] -= dh / 2.0
-        log(f"camera {cam.name}: video {d.width}x{d.height}, calibrated {cam.width}x{cam.height}: taken as a "
-            f"centred crop (principal point moved by {-dw / 2:+g}, {-dh / 2:+g} px)")
-        cams.append(Camera(K, cam.R, cam.t, cam.dist, width=d.width, height=d.height, name=cam.name,
-                           source=cam.source))
-    return CameraRig(cams)
-
-
-def _detect_one(video: Path, cache: Path | None, max_frames: int | None) -> ViewDetections:
-    import os
-
-    os.environ.setdefault("GLOG_minloglevel", "2")
-    import torch
-
-    torch.set_num_threads(1)
-    return detect_view(video, cache_dir=cache, max_frames=max_frames, progress=False)
-
-
-def _detect_all(videos: list[Path], names: list[str], cache: Path | None, max_frames: int | None, pipeline: Any,
-                progress: bool, workers: int | None) -> list[ViewDetections]:
-    """Detections of every view, in parallel processes when ``workers`` > 1 (views are independent)."""
-    import os
-
-    V = len(videos)
-    if workers is None:
-        workers = min(2, os.cpu_count() or 1, V)
-    if workers <= 1 or pipeline is not None:
-        return [detect_view(video, cache_dir=cache, max_frames=max_frames, pipeline=pipeline, progress=progress,
-                            desc=f"detect {names[v]} ({v + 1}/{V})") for v, video in enumerate(videos)]
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    from tqdm import tqdm
-
-    from handvis.capture.detect import load_cached
-
-    out: list[ViewDetections | None] = [load_cached(v, cache, max_frames) if cache is not None else None
-                                        for v in videos]
-    todo = [v for v in range(V) if out[v] is None]
-    if not todo:
-        return out  # type: ignore[return-value]
-    ctx = multiprocessing.get_context("spawn")  # fresh interpreters: MediaPipe and torch do not like fork
-    with ProcessPoolExecutor(max_workers=min(int(workers), len(todo)), mp_context=ctx) as pool:
-        futures = {pool.submit(_detect_one, videos[v], cache, max_frames): v for v in todo}
-        from concurrent.futures import as_completed
-        for fut in tqdm(as_completed(futures), total=len(todo), desc=f"detect {len(todo)} views ({workers} processes)",
-                        unit="view",
-                        disable=None if progress else True):
-            out[futures[fut]] = fut.result()
-    return out  # type: ignore[return-value]
 
 
 def _refine_unclear(dets, rig, sync: SyncResult, off: np.ndarray, *, radius: int = 3, min_clarity: float = 1.5,
@@ -240,25 +197,27 @@ def _refine_unclear(dets, rig, sync: SyncResult, off: np.ndarray, *, radius: int
 
 
 def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequence[int] | None = None,
-                max_offset: int = 10, filter: str = "butterworth", cutoff_hz: float = 8.0, ransac_px: float = 15.0,
-                pair_px: float = 20.0, add_px: float = 25.0, units: str | None = None, weights: str = "visibility",
-                log=print) -> CaptureResult:
+                frame_table: FrameTable | None = None, max_offset: int = 10, filter: str = "butterworth",
+                cutoff_hz: float | None = None, ransac_px: float = 15.0, pair_px: float = 20.0, add_px: float = 25.0,
+                units: str | None = None, weights: str = "visibility", log=print) -> CaptureResult:
     """Everything after detection: sync, body, association, robust triangulation, filter, figures.
 
     dets: one :class:`ViewDetections` per camera of ``rig`` (same order). weights: what weights
     each view's joint in association and triangulation: "visibility" (the model's, the paper's
     weighting), "uniform" (every detected joint alike), or "auto": both, keeping the one with the
     lower leave-one-view-out median on this recording (on pose2sim-demo uniform: 12.5 against
-    13.2 px). The output ``visibility`` is the model's either way."""
+    13.2 px). The output ``visibility`` is the model's either way. frame_table: which frame of each
+    view belongs to each capture frame (from timestamps); else ``offsets``, else estimated."""
     from handvis.triangulation.rig import triangulate_ransac  # takes the rig (undistorts)
 
     if weights not in CAPTURE_WEIGHTS:
         raise ConfigError(f"weights must be one of {', '.join(CAPTURE_WEIGHTS)}, got {weights!r}", field="--weights")
     if weights == "auto":
         opts = dict(max_offset=max_offset, filter=filter, cutoff_hz=cutoff_hz, ransac_px=ransac_px, pair_px=pair_px,
-                    add_px=add_px, units=units)
+                    add_px=add_px, units=units, frame_table=frame_table)
         by_vis = reconstruct(dets, rig, offsets=offsets, weights="visibility", log=log, **opts)
-        uniform = reconstruct(dets, rig, offsets=by_vis.offsets, weights="uniform", log=lambda *_: None, **opts)
+        uniform = reconstruct(dets, rig, offsets=None if frame_table is not None else by_vis.offsets,
+                              weights="uniform", log=lambda *_: None, **opts)
         key = "leave_one_out_median_px"
         a, b = by_vis.figures[key], uniform.figures[key]
         best = uniform if (np.isfinite(b) and not a <= b) else by_vis
@@ -277,22 +236,31 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
     V = len(dets)
     if V != len(rig):
         raise ConfigError(f"{V} views of detections for {len(rig)} cameras", field="cameras")
-    rig = _fit_to_videos(rig, dets, log)
+    rig = fit_to_videos(rig, dets, log)
 
     t0 = time.perf_counter()
     P = rig.projections()
     body_u = [_undistort(rig, v, d.body) for v, d in enumerate(dets)]
     sync = None
-    if offsets is None:
+    lengths = [d.num_frames for d in dets]
+    if frame_table is not None:
+        table = frame_table
+        off = table.offsets()
+        log(table.describe(rig.names))
+    elif offsets is None:
         # The body first: 33 landmarks in nearly every frame of every view give a smooth cost whose
-        # minimum does not depend on the hand detector (on pose2sim-demo it finds the offsets that the
-        # body's reprojection error defines, where the hands' minimum for cam03 is 2 frames off).
-        # Hands where there is no body; their minimum is refined where it is unclear.
-        sync = estimate_offsets(body_u, [np.where(d.body_vis >= 0.5, d.body_vis, 0.0) for d in dets], P,
-                                max_offset=max_offset)
+        # minimum does not depend on the hand detector. Each view's shift is then the one that the other
+        # views predict best (leaving it out), kept only where it clearly beats no shift: on pose2sim-demo
+        # cam03 +4 (27.6 px against 35.2 at 0, in 75 of 96 frames), on caliscope-charuco none.
+        # Hands where there is no body; their minimum is refined where it is unclear, and an estimate
+        # that does not clearly beat no shift is dropped the same way.
+        body_w = [np.where(d.body_vis >= 0.5, d.body_vis, 0.0) for d in dets]
+        sync = estimate_offsets(body_u, body_w, P, max_offset=max_offset)
         if np.isfinite(sync.costs[np.arange(V) != sync.reference]).any(axis=1).all():
-            off = sync.offsets
             log(sync.describe(rig.names) + " (from the body)")
+            off = sync.offsets
+            if V >= 3:   # leaving a view out needs two others to triangulate from
+                off = refine_by_leaving_out(body_u, body_w, P, off, max_offset=max_offset, names=rig.names, log=log)
         else:
             hands_u = [_undistort(rig, v, d.hands) for v, d in enumerate(dets)]
             sync = estimate_offsets_hands(hands_u, P, max_offset=max_offset) or sync
@@ -300,22 +268,27 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
             log(sync.describe(rig.names))
             off = _refine_unclear(dets, rig, sync, off, pair_px=pair_px, add_px=add_px, ransac_px=ransac_px,
                                   log=log)
+            off = _keep_zero_unless_clearly_better(dets, rig, np.asarray(off, int), log=log, pair_px=pair_px,
+                                                   add_px=add_px, ransac_px=ransac_px, weights=weights)
         sync.offsets = off
+        table = table_from_offsets(lengths, off)
     else:
         off = np.asarray(offsets, int)
         if len(off) != V:
             raise ConfigError(f"{len(off)} offsets for {V} videos", field="--offsets")
         off = off - off.min()
+        table = table_from_offsets(lengths, off)
     timings["sync"] = time.perf_counter() - t0
 
     hands_u = [_undistort(rig, v, d.hands) for v, d in enumerate(dets)]
 
-    def align_and_associate(off: np.ndarray):
-        body2d, F = apply_offsets(body_u, off)                                     # (F, V, 33, 2)
-        body_vis, _ = apply_offsets([d.body_vis for d in dets], off)
-        cands_u, _ = apply_offsets(hands_u, off)                                   # (F, V, K, 21, 2)
-        cand_vis, _ = apply_offsets([d.hand_vis for d in dets], off)
-        looks_right, _ = apply_offsets([d.hand_looks_right for d in dets], off)
+    def align_and_associate(table: FrameTable):
+        body2d = gather_frames(body_u, table)                                      # (F, V, 33, 2)
+        F = len(body2d)
+        body_vis = np.nan_to_num(gather_frames([d.body_vis for d in dets], table))
+        cands_u = gather_frames(hands_u, table)                                    # (F, V, K, 21, 2)
+        cand_vis = np.nan_to_num(gather_frames([d.hand_vis for d in dets], table))
+        looks_right = gather_frames([d.hand_looks_right for d in dets], table)
         body = triangulate_body(body2d, body_vis, P)
         body_wrists = np.stack([body.wrist(s) for s in SIDES], axis=1)             # (F, 2, 3)
         assoc = associate(cands_u, cand_vis if weights == "visibility" else np.ones_like(cand_vis), looks_right,
@@ -323,9 +296,9 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
         return F, body, body_wrists, cands_u, cand_vis, assoc
 
     t0 = time.perf_counter()
-    F, body, body_wrists, cands_u, cand_vis, assoc = align_and_associate(off)
+    F, body, body_wrists, cands_u, cand_vis, assoc = align_and_associate(table)
     timings["association"] = time.perf_counter() - t0
-    cands, _ = apply_offsets([d.hands for d in dets], off)                         # distorted, as detected
+    cands = gather_frames([d.hands for d in dets], table)                          # distorted, as detected
     t0 = time.perf_counter()
     m = assoc.members                                                              # (F, H, V)
     f_idx = np.arange(F)[:, None, None]
@@ -340,7 +313,9 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
     raw = np.where(valid[..., None], res.points_3d, np.nan)
     timings["triangulation"] = time.perf_counter() - t0
     fps = float(dets[0].fps)
-    smoothed = smooth(raw, fps, filter, cutoff_hz)
+    method, cutoff, filter_why = choose_filter(filter, fps, cutoff_hz)
+    log(f"filter: {filter_why}")
+    smoothed = smooth(raw, fps, method, cutoff)
     points_3d = np.where(valid[..., None], smoothed, np.nan)
 
     # to the output layout (F, V, H, ...)
@@ -357,7 +332,10 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
     seen_views = ((body.weights[:, :, [15, 16]] >= 0.5) & inside).sum(1)             # (F, 2)
     wrist_d = metrics.wrist_distance(points_3d, valid, body_wrists)
     cov = metrics.coverage(valid, seen_views)
-    units = units or guess_units(rig)
+    units_how = "given (--units)"
+    if not units:
+        units, units_how = guess_units(rig, raw)
+        log(f"units: {units}, {units_how}")
     figures = {
         "frames": F, "views": V, "offsets": off.tolist(),
         "reprojection_mean_px": float(np.nanmean(reproj)), "reprojection_median_px": float(np.nanmedian(reproj)),
@@ -366,14 +344,76 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
         "both_hands_fraction": cov["both_fraction"], "both_hands_frames_seen": cov["both_frames_seen"],
         "left_fraction": cov["hand0_fraction"], "right_fraction": cov["hand1_fraction"],
         "wrist_to_body_median": float(np.nanmedian(wrist_d)) if np.isfinite(wrist_d).any() else float("nan"),
-        "units": units, "joints_output": int(valid.sum()),
+        "units": units, "units_how": units_how, "joints_output": int(valid.sum()),
         "views_per_joint": float(used.sum(1)[valid].mean()) if valid.any() else float("nan"),
-        "sides_from_body": float((assoc.how == 1).mean()), "weights": weights,
+        "sides_from_body": float((assoc.how == 1).mean()), "weights": weights, "filter": filter_why,
+        "sync": ("timestamps " + str(frame_table.source.name if frame_table.source else "")) if frame_table is not None
+        else ("estimated" if offsets is None else "given"),
     }
     timings["metrics"] = time.perf_counter() - t0
     result = CaptureResult(points_3d=points_3d, valid=valid, views_used=used, points_2d=points_2d,
                            visibility=visibility, side=np.array(SIDES), fps=fps, offsets=off,
                            camera_names=np.array(rig.names), points_3d_raw=raw, body_wrists=body_wrists,
                            seen_views=seen_views, reprojection=reproj, leave_one_out=loo, sync=sync,
-                           figures=figures, timings=timings, units=units)
+                           frames=table.frames, figures=figures, timings=timings, units=units)
     return result
+
+
+def _keep_zero_unless_clearly_better(dets, rig, off: np.ndarray, *, log=print, **kw) -> np.ndarray:
+    """Each view's estimated offset, or 0 where the estimate does not clearly beat 0 for that view.
+
+    For a view v whose estimate is not 0, the hands are triangulated from the other views alone (their
+    offsets are the same either way) and projected into v; in each frame, the error is that of v's
+    nearest hand candidate at the estimated offset, against the same at offset 0, and the two are
+    compared frame by frame (:func:`.sync.clearly_better`). Using all of v's candidates, not only the
+    joints that the reconstruction kept, matters: a wrong offset makes the robust triangulation drop
+    v's joints, and what it keeps then agrees well.
+    """
+    if not off.any():
+        return off
+    try:
+        estimated = reconstruct(dets, rig, offsets=off, filter="none", log=lambda *_: None, **kw)
+    except ConfigError:
+        return np.zeros_like(off)
+    out = off.copy()
+    for v in np.flatnonzero(off):
+        predicted = _predict_view(estimated, rig, v)                               # (F, H, 21, 2) distorted px
+        F = len(predicted)
+        a = _nearest_candidate_error(predicted, dets[v].hands, np.arange(F) + int(off[v]))
+        b = _nearest_candidate_error(predicted, dets[v].hands, np.arange(F))
+        better, why = clearly_better(a, b)
+        if better:
+            log(f"sync: {rig[v].name} offset {off[v]} kept: it beats 0 clearly ({why})")
+        else:
+            out[v] = 0
+            log(f"sync: {rig[v].name} offset {off[v]} estimated, 0 kept: the estimate is not clearly better ({why})")
+    return out - out.min()
+
+
+def _predict_view(result: CaptureResult, rig: CameraRig, v: int) -> np.ndarray:
+    """(F, H, 21, 2) the hands triangulated from every used view but v, projected into v (NaN: too few)."""
+    from handvis.triangulation.rig import triangulate
+
+    pts = np.moveaxis(result.points_2d, 1, 2)                                      # (F, H, V, 21, 2)
+    w = np.moveaxis(result.views_used, 1, 2).astype(float)
+    w[:, :, v] = 0.0
+    X = triangulate(pts, rig, w, min_views=2)
+    return rig[v].project(np.where(X.valid[..., None], X.points_3d, np.nan))
+
+
+def _nearest_candidate_error(predicted: np.ndarray, cands: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """(F,) per capture frame, the mean over hands of the median joint distance (px) from the predicted
+    hand to the nearest candidate of the view's video frame ``frames[k]``; NaN where none can be measured.
+    predicted (F, H, 21, 2); cands (F_v, K, 21, 2) the view's candidates."""
+    import warnings
+
+    F = len(predicted)
+    out = np.full(F, np.nan)
+    ok = (frames >= 0) & (frames < len(cands))
+    c = cands[frames[ok]]                                                          # (n, K, 21, 2)
+    d = np.linalg.norm(predicted[ok][:, :, None] - c[:, None], axis=-1)            # (n, H, K, 21)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        per = np.nanmin(np.nanmedian(d, axis=-1), axis=-1)                         # (n, H)
+        out[ok] = np.nanmean(per, axis=-1)
+    return out

@@ -27,7 +27,7 @@ from handvis.errors import ConfigError
 from handvis.triangulation.dlt import triangulate
 from handvis.triangulation.errors_stats import project_points
 
-__all__ = ["SyncResult", "estimate_offsets", "estimate_offsets_hands", "parse_offsets", "apply_offsets"]
+__all__ = ["SyncResult", "estimate_offsets", "estimate_offsets_hands", "parse_offsets", "clearly_better"]
 
 
 @dataclass
@@ -68,15 +68,6 @@ def parse_offsets(text: str, num_views: int) -> np.ndarray | None:
         raise ConfigError(f"{len(values)} offsets for {num_views} videos", field="--offsets")
     arr = np.array(values)
     return arr - arr.min()
-
-
-def apply_offsets(arrays: list[np.ndarray], offsets: np.ndarray) -> tuple[np.ndarray, int]:
-    """Stack per-view arrays (F_v, ...) into (F, V, ...) with view v starting at frame offsets[v]."""
-    F = min(len(a) - int(o) for a, o in zip(arrays, offsets))
-    if F <= 0:
-        raise ConfigError(f"the offsets {offsets.tolist()} leave no common frame (lengths "
-                          f"{[len(a) for a in arrays]})", field="--offsets")
-    return np.stack([a[int(o):int(o) + F] for a, o in zip(arrays, offsets)], axis=1), F
 
 
 def _cost(points: list[np.ndarray], weights: list[np.ndarray], P: np.ndarray, shifts: np.ndarray,
@@ -216,3 +207,110 @@ def estimate_offsets_hands(cands: list[np.ndarray], projections: np.ndarray, *, 
         ideal = len(curves)
         clarity[v] = float((np.nanmin(rest) - ideal + 1) / (costs[v, b] - ideal + 1)) if rest.size else np.inf
     return SyncResult(offsets=best - best.min(), shifts=shifts, costs=costs, clarity=clarity, reference=reference)
+
+
+def clearly_better(candidate: np.ndarray, baseline: np.ndarray, *, min_frames: int = 10, alpha: float = 0.01,
+                   min_gain: float = 0.10) -> tuple[bool, str]:
+    """Whether per-frame errors ``candidate`` (F,) clearly beat ``baseline`` (F,) (same frames, NaN = none).
+
+    Clearly = at least ``min_frames`` frames with both, a sign test over them (the candidate lower in
+    more frames than chance allows: one-sided binomial p < ``alpha``) and a median at least
+    ``min_gain`` below the baseline's. A shift of the frames is a strong claim (at 6 fps one frame is
+    167 ms), so a small or inconsistent gain keeps the baseline. Returns (decision, one line of why).
+    """
+    from math import comb
+
+    a, b = np.asarray(candidate, float), np.asarray(baseline, float)
+    both = np.isfinite(a) & np.isfinite(b)
+    n = int(both.sum())
+    if n < min_frames:
+        return False, f"cannot tell: {n} frames can be compared (need {min_frames})"
+    wins = int((a[both] < b[both]).sum())
+    p = sum(comb(n, k) for k in range(wins, n + 1)) / 2.0 ** n
+    ma, mb = float(np.median(a[both])), float(np.median(b[both]))
+    gain = 1.0 - ma / mb if mb > 0 else 0.0
+    text = (f"median {ma:.1f} px against {mb:.1f} px ({100 * gain:+.0f} %), lower in {wins} of {n} frames "
+            f"(sign test p = {p:.2g})")
+    return bool(p < alpha and gain >= min_gain), text
+
+
+def loo_costs(points: list[np.ndarray], weights: list[np.ndarray], projections: np.ndarray, view: int,
+              offsets: np.ndarray, shifts: np.ndarray, *, min_views: int = 2) -> np.ndarray:
+    """(S, F) how well the other views predict ``view`` at each shift: per capture frame, the median
+    pixel distance between view's keypoints and the keypoints triangulated from the other views alone.
+
+    points: per view (F_v, J, 2) undistorted px of keypoints with a known identity (the body's
+    landmarks); weights (F_v, J) (0 = unused); the other views at ``offsets`` (capture frame k = their
+    frame k + offsets[u]); ``view`` at frame k + shifts[s]. Leaving the view out is what makes the cost
+    fair: a view triangulated with itself pulls the point towards its own, wrong, instant.
+    """
+    V = len(points)
+    P = np.asarray(projections, float)
+    others = [u for u in range(V) if u != view]
+    F = min(len(points[u]) - int(offsets[u]) for u in others)
+    out = np.full((len(shifts), max(F, 0)), np.nan)
+    if F <= 0 or len(others) < min_views:
+        return out
+    pts = np.stack([points[u][int(offsets[u]):int(offsets[u]) + F] for u in others], axis=1)     # (F, V-1, J, 2)
+    w = np.stack([weights[u][int(offsets[u]):int(offsets[u]) + F] for u in others], axis=1)
+    res = triangulate(pts, P[others], w, min_views=min_views)
+    pred = project_points(res.points_3d, P[view:view + 1])[:, 0]                                 # (F, J, 2)
+    import warnings
+    for i, s in enumerate(shifts):
+        k = np.arange(F)
+        idx = k + int(s)
+        ok = (idx >= 0) & (idx < len(points[view]))
+        tgt = points[view][idx[ok]]
+        use = (weights[view][idx[ok]] > 0) & res.valid[ok]
+        e = np.where(use, np.linalg.norm(pred[ok] - tgt, axis=-1), np.nan)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            out[i, ok] = np.nanmedian(e, axis=-1)
+    return out
+
+
+def refine_by_leaving_out(points: list[np.ndarray], weights: list[np.ndarray], projections: np.ndarray,
+                          offsets: np.ndarray, *, max_offset: int = 10, names: list[str] | None = None,
+                          log=None) -> np.ndarray:
+    """Offsets where each view's shift is the one the other views predict best, kept only where it
+    clearly beats no shift (:func:`clearly_better`; else 0, the view's frames as they are)."""
+    V = len(points)
+    names = names or [f"view{v}" for v in range(V)]
+    off = np.asarray(offsets, int) - int(np.min(offsets))
+    ref = int(np.argmin(off))
+    for v in range(V):
+        if v == ref:
+            continue
+        base = off.copy()
+        base[v] = 0
+        shifts = np.arange(-int(max_offset), int(max_offset) + 1) + int(off[ref])
+        costs = loo_costs(points, weights, projections, v, base, shifts)
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(costs, axis=1)
+        if not np.isfinite(med).any():
+            continue
+        best = int(np.nanargmin(med))
+        zero = int(np.flatnonzero(shifts == off[ref])[0])
+        if best == zero:
+            if off[v] != off[ref] and log:
+                log(f"sync: {names[v]} not shifted: the other views predict it best with no shift (median "
+                    f"{med[zero]:.1f} px; {int(off[v] - off[ref]):+d} frames, the first estimate: "
+                    f"{med[int(np.flatnonzero(shifts == off[v])[0])] if (shifts == off[v]).any() else float('nan'):.1f} px)")
+            off[v] = off[ref]
+            continue
+        better, why = clearly_better(costs[best], costs[zero])
+        shift = int(shifts[best] - off[ref])
+        if better:
+            off[v] = shifts[best]
+            if log:
+                log(f"sync: {names[v]} shifted {shift:+d} frames: the other views predict it clearly better so "
+                    f"({why})")
+        else:
+            off[v] = off[ref]
+            if log:
+                log(f"sync: {names[v]} not shifted: {shift:+d} frames would not be clearly better ({why})")
+        if off.min() < 0:
+            off -= off.min()
+    return off - off.min()

@@ -173,6 +173,21 @@ def _verb_parser(verb: str) -> argparse.ArgumentParser:
     return p
 
 
+def _one_line_warnings(verb: str) -> None:
+    """handvis's own warnings as one line each ("handvis capture: warning: ..."), not Python's two-line
+    "file:line: UserWarning" form, which points at handvis's source instead of the user's input."""
+    import warnings
+
+    default = warnings.formatwarning
+
+    def fmt(message, category, filename, lineno, line=None):
+        if f"{os.sep}handvis{os.sep}" in str(filename) and issubclass(category, UserWarning):
+            return f"handvis {verb}: warning: {message}\n"
+        return default(message, category, filename, lineno, line)
+
+    warnings.formatwarning = fmt
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] in VERBS:
@@ -190,6 +205,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     # FFmpeg's own lines ("moov atom not found") before handvis's one-line error on a broken video
     os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+    _one_line_warnings(args.verb)
     try:
         if args.verb in THREADED_VERBS:
             configure_threads(getattr(args, "threads", None))

@@ -3,13 +3,13 @@ from __future__ import annotations
 
 import argparse
 import math
-from pathlib import Path
 
 from handvis.errors import ConfigError
 
 HELP = "3D hands from N synchronised videos and their calibration (hands3d.npz, TRC, overlays)"
 EXAMPLES = """  handvis capture cam01.mp4 cam02.mp4 cam03.mp4 cam04.mp4 --calibration Calib.qca.txt --out capture
   handvis capture videos/*.mp4 --calibration calib.toml --offsets 0,0,4,0 --filter none
+  handvis capture cam_0.mp4 cam_1.mp4 cam_2.mp4 --calibration camera_array.toml --timestamps timestamps.csv
   handvis capture videos/*.mp4 --calibration cams.yml --out capture --no-overlays --max-frames 200"""
 
 # Lengths a TRC header may name that OpenSim (and so Pose2Sim) read; the points are written in the
@@ -29,18 +29,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("videos", nargs="+", help="one video per camera (matched to cameras by name, e.g. "
                         "cam01.mp4 -> camera cam01, else in order)")
     parser.add_argument("--calibration", required=True,
-                        help="Qualisys .qca.txt, Pose2Sim/aniposelib .toml, or OpenCV .yml/.json")
+                        help="Qualisys .qca.txt, Pose2Sim/aniposelib .toml, caliscope camera_array.toml, or OpenCV "
+                             ".yml/.json")
     parser.add_argument("--out", default="capture", help="output folder (default: ./capture)")
     parser.add_argument("--offsets", default="auto",
-                        help="'auto' (default: estimated from the keypoints) or one integer per video: frame k of "
-                             "the capture is frame k + offset of that video, e.g. 0,0,4,0")
+                        help="'auto' (default: estimated from the keypoints; a view keeps 0 unless another shift is "
+                             "clearly better) or one integer per video: frame k of the capture is frame k + offset of "
+                             "that video, e.g. 0,0,4,0")
+    parser.add_argument("--timestamps", metavar="FILE",
+                        help="per-frame times of the cameras, caliscope's timestamps.csv (sync_index, cam_id, "
+                             "frame_index, frame_time): frames of one sync_index were taken together; cameras may "
+                             "drop frames. Replaces --offsets")
     parser.add_argument("--max-offset", type=int, default=10, help="largest offset tried by --offsets auto "
                         "(frames, default 10)")
     from handvis.capture.filters import FILTERS  # noqa: PLC0415 (choices from the registry)
 
     parser.add_argument("--filter", choices=FILTERS, default="butterworth",
                         help="temporal filter of the 3D result (default: zero-phase Butterworth, order 4)")
-    parser.add_argument("--cutoff", type=float, default=8.0, help="filter cut-off in Hz (default 8)")
+    parser.add_argument("--cutoff", type=float, default=None,
+                        help="filter cut-off in Hz (default: 8 Hz where the recording has >= 20 fps; below that no "
+                             "filter, since a low-pass there removes hand movement; the summary says which)")
     parser.add_argument("--ransac-px", type=float, default=15.0,
                         help="inlier threshold of the robust triangulation in px (default 15)")
     parser.add_argument("--weights", choices=("auto", "visibility", "uniform"), default="auto",
@@ -69,6 +77,8 @@ def check_arguments(args: argparse.Namespace) -> None:
         raise ConfigError(f"must be >= 0 frames, got {args.max_offset}", field="--max-offset")
     for flag, value in (("--cutoff", args.cutoff), ("--ransac-px", args.ransac_px),
                         ("--overlay-scale", args.overlay_scale)):
+        if value is None:
+            continue
         if not (math.isfinite(value) and value > 0):  # also refuses NaN
             raise ConfigError(f"must be a number > 0, got {value}", field=flag)
     if args.overlay_scale > 1:  # above 1 the overlay only interpolates the video's own pixels
@@ -80,24 +90,18 @@ def check_arguments(args: argparse.Namespace) -> None:
 
 
 def check_against_videos(args: argparse.Namespace) -> None:
-    """The checks that need the videos' frame rate and size, read from their headers (no frame decoded)."""
-    from handvis.inference.video import video_info
+    """The overlay size, from the videos' headers (no frame decoded). run_capture checks the rest
+    (cameras, sizes, frame rates, the filter, offsets) before its detection starts."""
+    from handvis.capture.inputs import read_headers
 
-    for video in args.videos:
-        if not Path(video).is_file():
-            raise ConfigError("video not found", field=str(video))
-    infos = [video_info(video) for video in args.videos]
-    nyquist = infos[0].fps / 2  # the 3D result is filtered at the first video's frame rate
-    if args.filter == "butterworth" and args.cutoff >= nyquist:
-        raise ConfigError(f"must be below {nyquist:g} Hz, the Nyquist frequency of {args.videos[0]} "
-                          f"({infos[0].fps:g} fps), got {args.cutoff:g}", field="--cutoff")
+    headers = read_headers(args.videos)
     if args.no_overlays:
         return
-    for video, info in zip(args.videos, infos):
-        w, h = round(info.width * args.overlay_scale), round(info.height * args.overlay_scale)
-        if min(w, h) < MIN_OVERLAY_PX:
-            least = math.ceil(100 * MIN_OVERLAY_PX / min(info.width, info.height)) / 100
-            raise ConfigError(f"{args.overlay_scale} makes the overlay of {video} {w}x{h} px; use at least "
+    for h in headers:
+        w, hh = round(h.width * args.overlay_scale), round(h.height * args.overlay_scale)
+        if min(w, hh) < MIN_OVERLAY_PX:
+            least = math.ceil(100 * MIN_OVERLAY_PX / min(h.width, h.height)) / 100
+            raise ConfigError(f"{args.overlay_scale} makes the overlay of {h.path} {w}x{hh} px; use at least "
                               f"{least:g}", field="--overlay-scale")
 
 
@@ -115,10 +119,12 @@ def run(args: argparse.Namespace) -> int:
     # Everything that can be refused is refused here, before detection (minutes) starts.
     check_arguments(args)
     offsets = parse_offsets(args.offsets, len(args.videos))
+    if args.timestamps is not None and offsets is not None:
+        raise ConfigError("give either --offsets or --timestamps, not both", field="--timestamps")
     check_against_videos(args)
     rig = load_calibration(args.calibration)
     out = ensure_writable_dir(args.out, field="--out")
-    result = run_capture(args.videos, rig, out, offsets=offsets, max_offset=args.max_offset,
+    result = run_capture(args.videos, rig, out, offsets=offsets, timestamps=args.timestamps, max_offset=args.max_offset,
                          filter=args.filter, cutoff_hz=args.cutoff, ransac_px=args.ransac_px,
                          max_frames=args.max_frames, progress=not args.quiet, overlays=not args.no_overlays,
                          plot=not args.no_plot, overlay_scale=args.overlay_scale, units=args.units,

@@ -1,6 +1,7 @@
 """Calibration file formats -> lists of :class:`handvis.triangulation.camera.Camera` (one implementation each).
 
-Qualisys ``.qca.txt``, Pose2Sim / aniposelib TOML, OpenCV YAML / JSON, in handvis's convention
+Qualisys ``.qca.txt``, Pose2Sim / aniposelib TOML, caliscope's ``camera_array.toml``, OpenCV YAML / JSON,
+in handvis's convention
 (world-to-camera ``x_cam = R X + t``, OpenCV k1 k2 p1 p2 k3 distortion, units of the file).
 This module knows nothing of rigs: :mod:`handvis.triangulation.calibration` (``load_calibration``)
 and the ``CameraRig.from_*`` constructors wrap these lists.
@@ -28,7 +29,7 @@ from handvis.triangulation.camera import Camera
 from handvis.errors import CalibrationError
 from handvis.geometry import rodrigues
 
-__all__ = ["load_file", "qualisys_cameras", "toml_cameras", "opencv_cameras"]
+__all__ = ["load_file", "qualisys_cameras", "toml_cameras", "caliscope_cameras", "opencv_cameras"]
 
 # Qualisys looks along -z with y up; OpenCV looks along +z with y down: flip the camera's y and z.
 _QUALISYS_TO_OPENCV = np.diag([1.0, -1.0, -1.0])
@@ -127,7 +128,10 @@ def _is_camera_table(key: str, value: Any) -> bool:
 
 
 def toml_cameras(path: str | Path) -> list[Camera]:
-    """Cameras of a Pose2Sim or aniposelib calibration TOML.
+    """Cameras of a Pose2Sim, aniposelib or caliscope calibration TOML.
+
+    caliscope (``camera_array.toml``) nests its cameras under ``[cameras.<cam_id>]``: see
+    :func:`caliscope_cameras`.
 
     Camera tables: those named ``cam_*`` and those with a ``matrix``, ``rotation`` or
     ``translation`` (``name``, ``size`` [w, h], ``matrix``, ``distortions`` (4 or 5 OpenCV
@@ -138,6 +142,8 @@ def toml_cameras(path: str | Path) -> list[Camera]:
     """
     path = Path(path)
     data = load_file(path, "toml")
+    if isinstance(data.get("cameras"), dict) and not _is_camera_table("cameras", data["cameras"]):
+        return caliscope_cameras(path, data)
     keys = [k for k, v in data.items() if _is_camera_table(k, v)]
     if keys and all(k.startswith("cam_") for k in keys):
         keys = sorted(keys)
@@ -163,6 +169,61 @@ def toml_cameras(path: str | Path) -> list[Camera]:
     if not cams:
         raise CalibrationError("no camera tables ([cam_*] or tables with a 'matrix') found", path=path)
     return cams
+
+
+def caliscope_cameras(path: str | Path, data: dict | None = None) -> list[Camera]:
+    """Cameras of caliscope's ``camera_array.toml``, ordered by ``cam_id`` and named ``cam_<id>``.
+
+    caliscope (github mprib/caliscope) writes one ``[cameras.<cam_id>]`` table per camera:
+    ``cam_id``, ``size`` [w, h], ``matrix`` (K), ``distortions`` (OpenCV k1 k2 p1 p2 k3),
+    ``rotation`` (3x3, or a Rodrigues vector in older files) and ``translation`` (metres),
+    world-to-camera like handvis, and ``ignore`` (true: left out of the calibration, so skipped
+    here). Its videos are ``cam_<id>.mp4``, hence the names. A camera with intrinsics only
+    (caliscope before its extrinsic step) has no rotation / translation and is refused, naming them;
+    so is ``rotation_count`` other than 0 (caliscope rotates such a camera's frames by 90 degree
+    steps before calibrating; handvis reads the videos unrotated).
+    """
+    path = Path(path)
+    data = load_file(path, "toml") if data is None else data
+    tables = data["cameras"]
+    cams = []
+    for key, entry in tables.items():
+        where = f"cameras.{key}"
+        if not isinstance(entry, dict):
+            raise CalibrationError(f"'{where}' is not a table", path=path, field=where)
+        if entry.get("ignore"):
+            continue
+        cam_id = entry.get("cam_id", key)
+        name = f"cam_{cam_id}"
+        for fld in ("matrix", "rotation", "translation"):
+            if entry.get(fld) is None:
+                hint = " (extrinsics missing: run caliscope's extrinsic calibration first)" if fld != "matrix" else ""
+                raise CalibrationError(f"camera '{name}' has no '{fld}'{hint}", path=path, field=f"{where}.{fld}")
+        if entry.get("rotation_count", 0) not in (0, None):
+            raise CalibrationError(f"camera '{name}' is calibrated on frames rotated {90 * int(entry['rotation_count'])}"
+                                   " degrees, which handvis does not undo", path=path, field=f"{where}.rotation_count")
+        K = check_array(entry["matrix"], (3, 3), field=f"{where}.matrix", path=path, error=CalibrationError,
+                        where=f"camera '{name}'", finite=True)
+        t = check_array(entry["translation"], (3,), field=f"{where}.translation", path=path, error=CalibrationError,
+                        where=f"camera '{name}'", finite=True, reshape=True)
+        size = entry.get("size") or (None, None)
+        if len(size) != 2:
+            raise CalibrationError(f"camera '{name}': size must be [width, height], got {size!r}", path=path,
+                                   field=f"{where}.size")
+        cams.append((_sort_key(cam_id), Camera(K=K, R=_rotation(entry["rotation"], name, path, f"{where}.rotation"),
+                                               t=t, dist=entry.get("distortions"), width=size[0], height=size[1],
+                                               name=name, source=str(path))))
+    if not cams:
+        raise CalibrationError("no camera under [cameras] that is not ignored", path=path, field="cameras")
+    return [cam for _, cam in sorted(cams, key=lambda kc: kc[0])]
+
+
+def _sort_key(cam_id: Any) -> tuple:
+    """cam_id 2 before 10 (numbers as numbers), names after numbers."""
+    try:
+        return (0, int(cam_id), "")
+    except (TypeError, ValueError):
+        return (1, 0, str(cam_id))
 
 
 def _camera_from_entry(e: dict, name: str, path: Path, where: str) -> Camera:
@@ -230,7 +291,14 @@ def _read_opencv_yaml(path: Path) -> list[Camera]:
             node = fs.getNode(key)
             if node.empty():
                 return None
-            m = node.mat()
+            try:
+                m = node.mat()
+            except cv2.error:   # e.g. "rows: 3, cols: 3" with 5 numbers in "data"
+                rows, cols, data = node.getNode("rows"), node.getNode("cols"), node.getNode("data")
+                got = data.size() if not data.empty() else 0
+                shape = f"{int(rows.real())}x{int(cols.real())}" if not rows.empty() and not cols.empty() else "?"
+                raise CalibrationError(f"the matrix is declared {shape} but its 'data' holds {got} numbers",
+                                       path=path, field=key) from None
             if m is None and node.isSeq():
                 m = np.array([node.at(i).real() for i in range(node.size())])
             return m

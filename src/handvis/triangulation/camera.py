@@ -83,6 +83,15 @@ class Camera:
         if abs(self.K[2, 2]) < 1e-12 or self.K[0, 0] == 0 or self.K[1, 1] == 0:
             raise CalibrationError(f"camera '{nm}': K must have non-zero fx, fy and K[2,2]", path=src, field="K")
         self.K = self.K / self.K[2, 2]
+        # [[fx, s, cx], [0, fy, cy], [0, 0, 1]]: anything else (a transposed K, a singular one) would
+        # fail deep inside undistortion or triangulation, far from the file that caused it
+        scale = float(np.abs(self.K).max())
+        if np.abs(self.K[[1, 2, 2], [0, 0, 1]]).max() > 1e-9 * scale:
+            raise CalibrationError(f"camera '{nm}': K must be upper triangular [[fx, s, cx], [0, fy, cy], [0, 0, 1]] "
+                                   f"(is it transposed?), got {np.round(self.K, 6).tolist()}", path=src, field="K")
+        if abs(self.K[0, 0] * self.K[1, 1]) < 1e-12 * scale ** 2:
+            raise CalibrationError(f"camera '{nm}': K is singular (fx * fy = {self.K[0, 0] * self.K[1, 1]:.3g})",
+                                   path=src, field="K")
         orth = np.abs(self.R @ self.R.T - np.eye(3)).max()
         if orth > 1e-5 or np.linalg.det(self.R) < 0:
             raise CalibrationError(f"camera '{nm}': R is not a rotation (|RR^T-I|={orth:.2g})", path=src, field="R")
