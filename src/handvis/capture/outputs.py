@@ -2,7 +2,8 @@
 
 * ``hands3d.npz``: points_3d (F, H, 21, 3) in the calibration's units, valid (F, H, 21),
   views_used (F, V, H, 21), points_2d (F, V, H, 21, 2) (NaN where missing), visibility
-  (F, V, H, 21), side (H,), fps, offsets (V,), camera_names (V,), plus points_3d_raw (before
+  (F, V, H, 21), side (H,), fps, offsets (V,), frames (F, V) (the video frame of each capture frame and
+  view, -1 where a camera dropped it), camera_names (V,), plus points_3d_raw (before
   filtering), reprojection_px and leave_one_out_px (F, V, H, 21), units;
 * ``hands3d.trc``: the 42 joints as markers ``L_wrist ... R_pinky_tip`` (Pose2Sim/OpenSim's
   marker format; missing values are empty fields);
@@ -39,6 +40,8 @@ def write_npz(result, path: Path) -> Path:
                   fps=np.float64(result.fps), offsets=result.offsets, camera_names=result.camera_names,
                   points_3d_raw=result.points_3d_raw, reprojection_px=result.reprojection,
                   leave_one_out_px=result.leave_one_out, units=np.array(result.units))
+    if result.frames is not None:
+        fields["frames"] = result.frames
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             np.savez_compressed(f, **fields)
@@ -172,13 +175,17 @@ def write_overlays(result, videos: Sequence[Path], rig, out_dir: Path, *, scale:
         name = str(result.camera_names[v])
         path = out_dir / f"overlay_{name}.mp4"
         writer = None
+        # video frame -> capture frame (the table of timestamps or offsets; a dropped frame has none)
+        table = result.frames if result.frames is not None else np.arange(F)[:, None] + np.asarray(result.offsets)
+        capture_frame = {int(k): f for f, k in enumerate(table[:, v]) if k >= 0}
+        last = max(capture_frame, default=-1)
         with atomic_path(path) as tmp:
             for k, frame in read_frames(video, strict=False):
-                f = k - int(result.offsets[v])
-                if f < 0:
-                    continue
-                if f >= F:
+                if k > last:
                     break
+                f = capture_frame.get(k)
+                if f is None:
+                    continue
                 img = cv2.resize(frame, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale != 1 else frame
                 img = np.ascontiguousarray(img)
                 if writer is None:  # H.264 through PyAV when installed (browsers play it), else mp4v

@@ -72,6 +72,20 @@ class CaptureResult:
 HAND_WRIST_TO_MCP_M = 0.095
 
 
+# The weight of a joint the model calls certainly hidden, relative to a visible one. Measured with
+# benchmarks/capture.py (leave-one-view-out median, visibility weights against uniform and the oracle):
+# a floor of 0.05 (the probability used as it is) gained 14 % of the oracle's gain on caliscope-charuco
+# and lost 0.8 px on pose2sim-demo; 0.3 gains 41 % there and loses 0.7 px. The model's probabilities on
+# real hands are off by about 0.12 on average (expected calibration error): a probability of 0.05 is not
+# evidence enough to cut a view's say in a joint 20-fold.
+VISIBILITY_FLOOR = 0.3
+
+
+def visibility_weight(visibility: np.ndarray) -> np.ndarray:
+    """Triangulation weight of each view's joint from its visibility probability: floor + (1 - floor) p."""
+    return VISIBILITY_FLOOR + (1.0 - VISIBILITY_FLOOR) * np.clip(visibility, 0.0, 1.0)
+
+
 def guess_units(rig: CameraRig, points_3d: np.ndarray | None = None) -> tuple[str, str]:
     """(units, how) of a calibration that does not say: from the hands' own size where there are hands.
 
@@ -204,13 +218,18 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
 
     dets: one :class:`ViewDetections` per camera of ``rig`` (same order). weights: what weights
     each view's joint in association and triangulation: "visibility" (the model's, the paper's
-    weighting), "uniform" (every detected joint alike), or "auto": both, keeping the one with the
+    weighting), "uniform" (every detected joint alike), a function ``(points_2d (F, H, V, 21, 2),
+    visibility (F, H, V, 21), rig) -> weights (F, H, V, 21)`` applied after a uniform association (for
+    benchmarks: an oracle), or "auto": both, keeping the one with the
     lower leave-one-view-out median on this recording (on pose2sim-demo uniform: 12.5 against
     13.2 px). The output ``visibility`` is the model's either way. frame_table: which frame of each
     view belongs to each capture frame (from timestamps); else ``offsets``, else estimated."""
     from handvis.triangulation.rig import triangulate_ransac  # takes the rig (undistorts)
 
-    if weights not in CAPTURE_WEIGHTS:
+    prior_fn = weights if callable(weights) else None   # benchmarks: weights from a function (an oracle)
+    if prior_fn is not None:
+        weights = getattr(prior_fn, "__name__", "custom")
+    elif weights not in CAPTURE_WEIGHTS:
         raise ConfigError(f"weights must be one of {', '.join(CAPTURE_WEIGHTS)}, got {weights!r}", field="--weights")
     if weights == "auto":
         opts = dict(max_offset=max_offset, filter=filter, cutoff_hz=cutoff_hz, ransac_px=ransac_px, pair_px=pair_px,
@@ -291,7 +310,8 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
         looks_right = gather_frames([d.hand_looks_right for d in dets], table)
         body = triangulate_body(body2d, body_vis, P)
         body_wrists = np.stack([body.wrist(s) for s in SIDES], axis=1)             # (F, 2, 3)
-        assoc = associate(cands_u, cand_vis if weights == "visibility" else np.ones_like(cand_vis), looks_right,
+        assoc = associate(cands_u, visibility_weight(cand_vis) if weights == "visibility" else np.ones_like(cand_vis),
+                          looks_right,
                           P, body_wrists=body_wrists, scale=body.forearm, pair_px=pair_px, add_px=add_px)
         return F, body, body_wrists, cands_u, cand_vis, assoc
 
@@ -306,7 +326,10 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
     mk = np.maximum(m, 0)
     pts2d = np.where((m >= 0)[..., None, None], cands[f_idx, v_idx, mk], np.nan)   # (F, H, V, 21, 2)
     vis = np.where((m >= 0)[..., None], cand_vis[f_idx, v_idx, mk], np.nan)       # (F, H, V, 21)
-    prior = np.where(np.isfinite(vis), np.clip(vis, 0.05, 1.0) if weights == "visibility" else 1.0, 0.0)
+    if prior_fn is not None:
+        prior = np.where(np.isfinite(vis), prior_fn(pts2d, vis, rig), 0.0)
+    else:
+        prior = np.where(np.isfinite(vis), visibility_weight(vis) if weights == "visibility" else 1.0, 0.0)
     res, inliers = triangulate_ransac(pts2d, rig, prior, threshold_px=ransac_px, min_views=2)
     valid = res.valid
     views_used = inliers & valid[:, :, None, :]
