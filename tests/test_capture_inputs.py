@@ -293,3 +293,56 @@ def test_capture_at_6_fps_with_default_flags_and_with_timestamps(tmp_path):
     bad = subprocess.run(cmd + ["--timestamps", str(CALISCOPE / "timestamps.csv"), "--offsets", "0,0,0"],
                          capture_output=True, text=True, timeout=600)
     assert bad.returncode == 2 and "either --offsets or --timestamps" in bad.stderr
+
+
+def test_a_killed_run_leaves_no_partial_file_behind_for_the_next(tmp_path):
+    """Temporary files of a run killed with -9 (a hidden half overlay) are removed by the next run."""
+    from handvis.capture.run import run_capture
+
+    out = tmp_path / "out"
+    (out / "cache").mkdir(parents=True)
+    stale = [out / ".overlay_cam01.mp4.abc123.tmp.mp4", out / "cache" / ".cam01.npz.x1.tmp.npz"]
+    for s in stale:
+        s.write_bytes(b"half")
+    logs = []
+    with pytest.raises(ConfigError):   # the videos are missing: refused, but only after the clean-up
+        run_capture([tmp_path / "cam01.mp4", tmp_path / "cam02.mp4"], _caliscope_toml(rig4(), tmp_path / "c.toml"),
+                    out, log=logs.append)
+    assert not any(s.exists() for s in stale)
+
+
+@pytest.mark.skipif(not (CALISCOPE / "cam_0.mp4").is_file(), reason="caliscope-charuco not in /work/shared")
+def test_kill_9_of_capture_leaves_no_detection_worker_running(tmp_path):
+    pytest.importorskip("mediapipe")
+    import os
+    import signal
+    import time
+
+    videos = [str(CALISCOPE / f"cam_{i}.mp4") for i in range(4)]
+    proc = subprocess.Popen([sys.executable, "-m", "handvis", "capture", *videos, "--calibration",
+                             str(CALISCOPE / "camera_array.toml"), "--out", str(tmp_path / "out"), "--workers", "2",
+                             "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def children(pid: int) -> list[int]:
+        try:
+            return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+        except OSError:
+            return []
+
+    deadline = time.time() + 120
+    workers: list[int] = []
+    while time.time() < deadline and len(workers) < 2:   # the pool's two workers (plus its resource tracker)
+        workers = [c for c in children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text(
+            errors="ignore").replace("\0", " ") and "resource_tracker" not in Path(f"/proc/{c}/cmdline").read_text(
+            errors="ignore")]
+        time.sleep(0.5)
+    assert len(workers) >= 2, "the detection workers never started"
+    time.sleep(2)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    time.sleep(3)
+    alive = [w for w in workers if Path(f"/proc/{w}").exists() and "Z" not in
+             Path(f"/proc/{w}/stat").read_text().split(")")[-1].split()[0]]
+    for w in alive:   # do not leave them behind even when the test fails
+        os.kill(w, signal.SIGKILL)
+    assert alive == [], "detection workers outlived their parent"

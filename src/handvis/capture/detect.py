@@ -212,6 +212,27 @@ def detect_view(video: str | Path, *, cache_dir: str | Path | None = None, crop_
     return out
 
 
+def _exit_with_parent() -> None:
+    """Worker initializer: the worker ends when the process that started it is gone.
+
+    A ``kill -9`` of ``handvis capture`` gives its pool no chance to stop the workers; each would
+    finish its whole video (minutes, about 1 GB each) for nobody. A daemon thread notices the parent's
+    death (the worker is handed to another parent) within half a second and ends the worker.
+    """
+    import os
+    import threading
+    import time
+
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="handvis-exit-with-parent", daemon=True).start()
+
+
 def _detect_one(video: Path, cache: Path | None, max_frames: int | None) -> ViewDetections:
     import os
 
@@ -244,7 +265,8 @@ def detect_all(videos: list[Path], names: list[str], cache: Path | None, max_fra
     if not todo:
         return out  # type: ignore[return-value]
     ctx = multiprocessing.get_context("spawn")  # fresh interpreters: MediaPipe and torch do not like fork
-    with ProcessPoolExecutor(max_workers=min(int(workers), len(todo)), mp_context=ctx) as pool:
+    with ProcessPoolExecutor(max_workers=min(int(workers), len(todo)), mp_context=ctx,
+                             initializer=_exit_with_parent) as pool:
         futures = {pool.submit(_detect_one, videos[v], cache, max_frames): v for v in todo}
         from concurrent.futures import as_completed
         for fut in tqdm(as_completed(futures), total=len(todo), desc=f"detect {len(todo)} views ({workers} processes)",

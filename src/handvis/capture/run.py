@@ -145,6 +145,13 @@ def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRi
         raise ConfigError("give at least 2 videos", field="videos")
     if offsets is not None and timestamps is not None:
         raise ConfigError("give either --offsets or --timestamps, not both", field="--timestamps")
+    out = Path(out_dir) if out_dir is not None else None
+    cache = out / "cache" if (out is not None and write) else None
+    if write and out is not None:   # what a killed run left (a hidden half overlay, a half cache file)
+        from handvis.io.atomic import remove_stale_temps
+        for folder in (out, out / "cache"):
+            for stale in remove_stale_temps(folder):
+                log(f"removed {stale}, left by an interrupted run")
     headers = read_headers(videos)
     rig_all = calibration if isinstance(calibration, CameraRig) else load_calibration(calibration)
     source = getattr(rig_all[0], "source", None) if isinstance(calibration, CameraRig) else calibration
@@ -159,8 +166,6 @@ def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRi
         if max_frames is not None:
             table = table.first_frames(int(max_frames))
     check_common_frames(headers, offsets, max_frames)
-    out = Path(out_dir) if out_dir is not None else None
-    cache = out / "cache" if (out is not None and write) else None
 
     t0 = time.perf_counter()
     dets = detect_all(videos, [c.name for c in rig], cache, max_frames, pipeline, progress, workers)
