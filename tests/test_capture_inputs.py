@@ -346,3 +346,12 @@ def test_kill_9_of_capture_leaves_no_detection_worker_running(tmp_path):
     for w in alive:   # do not leave them behind even when the test fails
         os.kill(w, signal.SIGKILL)
     assert alive == [], "detection workers outlived their parent"
+
+
+def test_the_same_video_twice_is_refused(tmp_path):
+    from handvis.capture.inputs import read_headers
+
+    video = tmp_path / "cam01.mp4"
+    video.write_bytes(b"not read: refused before opening")
+    with pytest.raises(ConfigError, match="given twice"):
+        read_headers([video, tmp_path / "." / "cam01.mp4"])

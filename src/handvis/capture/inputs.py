@@ -56,9 +56,14 @@ def read_headers(videos: Sequence[str | Path]) -> list[VideoHeader]:
     """Headers of every video (no frame decoded); ConfigError for a missing file."""
     from handvis.inference.video import video_info
 
+    seen: dict[Path, str] = {}
     for video in videos:   # every missing file named before any is opened
         if not Path(video).is_file():
             raise ConfigError("video not found", field=str(video))
+        real = Path(video).resolve()
+        if real in seen:   # one camera's video twice would triangulate a view with itself
+            raise ConfigError(f"given twice (also as {seen[real]}); give one video per camera", field=str(video))
+        seen[real] = str(video)
     out = []
     for video in videos:
         path = Path(video)
