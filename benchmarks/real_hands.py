@@ -15,9 +15,14 @@ flag on the crop, the same for every joint of a hand).  With ``--prior-from DIR`
 folder: ``handvis synth``'s renders or HInt itself) one more row scores every hand with that
 data's per-joint visible rate: which joint it is, and nothing of the image.
 
-1. ``real-hands/hands.jsonl`` (labelled COCO-WholeBody hands): mAP, within-hand ROC-AUC
-   (mean over hands whose labelled joints have both classes; their number is printed),
-   F1 at 0.5, and F1 of calling everything visible.  These hands are few and tiny (11-28 px):
+1. ``real-hands/hands.jsonl`` (labelled COCO-WholeBody hands) or ``--labelled FILE`` (e.g.
+   ``real-hands/readable.jsonl``): mAP, within-hand ROC-AUC (mean over hands whose labelled
+   joints have both classes; their number is printed), pooled ROC-AUC, the AP of the occluded
+   class, F1 at 0.5, F1 of calling everything visible, and the expected calibration error (10
+   bins), with a reliability diagram per row in ``--plots``.  A hand whose record has
+   ``keypoints_from`` is read at the file's ``keypoints`` (the path of ``handvis predict`` and the
+   MediaPipe add-on; readable.jsonl's are predict's, frozen, and its labels judge those points);
+   other hands at the model's own landmarks.  hands.jsonl's hands are few and tiny (11-28 px):
    the figures check a model, they cannot select one.
 
 2. ``pose2sim-demo`` (4 synchronised real cameras, offsets (0, 0, 4, 0), no hand ground
@@ -145,10 +150,24 @@ def joint_prior(root: Path, limit: int = 2000) -> np.ndarray:
 
 # ------------------------------------------------------------------------ real hands
 
-def real_hands_table(labelled: Path, scorers: dict, per_hand: bool = False) -> list[dict]:
+def labelled_keypoints(r: dict) -> np.ndarray | None:
+    """(1, 21, 2) image pixels where the embedded models read a labelled hand's joints: the record's
+    ``keypoints`` when it has ``keypoints_from`` (they are a detector's, frozen, and the labels judge
+    the joints there: predict's and the MediaPipe add-on's path), else None (the model's own
+    landmarks; e.g. COCO-WholeBody's keypoints are the annotators' and the labels are theirs)."""
+    if not r.get("keypoints_from") or r.get("keypoints") is None:
+        return None
+    kp = np.array([[np.nan, np.nan] if q is None else q for q in r["keypoints"]], float)
+    return kp[None] if kp.shape == (21, 2) and np.isfinite(kp).all() else None
+
+
+def real_hands_table(labelled: Path, scorers: dict, per_hand: bool = False, plots: Path | None = None
+                     ) -> list[dict]:
     """labelled: a JSON-lines file, one hand per line: ``image`` (relative to the file), ``box_xyxy``,
-    ``side``, ``visible`` (21 of 1 / 0 / null, or null for a hand without labels).  per_hand: also
-    print the first scorer's figures hand by hand (what a mean over few hands hides)."""
+    ``side``, ``visible`` (21 of 1 / 0 / null, or null for a hand without labels), and optionally
+    ``keypoints`` with ``keypoints_from`` (read there: ``labelled_keypoints``).  per_hand: also
+    print the first scorer's figures hand by hand (what a mean over few hands hides).  plots: a
+    folder for each scorer's reliability diagram (``reliability_<scorer>.png``)."""
     from handvis import metrics as M
 
     root = labelled.parent
@@ -177,17 +196,24 @@ def real_hands_table(labelled: Path, scorers: dict, per_hand: bool = False) -> l
                 raise SystemExit(f"{labelled}: field 'image': cannot read {root / r['image']}")
             img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
             right = r.get("side") != "left"
-            probs.append(score(img, np.array([r["box_xyxy"]]), np.array([right]))[0])
+            probs.append(score(img, np.array([r["box_xyxy"]]), np.array([right]), keypoints=labelled_keypoints(r))[0])
             target.append([0 if v is None else v for v in r["visible"]])
             mask.append([v is not None for v in r["visible"]])
         p, t, m = np.array(probs), np.array(target), np.array(mask)
         if per_hand and not out:  # the first scorer's hands, one row each
             _print_per_hand(rows, p, t, m, name)
         res = M.visibility_metrics(p, t, m)
-        tv = t[m > 0]
-        out.append({"model": name, "hands": len(rows), "mAP": res["mAP"], "within_hand_auc": res["within_hand_auc"],
-                    "hands_both_classes": res["n_within_hand"], "f1@0.5": res["f1"],
-                    "f1_all_visible": 2 * tv.sum() / (len(tv) + tv.sum())})
+        out.append({"model": name, "hands": len(rows), "joints": res["n_labelled"], "occluded": res["n_occluded"],
+                    "mAP": res["mAP"], "within_hand_auc": res["within_hand_auc"],
+                    "hands_both_classes": res["n_within_hand"], "roc_auc": res["roc_auc"],
+                    "ap_occluded": res["ap_occluded"], "f1@0.5": res["f1"], "f1_all_visible": res["f1_all_visible"],
+                    "ece": res["ece"]})
+        if plots is not None:
+            from handvis.evaluation.plots import plot_calibration
+
+            safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+            out[-1]["reliability"] = str(plot_calibration(p, t, m, plots / f"reliability_{safe}.png",
+                                                          title=f"{name}, {labelled.name}"))
     return out
 
 
@@ -602,6 +628,8 @@ def main(argv=None) -> int:
                     help="footage: where the embedded models read each joint: at the detected keypoints that are "
                          "triangulated (the package's default) or at their own landmarks (the figures before)")
     ap.add_argument("--per-hand", action="store_true", help="also print the first model's labelled hands one by one")
+    ap.add_argument("--plots", type=Path, help="folder for the labelled hands' reliability diagrams (default: "
+                                               "<cache>/plots; needs matplotlib)")
     ap.add_argument("--prior-from", type=Path, help="a HInt-layout folder (e.g. `handvis synth` renders): add a row "
                                                     "scoring each joint by its visible rate there")
     args = ap.parse_args(argv)
@@ -622,7 +650,15 @@ def main(argv=None) -> int:
         prior = joint_prior(args.prior_from)
         scorers[f"per-joint prior ({args.prior_from.name})"] = (lambda img, boxes, right, keypoints=None:
                                                                  np.tile(prior, (len(boxes), 1)))
-    _print(real_hands_table(labelled, scorers, args.per_hand), f"real labelled hands ({labelled})")
+    try:
+        import matplotlib  # noqa: F401
+        plots = args.plots or args.cache / "plots"
+    except ImportError:
+        plots = None
+    rows = real_hands_table(labelled, scorers, args.per_hand, plots)
+    _print([{k: v for k, v in r.items() if k != "reliability"} for r in rows], f"real labelled hands ({labelled})")
+    if plots is not None:
+        print(f"reliability diagrams: {plots}")
     if footage is not None:
         rows, info = footage_table(footage, scorers, args.cache, args.score_at)
         _print(rows, f"real {len(footage.videos)}-camera footage ({footage.folder.name}, {footage.frames} frames): "

@@ -98,3 +98,32 @@ def test_models_of_the_same_folder_name_are_told_apart_by_their_parents(tmp_path
     a, b = str(tmp_path / "run2" / "seed0"), str(tmp_path / "run3" / "seed0")
     assert model_labels([a, b, "lite"]) == ["run2/seed0", "run3/seed0", "lite"]
     assert model_labels(["lite", "lite"]) == ["lite", "lite_"]
+
+
+def test_tables_have_calibration_columns_and_the_all_visible_baseline(tmp_path):
+    """ECE and AP of the occluded class are columns of every table; the baseline row scores p = 1
+    (its F1 is 2V / (n + V), its ECE the occluded share); the reliability diagram is written."""
+    t = np.zeros((4, 21), np.float32)
+    t[:, :15] = 1                                                      # 60 visible, 24 occluded
+    m = np.ones_like(t)
+    m[0, :] = 0                                                        # one hand unlabelled
+    probs = np.where(t > 0, 0.75, 0.35)                                # bins 7 and 3, gaps 0.25 / 0.35
+    result = {"a": {"X": SubsetPredictions(probs, t, m, np.array(["h0", "h1", "h2", "h3"]))}}
+    table = metrics_table(result)
+    row = table["per_model"]["a"]["X"]
+    assert row["ece"] == pytest.approx((45 * 0.25 + 18 * 0.35) / 63)
+    assert row["ap_occluded"] == pytest.approx(1.0) and row["n_labelled"] == 63 and row["n_occluded"] == 18
+    base = table["baseline"]["X"]
+    assert base["f1_all_visible"] == pytest.approx(2 * 45 / (63 + 45)) == base["f1"]
+    assert base["ece"] == pytest.approx(18 / 63)
+    write_tables(table, tmp_path)
+    md = (tmp_path / "metrics.md").read_text()
+    assert "Baseline: every labelled joint called visible" in md and "ap_occluded" in md and "| ece |" in md
+    header = (tmp_path / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert {"ece", "ap_occluded", "f1_all_visible"} <= set(header)
+    pytest.importorskip("matplotlib")
+    from handvis.evaluation.evaluate import write_plots
+
+    paths = write_plots(result, table, tmp_path / "plots", num_examples=0)
+    cal = tmp_path / "plots" / "calibration.png"
+    assert cal in paths and cal.stat().st_size > 1000

@@ -50,7 +50,21 @@ def _sk_reference(probs, targets, mask, threshold=0.5):
         "accuracy": float((pred == tv).mean()),
         "roc_auc": sk.roc_auc_score(tv, pv), "pr_auc": sk.average_precision_score(tv, pv),
         "sk_f1": sk.f1_score(tv, pred, zero_division=0),
+        "ap_occluded": sk.average_precision_score(1 - tv, 1 - pv),
+        "f1_all_visible": sk.f1_score(tv, np.ones_like(tv)),
+        "ece": _ece_loop(pv.astype(np.float64), tv.astype(np.float64), 10),
     }
+
+
+def _ece_loop(p, t, n_bins):
+    """ECE the slow way: one bin at a time, [k/n, (k+1)/n), the last bin closed."""
+    total = 0.0
+    for k in range(n_bins):
+        lo, hi = k / n_bins, (k + 1) / n_bins
+        inb = (p >= lo) & ((p < hi) if k < n_bins - 1 else (p <= hi))
+        if inb.any():
+            total += inb.sum() / p.size * abs(p[inb].mean() - t[inb].mean())
+    return total
 
 
 @pytest.mark.parametrize("seed,levels", [(0, None), (1, 10), (2, 4), (3, 1)])
@@ -156,6 +170,43 @@ def test_expected_calibration_error():
     assert ece == pytest.approx(2 / 3 * abs(0.3 - 0.5) + 1 / 3 * abs(0.9 - 1.0))
     bins = M.calibration_bins(np.array([[1.0], [0.0]]), np.array([[1], [0]]), n_bins=15)
     assert bins["count"][0] == 1 and bins["count"][-1] == 1 and bins["count"].sum() == 2
+
+
+def test_ece_ten_bins_constructed_case():
+    """The default is 10 equal-width bins. Hand-built: 100 joints at 0.15 of which 5 visible (bin 1,
+    gap 0.10), 300 at 0.85 of which 240 visible (bin 8, gap 0.05), 100 at 0.55, all visible (bin 5,
+    gap 0.45); masked joints, whatever their label, count nowhere.
+    ECE = (100 * 0.10 + 300 * 0.05 + 100 * 0.45) / 500 = 0.14."""
+    p = np.r_[np.full(100, 0.15), np.full(300, 0.85), np.full(100, 0.55), np.full(50, 0.05)]
+    t = np.r_[np.arange(100) < 5, np.arange(300) < 240, np.ones(100), np.ones(50)].astype(float)
+    mask = np.r_[np.ones(500), np.zeros(50)]
+    assert M.CALIBRATION_BINS == 10
+    assert M.expected_calibration_error(p[:, None], t[:, None], mask[:, None]) == pytest.approx(0.14)
+    bins = M.calibration_bins(p[:, None], t[:, None], mask[:, None])
+    assert bins["count"].tolist() == [0, 100, 0, 0, 0, 100, 0, 0, 300, 0]
+    np.testing.assert_allclose(bins["frequency"][[1, 5, 8]], [0.05, 1.0, 0.8])
+    got = M.visibility_metrics(p[:, None], t[:, None], mask[:, None])
+    assert got["ece"] == pytest.approx(0.14)
+    assert got["n_labelled"] == 500 and got["n_occluded"] == 95 + 60
+    # a model that knows every label exactly is perfectly calibrated; one at the base rate too
+    assert M.expected_calibration_error(t[:500, None], t[:500, None]) == 0.0
+    rate = t[:500].mean()
+    assert M.expected_calibration_error(np.full((500, 1), rate), t[:500, None]) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_occluded_ap_and_all_visible_baseline():
+    """AP of the occluded class ranks by 1 - p; the all-visible F1 is 2V / (n + V)."""
+    p = np.array([[0.9, 0.8, 0.3, 0.6, 0.1]])
+    t = np.array([[1, 1, 0, 1, 0]])
+    got = M.visibility_metrics(p, t)
+    # occluded ranked by 1 - p: joints 4 (0.9), 2 (0.7) first: both occluded -> AP 1
+    assert got["ap_occluded"] == pytest.approx(1.0)
+    swapped = M.visibility_metrics(np.array([[0.9, 0.8, 0.3, 0.1, 0.6]]), t)
+    # now 1 - p ranks joint 3 (visible) first, then joint 2 and joint 4: AP = (1/2 + 2/3) / 2
+    assert swapped["ap_occluded"] == pytest.approx((1 / 2 + 2 / 3) / 2)
+    assert got["f1_all_visible"] == pytest.approx(2 * 3 / (5 + 3))
+    assert M.f1_all_visible(t, np.array([[1, 1, 0, 1, 0]])) == pytest.approx(1.0)
+    assert math.isnan(M.visibility_metrics(p, np.ones_like(t))["ap_occluded"])
 
 
 def test_aggregate_seeds():

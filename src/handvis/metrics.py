@@ -14,6 +14,16 @@ The definitions follow the published Hand Visibility Detector evaluation
   hands that have both classes (NaN if none). mAP and the pooled ROC-AUC mostly
   reward telling hands apart (a hard hand scores lower everywhere); this one asks
   whether the model knows *which* joints of a hand are hidden.
+- ap_occluded: the average precision of the *occluded* class over the flattened valid
+  pairs (score ``1 - prob``, positive = occluded). Where most joints are visible (real
+  photos) the visible class's AP is near 1 whatever the model does; this one is not.
+- ece: expected calibration error, ``sum_b (n_b / n) |mean prob_b - fraction visible_b|``
+  over ``CALIBRATION_BINS`` (10) equal-width bins of the predicted visible probability,
+  over the valid pairs. Ranking metrics cannot see a model that is right about the order
+  and wrong about the probabilities (a threshold of 0.5 then calls the wrong joints).
+- f1_all_visible: the F1 of calling every valid joint visible, ``2 V / (n + V)`` with V
+  the visible count: the baseline a model's ``f1`` has to beat (it is high where few
+  joints are hidden).
 
 Average precision and ROC-AUC are computed exactly as scikit-learn's
 ``average_precision_score`` (step-wise sum ``sum_k (R_k - R_{k-1}) P_k`` over
@@ -32,7 +42,9 @@ from handvis.errors import ShapeError
 from handvis.joints import VISIBLE_THRESHOLD
 
 DEFAULT_THRESHOLDS = np.arange(0.1, 0.91, 0.05)
-METRIC_KEYS = ("mAP", "f1", "precision", "recall", "accuracy", "roc_auc", "pr_auc", "within_hand_auc")
+CALIBRATION_BINS = 10
+METRIC_KEYS = ("mAP", "f1", "precision", "recall", "accuracy", "roc_auc", "pr_auc", "within_hand_auc",
+               "ap_occluded", "ece", "f1_all_visible")
 
 
 # ---------------------------------------------------------------- binary curves
@@ -192,8 +204,9 @@ def visibility_metrics(probs, targets, mask=None, threshold: float = VISIBLE_THR
         threshold: binarisation threshold for accuracy / precision / recall / f1.
     Returns:
         dict with floats ``mAP, f1, precision, recall, accuracy, roc_auc, pr_auc,
-        within_hand_auc``, ``n_within_hand`` (hands with both classes), ``per_joint_ap`` (J,)
-        and ``n`` (the number of samples N).
+        within_hand_auc, ap_occluded, ece, f1_all_visible`` (module doc), ``n_within_hand``
+        (hands with both classes), ``per_joint_ap`` (J,), ``n`` (the number of samples N)
+        and ``n_labelled`` / ``n_occluded`` (valid pairs, and the occluded ones among them).
     """
     p, t, valid = _prepare(probs, targets, mask)
     pv, tv = p[valid], t[valid]
@@ -209,10 +222,23 @@ def visibility_metrics(probs, targets, mask=None, threshold: float = VISIBLE_THR
         "roc_auc": roc_auc(pv, tv) if two_classes else float("nan"),
         "pr_auc": average_precision(pv, tv) if two_classes else float("nan"),
         "within_hand_auc": within,
+        "ap_occluded": average_precision(1.0 - pv, ~tv) if two_classes else float("nan"),
+        "ece": expected_calibration_error(pv, tv),
+        "f1_all_visible": f1_all_visible(tv),
         "n_within_hand": n_within,
         "per_joint_ap": ap,
         "n": int(p.shape[0]),
+        "n_labelled": int(tv.size),
+        "n_occluded": int((~tv).sum()),
     }
+
+
+def f1_all_visible(targets, mask=None) -> float:
+    """F1 of calling every valid joint visible: 2 V / (n + V) (V visible of n); NaN without joints."""
+    t = np.asarray(targets, dtype=np.float64).reshape(-1) > 0.5
+    if mask is not None:
+        t = t[np.asarray(mask, dtype=np.float64).reshape(-1) > 0.5]
+    return float(2 * t.sum() / (t.size + t.sum())) if t.size else float("nan")
 
 
 def threshold_sweep(probs, targets, mask=None, thresholds=DEFAULT_THRESHOLDS) -> dict[str, np.ndarray]:
@@ -226,7 +252,7 @@ def threshold_sweep(probs, targets, mask=None, thresholds=DEFAULT_THRESHOLDS) ->
     return {"threshold": thr, **out}
 
 
-def calibration_bins(probs, targets, mask=None, n_bins: int = 15) -> dict[str, np.ndarray]:
+def calibration_bins(probs, targets, mask=None, n_bins: int = CALIBRATION_BINS) -> dict[str, np.ndarray]:
     """Reliability-diagram data: equal-width probability bins on [0, 1].
 
     Returns ``edges`` (n_bins+1,), and per bin (n_bins,) ``confidence`` (mean prob),
@@ -246,7 +272,7 @@ def calibration_bins(probs, targets, mask=None, n_bins: int = 15) -> dict[str, n
             "count": count.astype(np.int64)}
 
 
-def expected_calibration_error(probs, targets, mask=None, n_bins: int = 15) -> float:
+def expected_calibration_error(probs, targets, mask=None, n_bins: int = CALIBRATION_BINS) -> float:
     """ECE = sum_b (n_b / n) |mean prob_b - fraction visible_b| over equal-width bins; NaN if empty."""
     bins = calibration_bins(probs, targets, mask, n_bins)
     n = bins["count"].sum()

@@ -6,7 +6,10 @@ metric can be recomputed independently; then metrics per subset and overall
 ("overall" concatenates the subsets, as the paper does), per joint, and the
 F1-versus-threshold sweep are written as CSV, JSON and Markdown, aggregated
 over models as mean +- std, plus PR/ROC curves, the threshold figure,
-per-joint AP bars, a calibration diagram and example crops.  On rendered data
+per-joint AP bars, a reliability diagram (fraction visible against the mean predicted
+probability in 10 bins, with each bin's count; its expected calibration error is a column of
+the tables, next to the AP of the occluded class) and example crops; a baseline row gives the
+figures of calling every joint visible.  On rendered data
 (``handvis synth`` writes each joint's finer label: visible / self_occluded /
 object_occluded / outside) the tables also say how often each kind of joint is
 called visible, because one mAP hides whether the misses are hands hidden behind
@@ -172,6 +175,7 @@ def metrics_table(result: dict[str, dict[str, SubsetPredictions]], *, threshold:
             m = visibility_metrics(p.probs, p.target, p.mask, threshold=threshold)
             row = {k: float(m[k]) for k in METRIC_KEYS}
             row["n_samples"] = int(len(p.ids))
+            row["n_labelled"], row["n_occluded"] = m["n_labelled"], m["n_occluded"]
             row["per_joint_ap"] = [float(x) for x in m["per_joint_ap"]]
             if p.presence is not None:
                 pm = visibility_metrics(p.presence, p.presence_target, p.mask, threshold=threshold)
@@ -189,8 +193,15 @@ def metrics_table(result: dict[str, dict[str, SubsetPredictions]], *, threshold:
         agg = aggregate_seeds([{k: per_model[m][subset][k] for k in METRIC_KEYS} for m in per_model])
         aggregate[subset] = {k: {"mean": float(v[0]), "std": float(v[1])} for k, v in agg.items()}
         aggregate[subset]["n_samples"] = per_model[next(iter(per_model))][subset]["n_samples"]
+    # The baseline row: every labelled joint called visible (p = 1), the F1 a model has to beat.
+    first = result[next(iter(result))]
+    baseline = {}
+    for subset, p in list(first.items()) + [("overall", _concat(list(first.values())))]:
+        m = visibility_metrics(np.ones_like(p.probs), p.target, p.mask, threshold=threshold)
+        baseline[subset] = {k: float(m[k]) for k in METRIC_KEYS}
+        baseline[subset]["n_samples"] = int(len(p.ids))
     return {"threshold": threshold, "models": list(per_model), "per_model": per_model, "aggregate": aggregate,
-            "threshold_sweep": sweeps}
+            "baseline": baseline, "threshold_sweep": sweeps}
 
 
 def _fmt(mean: float, std: float, with_std: bool = True) -> str:
@@ -225,6 +236,13 @@ def write_tables(table: dict[str, Any], out: Path, name: str = "metrics") -> lis
             for subset, row in rows.items():
                 lines.append(f"| {model} | {subset} | {row['n_samples']} | "
                              + " | ".join(_fmt(row[k], 0.0, False) for k in METRIC_KEYS) + " |")
+    if table.get("baseline"):
+        lines += ["", "Baseline: every labelled joint called visible (its F1 is what a model's F1 has to beat; "
+                      "its ECE is the share of occluded joints).", "",
+                  "| subset | n | " + " | ".join(METRIC_KEYS) + " |", "|---" * (len(METRIC_KEYS) + 2) + "|"]
+        for subset, row in table["baseline"].items():
+            lines.append(f"| {subset} | {row['n_samples']} | "
+                         + " | ".join(_fmt(row[k], 0.0, False) for k in METRIC_KEYS) + " |")
     lines += _called_visible_lines(table)
     write_text(out / f"{name}.md", "\n".join(lines) + "\n")
     return [out / f"{name}.{ext}" for ext in ("json", "csv", "md")]
@@ -282,7 +300,8 @@ def write_plots(result: dict[str, dict[str, SubsetPredictions]], table: dict[str
                                          for m, sw in table["threshold_sweep"].items()}, out / "f1_vs_threshold.png"),
              plots.plot_per_joint_ap(np.array([table["per_model"][m]["overall"]["per_joint_ap"]
                                                for m in table["models"]]), out / "per_joint_ap.png"),
-             plots.plot_calibration(allp.probs, allp.target, allp.mask, out / "calibration.png")]
+             plots.plot_calibration(allp.probs, allp.target, allp.mask, out / "calibration.png",
+                                    title=f"Reliability, {first}, overall")]
     if datasets and num_examples:
         crops, gts, prs = [], [], []
         per = max(num_examples // max(len(datasets), 1), 1)

@@ -134,22 +134,31 @@ def plot_per_joint_ap(per_joint_ap, path: str | Path, labels: Sequence[str] | No
     return _save(fig, path)
 
 
-def plot_calibration(probs, targets, mask, path: str | Path, n_bins: int = 15,
+def plot_calibration(probs, targets, mask, path: str | Path, n_bins: int = M.CALIBRATION_BINS,
                      title: str = "Reliability diagram") -> Path:
-    """Fraction visible against mean predicted probability per bin, with the ECE in the title."""
+    """Reliability diagram: the fraction visible against the mean predicted probability per
+    equal-width bin (bars over the bins, dots at the bins' mean prediction), each bin's count of
+    joints written above it and drawn as a histogram below, the ECE in the title."""
     bins = M.calibration_bins(probs, targets, mask, n_bins)
     ece = M.expected_calibration_error(probs, targets, mask, n_bins)
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=FIGSIZE)
+    fig, (ax, hist) = plt.subplots(2, 1, figsize=(FIGSIZE[0], FIGSIZE[1] * 1.3), sharex=True,
+                                   gridspec_kw={"height_ratios": [3, 1]})
     edges = bins["edges"]
     used = bins["count"] > 0
     ax.bar(edges[:-1][used], bins["frequency"][used], width=np.diff(edges)[used], align="edge",
            edgecolor="k", alpha=0.7, label="fraction visible")
     ax.plot([0, 1], [0, 1], color="0.5", ls="--", label="perfect calibration")
-    ax.plot(bins["confidence"][used], bins["frequency"][used], "o-", color="C1", ms=3, label="bin means")
-    ax.set(xlabel="predicted probability", ylabel="fraction visible", xlim=(0, 1), ylim=(0, 1),
-           title=f"{title} (ECE {ece:.3f})")
+    ax.plot(bins["confidence"][used], bins["frequency"][used], "o-", color="C1", ms=3,
+            label="at the bin's mean prediction")
+    for lo, width, freq, n in zip(edges[:-1][used], np.diff(edges)[used], bins["frequency"][used],
+                                  bins["count"][used]):
+        ax.text(lo + width / 2, min(freq + 0.02, 0.97), str(int(n)), ha="center", va="bottom", fontsize=7)
+    ax.set(ylabel="fraction visible", xlim=(0, 1), ylim=(0, 1.05),
+           title=f"{title} (ECE {ece:.3f}, {int(bins['count'].sum())} joints)")
     ax.legend(loc="upper left", fontsize=8)
+    hist.bar(edges[:-1], bins["count"], width=np.diff(edges), align="edge", edgecolor="k", color="0.6")
+    hist.set(xlabel="predicted visible probability", ylabel="joints")
     return _save(fig, path)
 
 
