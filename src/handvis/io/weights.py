@@ -323,6 +323,9 @@ def save_pretrained(net: nn.Module, folder: str | Path, *, include_backbone: boo
                  "normalize": _normalisation(net.backbone), "channels": "RGB", "dtype": "uint8"},
         "provenance": provenance or getattr(net, "provenance", None) or {},
     }
+    calibration = getattr(net, "calibration", None)
+    if calibration is not None:  # models/visibility_calibration.py (io sits below models: no import here)
+        config["visibility_calibration"] = calibration.to_dict()
     if folder.exists() and not folder.is_dir():
         raise CheckpointError("exists and is not a folder; a model is saved as a folder", path=folder)
     folder.parent.mkdir(parents=True, exist_ok=True)

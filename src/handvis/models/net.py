@@ -23,6 +23,7 @@ from handvis.errors import ShapeError
 from handvis.models.backbones import BACKBONES, build_backbone, canonical_name
 from handvis.models.config import ModelConfig
 from handvis.models.heads import build_head
+from handvis.models.visibility_calibration import VisibilityCalibration
 
 log = logging.getLogger("handvis.models")
 
@@ -51,6 +52,9 @@ class VisibilityNet(nn.Module):
         # Name + sha256 of the backbone weights, recorded when they were loaded from a file.
         self.backbone_weights: dict | None = getattr(backbone, "weights_ref", None)
         self.provenance: dict = {}
+        # An affine map of the visible logits that comes with the model (models/visibility_calibration.py):
+        # the embedded `lite` is trained on renders and calibrated for real photos by it. None: the head's own.
+        self.calibration: VisibilityCalibration | None = None
         if config.freeze_backbone:
             for p in self.backbone.parameters():
                 p.requires_grad_(False)
@@ -95,11 +99,17 @@ class VisibilityNet(nn.Module):
         return self.backbone(crops)
 
     def head_outputs(self, features: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Feature map (B, C, h, w) -> {"visible": (B, 21)[, "presence": (B, 21)]}; dropout in train mode."""
+        """Feature map (B, C, h, w) -> {"visible": (B, 21)[, "presence": (B, 21)]}; dropout in train mode.
+
+        The model's ``calibration`` (if any) maps the visible logits: every path to a probability
+        (predict, the pipeline, the MediaPipe add-on, evaluate, export) runs through here."""
         if features.ndim != 4 or features.shape[1] != self.feat_dim:
             raise ShapeError(f"the head needs features (B, {self.feat_dim}, h, w), got {tuple(features.shape)}")
         features = features.to(dtype=next(self.head.parameters()).dtype)
-        return self.head.forward_outputs(self.dropout(features))
+        out = self.head.forward_outputs(self.dropout(features))
+        if self.calibration is not None:
+            out = {**out, "visible": self.calibration.apply(out["visible"])}
+        return out
 
     def head_logits(self, features: torch.Tensor) -> torch.Tensor:
         """Feature map -> visibility logits (B, 21); for training on cached features."""
@@ -418,6 +428,7 @@ def load_folder(folder: Path, *, backbone: str | Path | None = None, trust_check
                                   path=folder / W.CONFIG_FILE, field="backbone_weights")
     W.load_strict(net.head, head_state, path=folder / W.WEIGHTS_FILE, what=f"the '{mcfg.head}' head")
     net.provenance = dict(config.get("provenance") or {})
+    net.calibration = VisibilityCalibration.from_config(config, folder / W.CONFIG_FILE)
     return net
 
 
