@@ -250,7 +250,28 @@ def flipped_geometry(tokens: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
     return out
 
 
-def checks(net, sets: dict, prior: float) -> None:
+def other_side_logits(net, readable: Path) -> np.ndarray:
+    """(N, 21) the head's logits for the readable hands cropped as the other side (mirrored the
+    other way), at the file's keypoints: the crop-level answer to "is the side wrong?"."""
+    import torch
+
+    from handvis import crop as C
+
+    out = []
+    for line in readable.read_text().splitlines():
+        if not line.strip():
+            continue
+        r = json.loads(line)
+        img = cv2.cvtColor(cv2.imread(str(readable.parent / r["image"])), cv2.COLOR_BGR2RGB)
+        crops, (win,) = C.crop_hands(img, np.array([r["box_xyxy"]], float), np.array([r.get("side") == "left"]))
+        kp = torch.as_tensor(C.image_to_crop(np.asarray(r["keypoints"], float), win)[None], dtype=torch.float32)
+        with torch.no_grad():
+            feats, _ = net.backbone.features_and_landmarks(C.to_tensor(crops), landmarks=kp)
+        out.append(head_logits(net, feats[..., 0].numpy())[0])
+    return np.stack(out)
+
+
+def checks(net, sets: dict, prior: float, readable_file: Path | None = None) -> None:
     """What a post-hoc calibration can and cannot do, printed: label-free priors of the real crops,
     the one-bias calibration and a bias plus the ray cast's vote (both leave-one-hand-out on the
     readable hands), and scoring the geometry of the other side where the hand looks flipped."""
@@ -294,6 +315,22 @@ def checks(net, sets: dict, prior: float) -> None:
     line("as trained", rn["logits"].mean(1), rn)
     line(f"+ {w:.2f} x the ray cast's vote", rn["logits"].mean(1) + w * geometry_logit(rn["tokens"]), rn)
 
+    print("\nhamer_test5's knuckles (MCP 5, 9; visible): the head's logit, and its change when one group of the "
+          "hand's tokens is replaced by the renders' mean for that joint (groups that move it by 0.5 or more):")
+    mu = rn["tokens"].astype(np.float32).mean(0)
+    for i in [k for k, name in enumerate(rd["id"]) if str(name).startswith("hamer_test5")]:
+        q = rd["tokens"][i:i + 1].astype(np.float32)
+        base = head_logits(net, q)[0]
+        hand = q[0, 355, 0]
+        print(f"  {rd['id'][i]}: logits MCP5 {base[5]:+.1f}, MCP9 {base[9]:+.1f}; handedness {hand:.2f}, palm facing "
+              f"{q[0, 349, 0]:+.2f} (> 0: the back towards the camera)")
+        for name, sl in token_groups().items():
+            moved = q.copy()
+            moved[:, sl] = mu[None, sl]
+            d = head_logits(net, moved)[0] - base
+            if name != "joint identity" and max(abs(d[5]), abs(d[9])) >= 0.5:
+                print(f"    {name:>34}: MCP5 {d[5]:+.1f}, MCP9 {d[9]:+.1f}")
+
     print("\nthe geometry of the other side, where MediaPipe's handedness on the (mirrored) crop says 'left':")
     for name, d in (("readable", rd), ("renders", rn)):
         hand = d["tokens"][:, 355, 0].astype(np.float64)
@@ -302,6 +339,9 @@ def checks(net, sets: dict, prior: float) -> None:
         print(f"  {name}: {int((hand < 0.5).sum())} of {len(hand)} hands look flipped")
         line("as is", own, d)
         line("other side's geometry where they look flipped", np.where((hand < 0.5)[:, None], flipped, own), d)
+        if name == "readable" and readable_file is not None and readable_file.is_file():
+            other = other_side_logits(net, readable_file)
+            line("cropped as the other side where they look flipped", np.where((hand < 0.5)[:, None], other, own), d)
 
 
 def main(argv=None) -> int:
@@ -347,7 +387,8 @@ def main(argv=None) -> int:
         print(f"{name:>36}  {zmax:11.2f}  {zmean:12.2f}  " + "  ".join(f"{v:+12.2f}" for v in moved))
     if args.checks and "readable" in sets:
         rn = sets["renders"]
-        checks(net, sets, float(rn["target"][rn["mask"] > 0.5].mean()))
+        checks(net, sets, float(rn["target"][rn["mask"] > 0.5].mean()),
+               args.shared / "real-hands" / "readable.jsonl")
     print(f"\n{time.time() - t0:.0f} s, torch threads {args.threads}, load {os.getloadavg()[0]:.1f}, "
           f"cpu {torch.backends.cpu.get_cpu_capability()}")
     return 0
