@@ -97,20 +97,59 @@ def rendered(tmp_path_factory):
     return img, np.array([[c - s, c - s, c + s, c + s]])
 
 
+def _raw_and_vote(raw, img, box, kp):
+    """The head's own logits and the ray cast's vote of one hand read at keypoints kp (1, 21, 2) image px."""
+    from handvis import crop as C
+
+    crops, (win,) = C.crop_hands(img, box, np.array([True]))
+    at = torch.as_tensor(C.image_to_crop(kp[0], win)[None], dtype=torch.float32)
+    with torch.no_grad():
+        feats, _ = raw.backbone.features_and_landmarks(C.to_tensor(crops), landmarks=at)
+        return raw.head_outputs(feats)["visible"][0].double().numpy(), raw.backbone.geometry_vote(feats)[0].double().numpy()
+
+
 def test_lite_ships_its_calibration_and_predict_applies_it(lite_pair, rendered):
+    """lite's calibration is one bias: every logit moves by it, at its own landmarks and at given
+    keypoints alike (the same points read either way give the same answer)."""
     cal, raw = lite_pair
-    assert cal.calibration is not None and cal.calibration.bias > 0      # real photos: fewer hidden joints
+    c = cal.calibration
+    assert c is not None and c.bias > 0 and c.scale == 1.0 and c.geometry_weight == 0.0 == c.geometry_bias
     img, box = rendered
     kp = np.linspace(box[0, :2] + 20, box[0, 2:] - 20, 21)[None]
-    for keypoints in (None, kp):                                          # own landmarks, a detector's points
+    for keypoints in (None, kp):
         p_cal = cal.predict(img, box, [True], keypoints=keypoints).astype(np.float64)
         p_raw = raw.predict(img, box, [True], keypoints=keypoints).astype(np.float64)
         ok = (p_raw > 1e-4) & (p_raw < 1 - 1e-4) & (p_cal < 1 - 1e-4)
         assert ok.sum() > 5
-        np.testing.assert_allclose(logit(p_cal[ok]) - logit(p_raw[ok]), cal.calibration.bias, atol=2e-3)
+        np.testing.assert_allclose(logit(p_cal[ok]) - logit(p_raw[ok]), c.bias, atol=2e-3)
+
+
+def test_the_keypoint_term_applies_to_hands_read_at_given_keypoints_only(rendered):
+    """A calibration with the ray cast's vote (tools/fit_visibility_calibration.py --geometry): at given
+    keypoints the logit gets bias + weight * vote + second bias; at the network's own landmarks, and for
+    a hand whose keypoints have a NaN, the bias alone."""
+    net = handvis.load_model("lite")
+    net.calibration = None
+    img, box = rendered
+    kp = np.linspace(box[0, :2] + 20, box[0, 2:] - 20, 21)[None]
+    z, vote = _raw_and_vote(net, img, box, kp)
+    own = net.predict(img, box, [True]).astype(np.float64)
+    c = VisibilityCalibration(bias=1.5, geometry_weight=0.2, geometry_bias=-0.8)
+    net.calibration = c
+    assert np.ptp(vote) > 1                                                # the vote differs between joints
+    want = 1 / (1 + np.exp(-(z + c.bias + c.geometry_weight * vote + c.geometry_bias)))
+    np.testing.assert_allclose(net.predict(img, box, [True], keypoints=kp)[0], want, atol=1e-5)
+    shifted = 1 / (1 + np.exp(-(logit(np.clip(own, 1e-7, 1 - 1e-7)) + c.bias)))
+    np.testing.assert_allclose(net.predict(img, box, [True]), shifted, atol=1e-4)
+    nan_kp = kp.copy()
+    nan_kp[0, 3] = np.nan
+    np.testing.assert_allclose(net.predict(img, box, [True], keypoints=nan_kp), net.predict(img, box, [True]),
+                               atol=1e-6)
 
 
 def test_the_pipeline_and_its_visible_flags_use_the_calibrated_probabilities(lite_pair, rendered):
+    from handvis.detectors.base import Detection
+
     cal, raw = lite_pair
     img, box = rendered
     hand = HandVisibilityPipeline(model=cal).predict_boxes(img, box, [True])[0]
@@ -119,3 +158,24 @@ def test_the_pipeline_and_its_visible_flags_use_the_calibrated_probabilities(lit
     assert (hand.visibility > raw_hand.visibility).all()
     assert hand.to_dict()["visible"] == [bool(v >= 0.5) for v in hand.visibility]
     assert hand.visible().sum() > raw_hand.visible().sum()        # some joints cross 0.5 on the way up
+    # A detector's keypoints: the pipeline reads the joints there, with the keypoint term.
+    kp = np.linspace(box[0, :2] + 20, box[0, 2:] - 20, 21)
+    det = Detection(box[0].copy(), True, 1.0, kp)
+    at = HandVisibilityPipeline(model=cal).predict_detections([img], [[det]])[0][0]
+    np.testing.assert_allclose(at.visibility, cal.predict(img, box, [True], keypoints=kp[None])[0], atol=1e-6)
+    assert np.abs(at.visibility - hand.visibility).max() > 0.01
+
+
+def test_geometry_vote_reads_the_margins_and_applies_where_keypoints_were_given():
+    from handvis.models.joint_tokens import TAP_CHANNELS, geometry_vote, token_channels
+
+    tokens = torch.zeros(2, token_channels(), 21, 1)
+    tokens[:, TAP_CHANNELS] = -1.0                 # capsule margin: nothing covers the joint
+    tokens[:, TAP_CHANNELS + 2] = -3.0             # palm margin
+    tokens[0, TAP_CHANNELS, 4] = 0.25              # joint 4 of hand 0 lies 0.25 hand scales behind a finger
+    vote = geometry_vote(tokens)
+    assert vote[0, 4] == pytest.approx(-2.0) and vote[0, 0] == pytest.approx(8.0) and vote[1, 4] == pytest.approx(8.0)
+    cal = VisibilityCalibration(bias=1.0, geometry_weight=0.5, geometry_bias=-2.0)
+    out = cal.at_keypoints(torch.zeros(2, 21), vote, torch.tensor([True, False]))
+    assert out[0, 4] == pytest.approx(-3.0) and out[0, 0] == pytest.approx(2.0) and (out[1] == 0).all()
+    assert VisibilityCalibration.from_config({CONFIG_KEY: cal.to_dict()}) == cal

@@ -84,6 +84,16 @@ def joint_tokens(img: torch.Tensor, heads: dict[str, torch.Tensor], maps: dict[s
     return torch.cat(parts, 1)                                         # (B, C, 21, 1)
 
 
+def geometry_vote(tokens: torch.Tensor, local: bool = True) -> torch.Tensor:
+    """The ray cast's own vote for each joint, read from its tokens (B, C, 21, 1) -> (B, 21): the
+    logit of 1 - ``occlusion_geometry.hidden_score``, -8 x the larger of the capsule and palm
+    margins (the margins as the tokens hold them, clipped to [-3, 3]; the vote clipped to [-8, 8]).
+    The visibility calibration adds it, weighted, where the joints are read at given keypoints."""
+    c = TAP_CHANNELS if local else 0
+    caps, palm = tokens[:, c, :, 0].float(), tokens[:, c + 2, :, 0].float()
+    return (-8.0 * torch.maximum(caps, palm)).clamp(-8.0, 8.0)
+
+
 def jitter_landmarks(points: torch.Tensor, ids: list[str], *, xy: float, z: float, seed: int = 0) -> torch.Tensor:
     """True joints plus the error of a landmark network: (B, 21, 3) -> (B, 21, 3).
 
@@ -137,4 +147,4 @@ def border_padding(img: torch.Tensor, uv: torch.Tensor, radius: int = 7) -> torc
     return torch.where((uv.abs() > 1).any(-1), torch.ones_like(out), out)
 
 
-__all__ = ["joint_tokens", "border_padding", "jitter_landmarks", "token_channels", "TAPS"]
+__all__ = ["joint_tokens", "border_padding", "geometry_vote", "jitter_landmarks", "token_channels", "TAPS"]

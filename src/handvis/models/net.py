@@ -132,7 +132,8 @@ class VisibilityNet(nn.Module):
 
         The embedded models score each joint where their landmark network put it, or, given
         ``keypoints`` (B, 21, 2) in crop pixels (a detector's; rows with a NaN are ignored), where
-        those put it, so the visibility belongs to the points a user draws or triangulates.
+        those put it, so the visibility belongs to the points a user draws or triangulates. Rows read
+        at given keypoints also get the calibration's keypoint term (models/visibility_calibration.py).
         """
         landmark_pass = getattr(self.backbone, "features_and_crop_landmarks", None)
         if landmark_pass is None:
@@ -141,13 +142,19 @@ class VisibilityNet(nn.Module):
         if keypoints is not None and tuple(keypoints.shape) != (crops.shape[0], 21, 2):
             raise ShapeError(f"keypoints must be (B, 21, 2) in crop pixels for {crops.shape[0]} crops, got "
                              f"{tuple(keypoints.shape)}")
+        given = None
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.config.freeze_backbone):
             crops = crops.to(device=self.device)
             if keypoints is not None and self.reads_keypoints:
                 feats, landmarks = landmark_pass(crops, landmarks=keypoints)
+                given = torch.isfinite(keypoints).all(-1).all(-1)   # rows read there (others: own landmarks)
             else:
                 feats, landmarks = landmark_pass(crops)
-        return self.head_outputs(feats), landmarks
+        out = self.head_outputs(feats)
+        vote = getattr(self.backbone, "geometry_vote", None)
+        if given is not None and self.calibration is not None and vote is not None:
+            out = {**out, "visible": self.calibration.at_keypoints(out["visible"], vote(feats), given)}
+        return out, landmarks
 
     def forward(self, crops: torch.Tensor) -> torch.Tensor:
         """Crops (B, 3, 256, 256) RGB in 0..255 (uint8 or float) -> visibility logits (B, 21)."""

@@ -1,22 +1,29 @@
-"""Visibility calibration: an affine map of a model's visible logits, stored with the model.
+"""Visibility calibration: a map of a model's visible logits, stored with the model.
 
 A head trained only on renders gives probabilities calibrated on renders, whose joints are 43 %
 hidden (random poses and views); in photos of hands far fewer are (15 % of the labelled joints of
 ``real-hands/readable.jsonl``).  Where the evidence in a crop is weak the head falls back on the
 renders' prior, so on real photos it is too pessimistic (docs/calibration.md).  The correction for a
 change of prior alone is a constant added to every logit (Bayes' rule: the log-odds of the new
-prior minus those of the old); ``VisibilityCalibration`` holds that constant, and optionally a scale
-(a temperature), for the ``visible`` output only (presence is not touched).
+prior minus those of the old); ``VisibilityCalibration.bias`` is that constant (with an optional
+``scale``, a temperature), for the ``visible`` output only (presence is not touched).
+
+For hands whose joints are read at given keypoints (a detector's, predict's default path) a joint-token
+model also gets ``geometry_weight`` x the ray cast's own vote (``joint_tokens.geometry_vote``) plus
+``geometry_bias``: on renders MediaPipe's depth is poor, so the head learned to give the geometry
+little weight; on real hands read at a detector's keypoints it is worth more (measured with
+leave-one-hand-out figures in docs/calibration.md), while on renders read at the network's own
+landmarks adding it costs ranking.  Unlike the bias this term changes the ranking of joints.
 
 It is part of the model: ``config.json`` of a model folder holds it (``visibility_calibration``),
-``load_folder`` attaches it to the net, and ``VisibilityNet.head_outputs`` applies it, so predict,
-the JSON ``visible`` flags, overlays, video, the MediaPipe add-on, the web demo, capture, evaluate
-and exported files all see the calibrated probabilities.  ``net.calibration = None`` gives the head's
-own (render-calibrated) logits.  A monotone map changes no ranking: mAP, ROC-AUC and within-hand
-ROC-AUC stay as they are; F1 at 0.5 and the expected calibration error move.
+``load_folder`` attaches it to the net, ``VisibilityNet.head_outputs`` applies the bias and
+``VisibilityNet.outputs_and_landmarks`` the keypoint term, so predict, the JSON ``visible`` flags,
+overlays, video, the MediaPipe add-on, the web demo, capture, evaluate and exported files all see the
+calibrated probabilities.  ``net.calibration = None`` gives the head's own (render-calibrated) logits.
 
 ``fit_bias`` fits the constant by maximum likelihood; ``cross_validated`` gives leave-one-group-out
-logits (one group = one hand), the figures to report when the constant is fitted on labelled hands.
+logits (one group = one hand), the figures to report when the constant is fitted on labelled hands
+(``tools/fit_visibility_calibration.py`` fits and cross-validates all the numbers).
 """
 from __future__ import annotations
 
@@ -34,14 +41,24 @@ CONFIG_KEY = "visibility_calibration"
 
 @dataclass(frozen=True)
 class VisibilityCalibration:
-    """``logit' = scale * logit + bias`` on the visible output; ``fitted`` records how it was fitted."""
+    """``logit' = scale * logit + bias`` on the visible output of every hand; for a hand whose joints
+    are read at given keypoints (a detector's: predict's default path) by a joint-token model, plus
+    ``geometry_weight * vote + geometry_bias``, with vote the ray cast's own (joint_tokens.geometry_vote).
+
+    Why the second term, and only there: the head was trained on renders, where MediaPipe's depth is
+    poor and the geometry built on it says little, so it learned to lean on the local features.  On
+    real hands read at a detector's keypoints the geometry is worth more than the head gives it
+    (docs/calibration.md); on renders read at the network's own landmarks adding it costs ranking.
+    ``fitted`` records how the numbers were fitted."""
 
     bias: float = 0.0
     scale: float = 1.0
+    geometry_weight: float = 0.0
+    geometry_bias: float = 0.0
     fitted: dict = field(default_factory=dict, compare=False)
 
     def __post_init__(self):
-        for name in ("bias", "scale"):
+        for name in ("bias", "scale", "geometry_weight", "geometry_bias"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"{name} must be a finite number, got {value!r}")
@@ -54,8 +71,17 @@ class VisibilityCalibration:
             return logits + self.bias
         return logits * self.scale + self.bias
 
+    def at_keypoints(self, logits: torch.Tensor, vote: torch.Tensor, given: torch.Tensor) -> torch.Tensor:
+        """Calibrated logits (B, 21) -> plus the geometry term on the rows read at given keypoints
+        (``given`` (B,) bool); vote (B, 21) from ``geometry_vote``."""
+        if self.geometry_weight == 0.0 and self.geometry_bias == 0.0:
+            return logits
+        term = self.geometry_weight * vote.to(logits.dtype) + self.geometry_bias
+        return logits + torch.where(given.to(logits.device)[:, None], term, torch.zeros_like(term))
+
     def to_dict(self) -> dict[str, Any]:
-        return {"bias": float(self.bias), "scale": float(self.scale), "fitted": dict(self.fitted)}
+        return {"bias": float(self.bias), "scale": float(self.scale), "geometry_weight": float(self.geometry_weight),
+                "geometry_bias": float(self.geometry_bias), "fitted": dict(self.fitted)}
 
     @classmethod
     def from_config(cls, config: dict, path=None) -> "VisibilityCalibration | None":
@@ -63,10 +89,12 @@ class VisibilityCalibration:
         raw = config.get(CONFIG_KEY)
         if raw is None:
             return None
-        if not isinstance(raw, dict) or not set(raw) <= {"bias", "scale", "fitted"}:
-            raise CheckpointError("must be an object with bias, scale (and fitted)", path=path, field=CONFIG_KEY)
+        keys = {"bias", "scale", "geometry_weight", "geometry_bias"}
+        if not isinstance(raw, dict) or not set(raw) <= keys | {"fitted"}:
+            raise CheckpointError(f"must be an object with {', '.join(sorted(keys))} (and fitted)", path=path,
+                                  field=CONFIG_KEY)
         try:
-            return cls(bias=raw.get("bias", 0.0), scale=raw.get("scale", 1.0), fitted=dict(raw.get("fitted") or {}))
+            return cls(**{k: raw[k] for k in keys if k in raw}, fitted=dict(raw.get("fitted") or {}))
         except (TypeError, ValueError) as exc:
             raise CheckpointError(str(exc), path=path, field=CONFIG_KEY) from None
 

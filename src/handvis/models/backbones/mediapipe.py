@@ -15,7 +15,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from handvis.models.joint_tokens import TAPS, Z_SCALE, joint_tokens, token_channels
+from handvis.models.joint_tokens import TAPS, Z_SCALE, geometry_vote, joint_tokens, token_channels
 from handvis.models.backbones.registry import UNIT_MEAN, UNIT_STD, Backbone, check_crop, register_backbone
 
 INPUT_SIZE = (224, 224)
@@ -144,6 +144,10 @@ class MediaPipeJointTokens(_MediaPipeInput):
         # hand the network cannot read (tiny, blurred) the first pass's orientation is a guess.
         self.upright_min_flag = float(upright_min_flag)
         self.feat_dim = token_channels(self.local)
+
+    def geometry_vote(self, tokens: torch.Tensor) -> torch.Tensor:
+        """(B, C, 21, 1) tokens of this backbone -> (B, 21) the ray cast's vote (joint_tokens.geometry_vote)."""
+        return geometry_vote(tokens, self.local)
 
     def landmarks(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         """MediaPipe's heads for a crop batch; landmarks (B, 21, 3) in 224-px units."""
