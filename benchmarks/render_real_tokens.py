@@ -271,7 +271,27 @@ def other_side_logits(net, readable: Path) -> np.ndarray:
     return np.stack(out)
 
 
-def checks(net, sets: dict, prior: float, readable_file: Path | None = None) -> None:
+def true_2d_tokens(net, root: Path) -> dict[str, np.ndarray]:
+    """TEST_synth_img read at the renders' true 2D joints with the network's own depth (what a perfect
+    2D detector would give): tokens, the head's logits, targets, mask."""
+    import torch
+
+    from handvis.data import build_dataset
+    from handvis.data.base import collate
+
+    ds = build_dataset("hint", root, subsets=["TEST_synth_img"], augment="none")
+    out: dict[str, list] = {"tokens": [], "logits": [], "target": [], "mask": []}
+    with torch.no_grad():
+        for b in torch.utils.data.DataLoader(ds, batch_size=64, collate_fn=collate):
+            feats, _ = net.backbone.features_and_landmarks(b["image"], landmarks=b["keypoints"].float())
+            out["tokens"].append(feats[..., 0].numpy())
+            out["logits"].append(head_logits(net, feats[..., 0].numpy()))
+            out["target"].append(b["target"].numpy())
+            out["mask"].append(b["mask"].numpy())
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def checks(net, sets: dict, prior: float, readable_file: Path | None = None, renders_root: Path | None = None) -> None:
     """What a post-hoc calibration can and cannot do, printed: label-free priors of the real crops,
     the one-bias calibration and a bias plus the ray cast's vote (both leave-one-hand-out on the
     readable hands), and scoring the geometry of the other side where the hand looks flipped."""
@@ -314,6 +334,17 @@ def checks(net, sets: dict, prior: float, readable_file: Path | None = None) -> 
     print(f"  renders with that vote added (w {w:.2f}; the renders' own path):")
     line("as trained", rn["logits"].mean(1), rn)
     line(f"+ {w:.2f} x the ray cast's vote", rn["logits"].mean(1) + w * geometry_logit(rn["tokens"]), rn)
+
+    print("\nthe local features (channels 0-343) set to the renders' mean, as trained otherwise:")
+    for name, d in (("readable", rd), ("renders", rn)):
+        q = d["tokens"].astype(np.float32).copy()
+        q[:, :344] = rn["tokens"][:, :344].astype(np.float32).mean(0)
+        line(name, head_logits(net, q), d)
+    if renders_root is not None:
+        truth = true_2d_tokens(net, renders_root)
+        print(f"  renders read at their true 2D joints (the network's own depth), with the ray cast's vote (w {w:.2f}):")
+        line("as trained", truth["logits"], truth)
+        line(f"+ {w:.2f} x the ray cast's vote", truth["logits"] + w * geometry_logit(truth["tokens"]), truth)
 
     print("\nhamer_test5's knuckles (MCP 5, 9; visible): the head's logit, and its change when one group of the "
           "hand's tokens is replaced by the renders' mean for that joint (groups that move it by 0.5 or more):")
@@ -380,6 +411,9 @@ def main(argv=None) -> int:
             m = arr["mask"] > 0.5
             extra = f", labelled visible rate {arr['target'][m].mean():.3f}"
         print(f"{name:>22}: mean predicted visible {p.mean():.3f} (the head's own logits){extra}")
+    print("MediaPipe's hand flag, median: " + ", ".join(
+        f"{n} {np.median(a['tokens'][:, 354, 0].astype(np.float64)):.2f}" for n, a in
+        (("renders", sets["renders"]), ("real crops", real), ("readable", sets.get("readable"))) if a is not None))
     rows = shift_table(net, sets["renders"], real, sets.get("readable"))
     print(f"\n{'group mapped onto the renders':>36}  {'max |shift|':>11}  {'mean |shift|':>12}  "
           f"{'d logit real':>12}  {'d logit readable':>16}")
@@ -388,7 +422,7 @@ def main(argv=None) -> int:
     if args.checks and "readable" in sets:
         rn = sets["renders"]
         checks(net, sets, float(rn["target"][rn["mask"] > 0.5].mean()),
-               args.shared / "real-hands" / "readable.jsonl")
+               args.shared / "real-hands" / "readable.jsonl", args.renders)
     print(f"\n{time.time() - t0:.0f} s, torch threads {args.threads}, load {os.getloadavg()[0]:.1f}, "
           f"cpu {torch.backends.cpu.get_cpu_capability()}")
     return 0
