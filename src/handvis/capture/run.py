@@ -109,6 +109,30 @@ def guess_units(rig: CameraRig, points_3d: np.ndarray | None = None) -> tuple[st
     return unit, f"guessed from the rig's size ({spread:.3g} units between cameras); --units sets it"
 
 
+def check_inputs(videos: Sequence[str | Path], calibration: str | Path | CameraRig, *,
+                 offsets: Sequence[int] | None = None, timestamps: str | Path | None = None,
+                 filter: str = "butterworth", cutoff_hz: float | None = None, max_frames: int | None = None,
+                 log=print) -> tuple[list, CameraRig, FrameTable | None]:
+    """Everything the files' headers can tell, before any frame is decoded: (headers, the rig in the
+    videos' order, the frame table of ``timestamps`` or None). Raises naming the file and field."""
+    from handvis.triangulation.calibration import load_calibration
+
+    headers = read_headers(videos)
+    rig_all = calibration if isinstance(calibration, CameraRig) else load_calibration(calibration)
+    source = getattr(rig_all[0], "source", None) if isinstance(calibration, CameraRig) else calibration
+    rig = rig_all.subset(match_cameras(videos, rig_all.names, log))
+    check_sizes(headers, list(rig), source)
+    fps = check_frame_rates(headers, have_timestamps=timestamps is not None)
+    choose_filter(filter, fps, cutoff_hz)
+    table = None
+    if timestamps is not None:
+        table = read_timestamps(timestamps, rig.names, [h.frames for h in headers], calibrated=rig_all.names)
+        if max_frames is not None:
+            table = table.first_frames(int(max_frames))
+    check_common_frames(headers, offsets, max_frames)
+    return headers, rig, table
+
+
 def _undistort(rig: CameraRig, v: int, pts: np.ndarray) -> np.ndarray:
     return rig[v].undistort_points(pts) if rig[v].has_distortion else pts
 
@@ -136,8 +160,6 @@ def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRi
     out_dir: where the outputs (and the per-view detection cache, ``cache/``) go; None with
     ``write=False`` runs in memory. The remaining options are those of ``handvis capture``.
     """
-    from handvis.triangulation.calibration import load_calibration
-
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     videos = [Path(v) for v in videos]
@@ -152,20 +174,8 @@ def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRi
         for folder in (out, out / "cache"):
             for stale in remove_stale_temps(folder):
                 log(f"removed {stale}, left by an interrupted run")
-    headers = read_headers(videos)
-    rig_all = calibration if isinstance(calibration, CameraRig) else load_calibration(calibration)
-    source = getattr(rig_all[0], "source", None) if isinstance(calibration, CameraRig) else calibration
-    order = match_cameras(videos, rig_all.names, log)
-    rig = rig_all.subset(order)
-    check_sizes(headers, list(rig), source)
-    fps = check_frame_rates(headers, have_timestamps=timestamps is not None)
-    choose_filter(filter, fps, cutoff_hz)                  # a bad --cutoff is refused now, not after detection
-    table = None
-    if timestamps is not None:
-        table = read_timestamps(timestamps, rig.names, [h.frames for h in headers], calibrated=rig_all.names)
-        if max_frames is not None:
-            table = table.first_frames(int(max_frames))
-    check_common_frames(headers, offsets, max_frames)
+    headers, rig, table = check_inputs(videos, calibration, offsets=offsets, timestamps=timestamps, filter=filter,
+                                       cutoff_hz=cutoff_hz, max_frames=max_frames, log=log)
 
     t0 = time.perf_counter()
     dets = detect_all(videos, [c.name for c in rig], cache, max_frames, pipeline, progress, workers)

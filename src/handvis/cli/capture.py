@@ -94,7 +94,11 @@ def check_against_videos(args: argparse.Namespace) -> None:
     (cameras, sizes, frame rates, the filter, offsets) before its detection starts."""
     from handvis.capture.inputs import read_headers
 
+    from handvis.capture.filters import choose_filter
+    from handvis.capture.inputs import check_frame_rates
+
     headers = read_headers(args.videos)
+    choose_filter(args.filter, check_frame_rates(headers, args.timestamps is not None), args.cutoff)
     if args.no_overlays:
         return
     for h in headers:
@@ -112,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
     from handvis.io.atomic import ensure_writable_dir
     from handvis.capture.outputs import summary_table
-    from handvis.capture.run import run_capture
+    from handvis.capture.run import check_inputs, run_capture
     from handvis.capture.sync import parse_offsets
     from handvis.triangulation.calibration import load_calibration
 
@@ -123,6 +127,9 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("give either --offsets or --timestamps, not both", field="--timestamps")
     check_against_videos(args)
     rig = load_calibration(args.calibration)
+    # the headers' checks (cameras, sizes, frame rates, the filter, offsets, timestamps) before --out is made
+    check_inputs(args.videos, rig, offsets=offsets, timestamps=args.timestamps, filter=args.filter,
+                 cutoff_hz=args.cutoff, max_frames=args.max_frames, log=lambda *_: None)
     out = ensure_writable_dir(args.out, field="--out")
     result = run_capture(args.videos, rig, out, offsets=offsets, timestamps=args.timestamps, max_offset=args.max_offset,
                          filter=args.filter, cutoff_hz=args.cutoff, ransac_px=args.ransac_px,
