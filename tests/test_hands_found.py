@@ -57,3 +57,26 @@ def test_a_detection_on_an_unsure_place_is_neither_found_nor_false():
     assert (c.found, c.false, c.unsure) == (1, 1, 0)
     total = count_found([[0, 0, 40, 40]], [[0, 0, 40, 40]]) + count_found([], [[0, 0, 9, 9]])
     assert (total.found, total.seen, total.false) == (1, 2, 0)
+
+
+@pytest.mark.skipif(not READABLE.is_dir(), reason="shared real-hands/images/readable not in /work/shared/data")
+def test_the_default_detector_finds_the_hands_on_hard_contact_photos_and_no_false_hand():
+    """HaMeR's and WiLoR-mini's demo photos: hands on hands, on the grass, on a knee."""
+    import cv2
+
+    from handvis.detectors import make_detector, mediapipe_available
+
+    if not mediapipe_available():
+        pytest.skip("mediapipe (handvis[mediapipe]) not installed")
+    seen = load_hands_seen(FIXTURE)
+    det = make_detector("body")
+    for name, least in (("mini_img.png", 2), ("hamer_test5.jpg", 2), ("hamer_test1.jpg", 3)):
+        image = cv2.cvtColor(cv2.imread(str(READABLE / name)), cv2.COLOR_BGR2RGB)
+        hands = det(image)
+        c = count_found([h.box for h in hands], *seen[name])
+        assert c.found >= least and c.false == 0, (name, c)
+        if name == "hamer_test1.jpg":
+            # the hand resting on the knee: MediaPipe's palm detector drops it next to the raised hands;
+            # the second look (found hands painted out) finds it
+            on_knee = {j: i for i, j in c.matched}.get(3)
+            assert on_knee is not None and hands[on_knee].extra["second_look"], c

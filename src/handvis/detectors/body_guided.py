@@ -17,7 +17,11 @@ Each frame:
    person (another person's hand: MediaPipe Pose follows one person) or close to one of their
    wrists (a hand large enough for the palm detector); the rest (feet, knees) are dropped;
 4. the same hand found twice is kept once (the higher score);
-5. a hand at one of the person's wrists takes that wrist's side (``body_side``): MediaPipe Hands'
+5. on still images, a second look (``second_look.py``): the hands found are painted out and
+   MediaPipe Hands reads the whole frame again, so a hand that lost to a neighbour in the palm
+   detector (a hand touching another or an object) is found; each such hand is kept only where
+   MediaPipe's hand-presence score on its own crop is at least 0.9;
+6. a hand at one of the person's wrists takes that wrist's side (``body_side``): MediaPipe Hands'
    handedness is read from the hand's look alone and often flips on a hand seen from the back,
    and a wrong side mirrors the embedded model's crop the wrong way (held-out renders: mAP 0.917
    -> 0.839, within-hand ROC-AUC 0.854 -> 0.731). ``benchmarks/hand_sides.py`` on pose2sim-demo,
@@ -34,6 +38,7 @@ from __future__ import annotations
 import numpy as np
 
 from handvis.detectors.base import Detection
+from handvis.detectors.second_look import LOOKS, MIN_PRESENCE, HandPresence, second_look
 from handvis.detectors.mediapipe_hands import INSTALL_HINT, _import_hands, detection_from_landmarks, quiet_native_logs, \
     quiet_protobuf_deprecation
 
@@ -163,18 +168,26 @@ class BodyGuidedHandsDetector:
         min_detection, min_tracking: MediaPipe Hands' thresholds (low: a missed hand is lost).
         crop_size: side of the upscaled wrist crops; min_crop: smallest crop side in frame px.
         pose_scale: the frame is downscaled by this factor for MediaPipe Pose.
+        second_look: passes of ``second_look.py`` run after the first ("masked", "flipped"); None
+            (default) = ("masked",) on still images and none in video mode (each costs a
+            whole-frame pass per frame, and trackers hold hands between frames).
+        min_presence: the hand-presence score a hand found by a second look needs.
 
     After each call, ``body`` (33, 2) px (NaN where no person) and ``body_vis`` (33,) hold the
     frame's body landmarks and their visibility, and ``side_from_body`` says for each hand whether
-    its side came from the body (else from MediaPipe's handedness) and ``looks_right`` what
-    MediaPipe's handedness says.
+    its side came from the body (else from MediaPipe's handedness), ``looks_right`` what
+    MediaPipe's handedness says and ``from_second_look`` whether a second look found it.
     """
 
     def __init__(self, *, video: bool = False, whole_frame: str = "others", max_hands: int = 4,
                  min_detection: float = 0.2, min_tracking: float = 0.3, crop_size: int = 256,
-                 min_crop: float = 96.0, pose_scale: float = 0.5):
+                 min_crop: float = 96.0, pose_scale: float = 0.5, second_look: tuple[str, ...] | None = None,
+                 min_presence: float = MIN_PRESENCE):
         if whole_frame not in WHOLE_FRAME_MODES:
             raise ValueError(f"whole_frame must be one of {WHOLE_FRAME_MODES}, got {whole_frame!r}")
+        looks = (() if video else ("masked",)) if second_look is None else tuple(second_look)
+        if any(name not in LOOKS for name in looks):
+            raise ValueError(f"second_look must name passes from {LOOKS}, got {second_look!r}")
         try:
             hands = _import_hands()
             import mediapipe as mp  # noqa: PLC0415 (optional dependency)
@@ -182,6 +195,7 @@ class BodyGuidedHandsDetector:
             raise ImportError(f"{INSTALL_HINT} ({exc})") from None
         self.whole_frame, self.max_hands = whole_frame, int(max_hands)
         self.crop_size, self.min_crop, self.pose_scale = int(crop_size), float(min_crop), float(pose_scale)
+        self.second_look, self.min_presence = looks, float(min_presence)
         opts = dict(video=video, min_detection=min_detection, min_tracking=min_tracking)
         with quiet_native_logs(), quiet_protobuf_deprecation():
             self._pose = mp.solutions.pose.Pose(static_image_mode=not video, model_complexity=1,
@@ -189,10 +203,14 @@ class BodyGuidedHandsDetector:
             # one Hands per body side: in video mode its crop follows that wrist and it tracks the hand
             self._sides = {side: _Hands(hands, max_hands=1, **opts) for side in ("left", "right")}
             self._whole = _Hands(hands, max_hands=max(2, self.max_hands), **opts)
+            # the second look reads unrelated (painted, mirrored) frames: never in tracking mode
+            self._look = _Hands(hands, max_hands=max(2, self.max_hands), **{**opts, "video": False}) if looks else None
+        self._presence = HandPresence()
         self.body = np.full((NUM_BODY, 2), np.nan)
         self.body_vis = np.zeros(NUM_BODY)
         self.side_from_body: list[bool] = []
         self.looks_right: list[bool] = []
+        self.from_second_look: list[bool] = []
 
     def hands(self, image_rgb: np.ndarray) -> list[tuple[np.ndarray, float, bool]]:
         """(keypoints (21, 2) px, score, is_right) of every hand in the frame, best first; the side is
@@ -222,7 +240,13 @@ class BodyGuidedHandsDetector:
                 found += [(kp / scale + corner, score, right) for kp, score, right in det(crop)]
             if not cropped or self.whole_frame == "others":
                 found += [c for c in self._whole(image_rgb) if not cropped or self._off_person_or_at_wrist(c[0])]
-        kept = dedupe_hands(found, self.max_hands)
+            kept = dedupe_hands(found, self.max_hands)
+            first = len(kept)
+            if self.second_look and first < self.max_hands:
+                kept += second_look(image_rgb, kept, self._look, self._presence, same_hand=_same_hand,
+                                    looks=self.second_look, min_presence=self.min_presence)
+                kept = kept[:self.max_hands]
+        self.from_second_look = [i >= first for i in range(len(kept))]
         at_wrist = [body_side(kp, self.body) for kp, _, _ in kept]
         self.side_from_body = [side is not None for side in at_wrist]
         self.looks_right = [right for _, _, right in kept]
@@ -244,15 +268,19 @@ class BodyGuidedHandsDetector:
 
     def __call__(self, image_rgb: np.ndarray, name: str | None = None) -> list[Detection]:
         out = []
-        for (kp, score, right), from_body, looks in zip(self.hands(image_rgb), self.side_from_body, self.looks_right):
+        hands = self.hands(image_rgb)
+        for (kp, score, right), from_body, looks, second in zip(hands, self.side_from_body, self.looks_right,
+                                                                 self.from_second_look):
             det = detection_from_landmarks(kp, "Left" if right else "Right", score)  # MediaPipe's label back
             det.extra.update(source="mediapipe_body", side_from="body" if from_body else "mediapipe",
-                             looks_right=bool(looks))  # MediaPipe's handedness, whatever the side
+                             looks_right=bool(looks),  # MediaPipe's handedness, whatever the side
+                             second_look=bool(second))
             det.extra.pop("mediapipe_label", None)  # (rebuilt from the side above, not MediaPipe's)
             out.append(det)
         return out
 
     def close(self) -> None:
         self._pose.close()
-        for det in (*self._sides.values(), self._whole):
-            det.close()
+        for det in (*self._sides.values(), self._whole, self._look):
+            if det is not None:
+                det.close()
