@@ -100,6 +100,9 @@ def test_second_look_keeps_new_hands_with_presence_and_drops_the_rest():
     strict = second_look(image, [(found_kp, 0.9, True)], look, lambda img, h: np.full(len(h), 0.5),
                          same_hand=_same_hand, looks=("masked",))
     assert strict == []                                            # presence under 0.9: nothing new
+    elsewhere = second_look(image, [(found_kp, 0.9, True)], look, presence, same_hand=_same_hand,
+                            looks=("masked",), where=lambda kp: kp[0, 0] < 100)
+    assert elsewhere == []                                         # the caller's place rule: not there
 
 
 def test_the_flipped_look_maps_hands_back_and_swaps_their_side():
@@ -143,3 +146,22 @@ def test_on_real_hands_the_crop_is_mediapipes_and_presence_tells_hands_from_wall
         assert err < 0.03, hand_id
         on, off = presence(image, [kp, kp + np.asarray(off_hand)])
         assert on > 0.95 and off < 0.2, hand_id
+
+
+FOOTAGE = Path("/work/shared/data/pose2sim-demo/cam04.mp4")
+
+
+@pytest.mark.skipif(not FOOTAGE.is_file(), reason="pose2sim-demo footage not in /work/shared/data")
+def test_no_second_look_hand_on_the_feet_of_full_body_footage():
+    """cam04 frames 5-6 as still images: painted out, the frame offers a foot (hand flag 0.91) and
+    the person's back; `body` keeps a new hand only off the person or at a wrist."""
+    from handvis.detectors import make_detector, mediapipe_available
+    from handvis.inference.video import read_frames
+
+    if not mediapipe_available():
+        pytest.skip("mediapipe (handvis[mediapipe]) not installed")
+    det = make_detector("body")
+    frames = [f for i, f in read_frames(FOOTAGE, max_frames=7) if i >= 5]
+    for frame in frames:
+        hands = det(frame)
+        assert hands and not any(h.extra["second_look"] for h in hands)

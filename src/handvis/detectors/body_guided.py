@@ -20,7 +20,8 @@ Each frame:
 5. on still images, a second look (``second_look.py``): the hands found are painted out and
    MediaPipe Hands reads the whole frame again, so a hand that lost to a neighbour in the palm
    detector (a hand touching another or an object) is found; each such hand is kept only where
-   MediaPipe's hand-presence score on its own crop is at least 0.9;
+   MediaPipe's hand-presence score on its own crop is at least 0.9 and, as in step 3, off the
+   person or at one of their wrists;
 6. a hand at one of the person's wrists takes that wrist's side (``body_side``): MediaPipe Hands'
    handedness is read from the hand's look alone and often flips on a hand seen from the back,
    and a wrong side mirrors the embedded model's crop the wrong way (held-out renders: mAP 0.917
@@ -244,7 +245,8 @@ class BodyGuidedHandsDetector:
             first = len(kept)
             if self.second_look and first < self.max_hands:
                 kept += second_look(image_rgb, kept, self._look, self._presence, same_hand=_same_hand,
-                                    looks=self.second_look, min_presence=self.min_presence)
+                                    looks=self.second_look, min_presence=self.min_presence,
+                                    where=self._off_person_or_at_wrist if cropped else None)
                 kept = kept[:self.max_hands]
         self.from_second_look = [i >= first for i in range(len(kept))]
         at_wrist = [body_side(kp, self.body) for kp, _, _ in kept]

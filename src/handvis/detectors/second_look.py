@@ -10,10 +10,13 @@ trusted as it is: painting makes faces and forearms look like hands to the palm 
 half-painted hand comes back as a fragment of itself. Each new hand is therefore re-read on the
 *unpainted* frame by MediaPipe's landmark network (the PyTorch port in
 ``handvis.models.mediapipe_hand``), on the rotated square MediaPipe itself derives from 21
-landmarks (``hand_roi``), and kept when its hand flag reaches ``min_presence``. 0.9: on the 41
-real photos of ``benchmarks/hands_found.py --presence`` the first pass's hands on seen hands score
-0.71-1.0 there, the second look's new hands on seen hands 0.96-0.99 and its false ones (a face, a
-forearm) 0.39 and 0.68.
+landmarks (``hand_roi``), and kept when its hand flag reaches ``min_presence`` (0.9). Feet and
+faces look like hands to that network too (a foot of pose2sim-demo scores 0.91, a face of the
+gesture photos 0.68), so where there is a person the caller also passes ``where``: `body` keeps a
+new hand only off the person or at one of their wrists, the rule of its own whole-frame pass. With
+both, on the 41 real photos of ``benchmarks/hands_found.py --presence`` the first pass's hands on
+seen hands score 0.71-1.0, the second look's new hands on seen hands 0.96 and 0.97 and its one
+false hand (a forearm) 0.39.
 
 Passes (``LOOKS``): "masked" (the whole frame with the found hands painted out, repeated once
 with what it found painted out too), "flipped" (the whole frame mirrored, nothing painted).
@@ -115,10 +118,12 @@ class HandPresence:
 def second_look(image_rgb: np.ndarray, found: Sequence[Hand], look: Callable[[np.ndarray], list[Hand]],
                 presence: Callable[[np.ndarray, Sequence[np.ndarray]], np.ndarray], *,
                 same_hand: Callable[[np.ndarray, np.ndarray], bool], looks: Sequence[str] = ("masked",),
-                min_presence: float = MIN_PRESENCE) -> list[Hand]:
+                min_presence: float = MIN_PRESENCE, where: Callable[[np.ndarray], bool] | None = None
+                ) -> list[Hand]:
     """New hands (keypoints, score, is_right) that ``look`` (MediaPipe Hands on a whole frame) finds
     on the passes ``looks`` and that are not one of ``found`` (``same_hand``) nor of each other,
-    each with presence >= ``min_presence`` on the unpainted image."""
+    each where ``where(keypoints)`` allows (None: anywhere) and with presence >= ``min_presence``
+    on the unpainted image."""
     unknown = [name for name in looks if name not in LOOKS]
     if unknown:
         raise ValueError(f"unknown second look {unknown[0]!r}; choose from {LOOKS}")
@@ -126,7 +131,7 @@ def second_look(image_rgb: np.ndarray, found: Sequence[Hand], look: Callable[[np
     new: list[Hand] = []
 
     def keep(cands: list[Hand]) -> bool:
-        cands = [c for c in cands if not any(same_hand(c[0], k) for k in known)]
+        cands = [c for c in cands if (where is None or where(c[0])) and not any(same_hand(c[0], k) for k in known)]
         if not cands:
             return False
         ok = presence(image_rgb, [c[0] for c in cands]) >= min_presence
