@@ -85,12 +85,12 @@ def main() -> None:
     from handvis.detectors import BodyGuidedHandsDetector
     from handvis.evaluation.hands_found import count_found, load_hands_seen
 
+    print(f"CPU capability {torch.backends.cpu.get_cpu_capability()}, torch threads {args.threads}, "
+          f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}, load average at start "
+          f"{tuple(round(v, 2) for v in os.getloadavg())}", flush=True)
     designs = {"baseline (no second look)": ()}
     designs.update({f"second look: {spec}": tuple(spec.split(",")) for spec in args.looks})
     dets = {name: BodyGuidedHandsDetector(second_look=looks) for name, looks in designs.items()}
-    print(f"CPU capability {torch.backends.cpu.get_cpu_capability()}, torch threads {args.threads}, "
-          f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}, load average at start "
-          f"{tuple(round(v, 2) for v in os.getloadavg())}")
 
     def run(image):
         out = {}
