@@ -39,9 +39,9 @@ from __future__ import annotations
 import numpy as np
 
 from handvis.detectors.base import Detection
-from handvis.detectors.second_look import LOOKS, MIN_PRESENCE, HandPresence, second_look
 from handvis.detectors.mediapipe_hands import INSTALL_HINT, _import_hands, detection_from_landmarks, quiet_native_logs, \
     quiet_protobuf_deprecation
+from handvis.detectors.second_look import LOOKS, MIN_PRESENCE, HandPresence, second_look
 
 __all__ = ["BodyGuidedHandsDetector", "wrist_crop", "crop_square", "dedupe_hands", "body_side", "BODY_WRIST",
            "BODY_ELBOW", "BODY_HAND_POINTS", "NUM_BODY"]
