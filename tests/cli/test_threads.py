@@ -19,6 +19,7 @@ def keep_threads(monkeypatch):
     before = torch.get_num_threads()
     for var in ("OMP_NUM_THREADS", cli.THREADS_ENV):
         monkeypatch.delenv(var, raising=False)
+    monkeypatch.setattr(cli, "usable_cores", lambda: 8)  # the counts below are not capped on a 1-core machine
     yield monkeypatch
     torch.set_num_threads(before)
 

@@ -78,6 +78,11 @@ THREADED_VERBS = ("demo", "predict", "serve")
 THREADS_ENV = "HANDVIS_THREADS"
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask, else the machine's count)."""
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+
+
 def default_threads(cpus: int | None = None, load: float | None = None) -> int:
     """Intra-op threads for small forwards: 1 on 1-3 free cores, then one per 2 free cores, at most 4.
 
@@ -85,7 +90,7 @@ def default_threads(cpus: int | None = None, load: float | None = None) -> int:
     (the cores other processes keep busy).
     """
     if cpus is None:
-        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        cpus = usable_cores()
     if load is None:
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
     free = max(cpus - load, 1.0)
@@ -97,6 +102,7 @@ def configure_threads(explicit: int | None = None) -> int | None:
 
     Order: ``explicit`` (``--threads``), then ``$HANDVIS_THREADS``, then an explicit
     ``$OMP_NUM_THREADS`` (torch already honours it; never overridden), then default_threads().
+    ``--threads`` and ``$HANDVIS_THREADS`` are capped at the usable cores (with a note on stderr).
     """
     if explicit is None and os.environ.get(THREADS_ENV, "").strip():
         try:
@@ -105,6 +111,11 @@ def configure_threads(explicit: int | None = None) -> int | None:
             raise HandvisError(f"${THREADS_ENV} must be a whole number, got {os.environ[THREADS_ENV]!r}") from None
     if explicit is not None and explicit < 1:
         raise HandvisError(f"--threads / ${THREADS_ENV} must be at least 1, got {explicit}")
+    if explicit is not None and explicit > usable_cores():
+        # More threads than cores only wait for each other; thousands would fail to start (memory for
+        # their stacks) before the verb writes anything.
+        print(f"handvis: --threads / ${THREADS_ENV} {explicit} capped at the {usable_cores()} cores", file=sys.stderr)
+        explicit = usable_cores()
     if explicit is None and os.environ.get("OMP_NUM_THREADS", "").strip():
         return None
     n = explicit if explicit is not None else default_threads()

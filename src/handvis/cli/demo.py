@@ -5,6 +5,7 @@ import argparse
 from pathlib import Path
 
 from handvis.errors import ConfigError
+from handvis.inference.demo import MAX_SCENES
 from handvis.joints import VISIBLE_THRESHOLD
 
 
@@ -16,7 +17,7 @@ EXAMPLES = """  handvis demo                                  # 24 rendered scen
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="handvis-demo", help="output folder (default: ./handvis-demo)")
-    p.add_argument("--scenes", type=int, default=24, help="number of rendered multi-view scenes, >= 1 (default 24)")
+    p.add_argument("--scenes", type=int, default=24, help=f"number of rendered multi-view scenes, 1-{MAX_SCENES} (default 24)")
     p.add_argument("--views", type=int, default=6, help="cameras per scene, 2-8 (default 6)")
     p.add_argument("--seed", type=int, default=0, help="seed of the rendered scenes and the simulated detector")
     p.add_argument("--model", default="lite", help="model name or folder (default: the embedded 'lite')")
@@ -35,10 +36,15 @@ def check_arguments(args: argparse.Namespace) -> None:
             if path and not Path(path).is_file():
                 raise ConfigError(f"no such file: {path}", field=flag)
         return
-    if args.scenes < 1:
-        raise ConfigError(f"must be >= 1, got {args.scenes}", field="--scenes")
+    if not 1 <= args.scenes <= MAX_SCENES:  # the demo keeps every scene's record for results.json
+        raise ConfigError(f"must be 1-{MAX_SCENES} (more scenes: `handvis synth --multiview-scenes N`), "
+                          f"got {args.scenes}", field="--scenes")
     if not 2 <= args.views <= 8:
         raise ConfigError(f"must be 2-8, got {args.views}", field="--views")
+    # Refused rather than mapped to a valid seed: numpy's SeedSequence takes only seeds >= 0, and any
+    # mapping (abs, modulo 2**32) would give two seeds the same scenes without saying so.
+    if args.seed < 0:
+        raise ConfigError(f"must be >= 0, got {args.seed}", field="--seed")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -6,6 +6,10 @@ import argparse
 from handvis.errors import ConfigError
 
 HELP = "triangulate multi-view 2D keypoints with visibility weights and compare weighting schemes"
+# The simulation holds about 130 KB per frame and view at its peak (the occlusion test of every joint
+# against every bone in every view): 4 GB at this many. A rig of more than 64 cameras is no hand rig.
+MAX_SIM_FRAME_VIEWS = 32_000
+MAX_SIM_VIEWS = 64
 EXAMPLES = """  handvis triangulate --simulate 50 --out tri_sim
   handvis triangulate handvis-demo/detections.npz --out tri_demo
   handvis triangulate --dataset dexycb --root /data/DexYCB --predictions preds.npz --out tri_dexycb"""
@@ -25,12 +29,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="read cameras and ground truth from this dataset")
     parser.add_argument("--root", help="dataset root (for multiview: the scene folder)")
     parser.add_argument("--predictions", help="predictions NPZ aligned with the dataset's frames")
-    parser.add_argument("--simulate", type=int, metavar="N", help="run the synthetic study with N frames per setting")
-    parser.add_argument("--views", type=int, default=8, help="cameras in the synthetic rig, >= 2 (default 8)")
+    parser.add_argument("--simulate", type=int, metavar="N", help=f"run the synthetic study with N frames per setting (N x --views at most {MAX_SIM_FRAME_VIEWS})")
+    parser.add_argument("--views", type=int, default=8, help=f"cameras in the synthetic rig, 2-{MAX_SIM_VIEWS} (default 8)")
     parser.add_argument("--auc", type=float, nargs="+", default=[0.67, 0.8, 0.94, 1.0],
                         help="ROC-AUCs of the simulated visibility against the true one, each in [0.5, 1] "
                              "(0.5 = chance, 1 = perfect)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the simulation, >= 0")
     parser.add_argument("--method", choices=METHODS, default="fast",
                         help="DLT solver (default fast, the library's: closed-form normal equations; svd and eigh "
                              "give the same points)")
@@ -57,12 +61,19 @@ def check_arguments(args: argparse.Namespace) -> None:
         raise ConfigError(f"must be in [0, 1], got {args.occluded_weight}", field="--occluded-weight")
     if args.frame_step < 1:
         raise ConfigError(f"must be >= 1, got {args.frame_step}", field="--frame-step")
+    # Refused rather than mapped to a valid seed: numpy's SeedSequence takes only seeds >= 0, and any
+    # mapping (abs, modulo 2**32) would give two seeds the same simulation without saying so.
+    if args.seed < 0:
+        raise ConfigError(f"must be >= 0, got {args.seed}", field="--seed")
     if args.simulate is None:
         return
     if args.simulate < 1:
         raise ConfigError(f"must be >= 1, got {args.simulate}", field="--simulate")
-    if args.views < 2:
-        raise ConfigError(f"must be >= 2 (a point needs two views), got {args.views}", field="--views")
+    if not 2 <= args.views <= MAX_SIM_VIEWS:
+        raise ConfigError(f"must be 2-{MAX_SIM_VIEWS} (a point needs two views), got {args.views}", field="--views")
+    if args.simulate * args.views > MAX_SIM_FRAME_VIEWS:
+        raise ConfigError(f"frames x --views must be at most {MAX_SIM_FRAME_VIEWS} (about 130 KB of memory "
+                          f"each, 4 GB in all), got {args.simulate} x {args.views}", field="--simulate")
     if args.min_views > args.views:
         raise ConfigError(f"{args.min_views} is more than the {args.views} --views: every joint would be NaN",
                           field="--min-views")

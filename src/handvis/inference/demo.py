@@ -29,6 +29,11 @@ from handvis.joints import VISIBLE_THRESHOLD
 VISIBLE_SIGMA, OCCLUDED_SIGMA = 2.0, 12.0
 VISIBLE_GROSS, OCCLUDED_GROSS, GROSS_RANGE = 0.02, 0.30, (25.0, 70.0)
 
+# The most scenes one demo renders: about 1.4 s, 45 KB of results.json and 1 MB of overlays a scene at 8 views,
+# so some 25 minutes and 1 GB at this bound, with every scene's record held until results.json is written.
+# More scenes: `handvis synth --multiview-scenes N`, which streams them to disk.
+MAX_SCENES = 1000
+
 
 def simulate_detections(gt_2d: np.ndarray, gt_vis: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Noisy 2D keypoints (..., J, 2) from ground truth, worse where the joint is occluded."""
@@ -50,10 +55,12 @@ def render_demo(out: str | Path = "handvis-demo", scenes: int = 24, views: int =
     """
     from handvis.errors import ConfigError
 
-    if scenes < 1:
-        raise ConfigError(f"must be >= 1, got {scenes}", field="scenes")
+    if not 1 <= scenes <= MAX_SCENES:
+        raise ConfigError(f"must be 1-{MAX_SCENES}, got {scenes}", field="scenes")
     if not 2 <= views <= 8:
         raise ConfigError(f"must be 2-8, got {views}", field="views")
+    if seed < 0:
+        raise ConfigError(f"must be >= 0 (numpy's SeedSequence takes no negative seeds), got {seed}", field="seed")
     import cv2
 
     from handvis.io.atomic import atomic_path, write_json
