@@ -54,8 +54,12 @@ def run(args: argparse.Namespace) -> int:
     check_arguments(args)
     ensure_writable_dir(args.out, field="--out")
     common = dict(out=args.out, model=args.model, device=args.device, threshold=args.threshold)
-    if args.image:
-        demo_image(args.image, boxes=args.boxes, **common)
-    else:
-        render_demo(scenes=args.scenes, views=args.views, seed=args.seed, **common)
+    try:
+        if args.image:
+            demo_image(args.image, boxes=args.boxes, **common)
+        else:
+            render_demo(scenes=args.scenes, views=args.views, seed=args.seed, **common)
+    except OSError as exc:  # a full disk or a folder made read-only while the demo writes (inputs raise HandvisError)
+        raise ConfigError(f"cannot write there ({exc.strerror or exc})", path=exc.filename or args.out,
+                          field="--out") from None
     return 0

@@ -29,10 +29,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n", type=int, default=0, help="single-hand images in the HInt layout")
     parser.add_argument("--multiview-scenes", type=int, default=0, help="multi-view scenes to write")
     parser.add_argument("--views", type=int, default=4, help="cameras per multi-view scene (2-8)")
-    parser.add_argument("--seed", type=int, default=0, help="seed; each sample is seeded by (seed, index)")
-    parser.add_argument("--workers", type=int, default=1, help="processes (0 = all cores)")
-    parser.add_argument("--size", type=int, default=256, help="side of the square single-hand images")
-    parser.add_argument("--mv-size", type=_size, default=(320, 240), help="multi-view image WIDTHxHEIGHT")
+    parser.add_argument("--seed", type=int, default=0, help="seed, >= 0; each sample is seeded by (seed, index)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="processes (0 = all cores; never more than the cores or the samples)")
+    parser.add_argument("--size", type=int, default=256, help="side of the square single-hand images, 32-2048")
+    parser.add_argument("--mv-size", type=_size, default=(320, 240), help="multi-view image WIDTHxHEIGHT, each 32-2048")
     parser.add_argument("--val-frac", type=float, default=0.1, help="fraction of images in VAL_synth_img")
     parser.add_argument("--test-frac", type=float, default=0.1, help="fraction of images in TEST_synth_img")
     parser.add_argument("--name", default="synth",
@@ -47,18 +48,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "('some'), in every image ('all', for data rich in object occlusion) or in none")
 
 
-def run(args: argparse.Namespace) -> int:
+def check_arguments(args: argparse.Namespace) -> None:
+    """Refuse values that would crash a worker, allocate gigabytes or quietly do nothing, before any work."""
+    from handvis.synth.writer import SIZE_RANGE  # noqa: PLC0415 (the writer imports cv2)
+
+    lo, hi = SIZE_RANGE
     if args.n < 0:
         raise ConfigError(f"must be >= 0, got {args.n}", field="--n")
     if args.multiview_scenes < 0:
         raise ConfigError(f"must be >= 0, got {args.multiview_scenes}", field="--multiview-scenes")
     if not 2 <= args.views <= 8:
         raise ConfigError(f"must be between 2 and 8, got {args.views}", field="--views")
-    if args.size < 32:
-        raise ConfigError(f"must be >= 32, got {args.size}", field="--size")
-    if min(args.mv_size) < 32:
-        raise ConfigError(f"both sides must be >= 32, got {args.mv_size}", field="--mv-size")
-    if not (0 <= args.val_frac and 0 <= args.test_frac and args.val_frac + args.test_frac < 1):
+    # Refused rather than mapped to a valid seed: numpy's SeedSequence takes only seeds >= 0, and any
+    # mapping (abs, modulo 2**32) would give two seeds the same images without saying so.
+    if args.seed < 0:
+        raise ConfigError(f"must be >= 0, got {args.seed}", field="--seed")
+    if not lo <= args.size <= hi:
+        raise ConfigError(f"must be {lo}-{hi} (pixels), got {args.size}", field="--size")
+    if not all(lo <= side <= hi for side in args.mv_size):
+        raise ConfigError(f"both sides must be {lo}-{hi} (pixels), got {args.mv_size[0]}x{args.mv_size[1]}",
+                          field="--mv-size")
+    if not (0 <= args.val_frac and 0 <= args.test_frac and args.val_frac + args.test_frac < 1):  # refuses NaN
         raise ConfigError("need 0 <= val, test and val + test < 1", field="--val-frac/--test-frac")
     if not 1 <= args.quality <= 100:
         raise ConfigError(f"must be 1-100, got {args.quality}", field="--quality")
@@ -68,20 +78,47 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("nothing to do: give --n and/or --multiview-scenes", field="--n")
     if args.workers < 0:
         raise ConfigError(f"must be >= 0 (0 = all cores), got {args.workers}", field="--workers")
-    workers = args.workers if args.workers > 0 else (os.cpu_count() or 1)
+
+
+def _workers_line(requested: int, used: int, work: int, what: str) -> str:
+    """What `--workers` became, and why where it is not what was asked."""
+    from handvis.synth.writer import usable_cores  # noqa: PLC0415
+
+    cores = usable_cores()
+    line = f"{what}: {used} worker process{'es' if used > 1 else ''}"
+    if requested == used:
+        return line
+    if requested == 0 and used == cores:
+        return f"{line} (--workers 0: all {cores} cores)"
+    limits = [f"the {cores} cores"] if used == cores else []
+    if used == work:
+        limits.append(f"the number of {what} ({work})")
+    return f"{line} (--workers {requested} capped at {' and at '.join(limits)})"
+
+
+def run(args: argparse.Namespace) -> int:
+    check_arguments(args)
     ensure_writable_dir(args.out, field="--out")
 
     from handvis.synth import writer as synth_writer  # heavy imports only when the verb runs
 
-    if args.n:
-        new = synth_writer.write_hint_dataset(args.out, args.n, args.seed, args.size, workers,
-                                              args.val_frac, args.test_frac, args.quality, name=args.name,
-                                              look=args.look, occluders=OCCLUDERS[args.occluders])
-        print(f"images: {new} written, {args.n - new} already there -> {args.out}")
-    if args.multiview_scenes:
-        w, h = args.mv_size
-        new = synth_writer.write_multiview_dataset(args.out, args.multiview_scenes, args.views, args.seed,
-                                                   w, h, workers, args.quality, look=args.look)
-        print(f"multi-view scenes: {new} written, {args.multiview_scenes - new} already there "
-              f"-> {os.path.join(args.out, synth_writer.MULTIVIEW_DIR)}")
+    try:
+        if args.n:
+            workers = synth_writer.capped_workers(args.workers, args.n)
+            print(_workers_line(args.workers, workers, args.n, "images"), flush=True)
+            new = synth_writer.write_hint_dataset(args.out, args.n, args.seed, args.size, workers,
+                                                  args.val_frac, args.test_frac, args.quality, name=args.name,
+                                                  look=args.look, occluders=OCCLUDERS[args.occluders])
+            print(f"images: {new} written, {args.n - new} already there -> {args.out}")
+        if args.multiview_scenes:
+            w, h = args.mv_size
+            workers = synth_writer.capped_workers(args.workers, args.multiview_scenes)
+            print(_workers_line(args.workers, workers, args.multiview_scenes, "multi-view scenes"), flush=True)
+            new = synth_writer.write_multiview_dataset(args.out, args.multiview_scenes, args.views, args.seed,
+                                                       w, h, workers, args.quality, look=args.look)
+            print(f"multi-view scenes: {new} written, {args.multiview_scenes - new} already there "
+                  f"-> {os.path.join(args.out, synth_writer.MULTIVIEW_DIR)}")
+    except OSError as exc:  # a full disk (--n 10**9 fills one) or a folder made read-only during the run
+        raise ConfigError(f"cannot write there ({exc.strerror or exc}); the samples written so far are whole "
+                          "and a rerun resumes after them", path=exc.filename or args.out, field="--out") from None
     return 0

@@ -47,6 +47,19 @@ def simulate_detections(gt_2d: np.ndarray, gt_vis: np.ndarray, rng: np.random.Ge
     return pts
 
 
+def write_png(path: Path, rgb: np.ndarray) -> None:
+    """Atomically write an RGB overlay as PNG; a full disk raises OSError (cv2.imwrite would only return
+    False and leave an empty file under the final name)."""
+    import cv2
+
+    from handvis.io.atomic import write_bytes
+
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
+    if not ok:
+        raise RuntimeError(f"cv2.imencode failed for {path}")
+    write_bytes(path, buf.tobytes())
+
+
 def render_demo(out: str | Path = "handvis-demo", scenes: int = 24, views: int = 6, seed: int = 0,
                 model: str = "lite", device: str = "cpu", threshold: float = VISIBLE_THRESHOLD) -> dict:
     """Render ``scenes`` multi-view scenes, predict, triangulate; write everything under ``out``.
@@ -61,8 +74,6 @@ def render_demo(out: str | Path = "handvis-demo", scenes: int = 24, views: int =
         raise ConfigError(f"must be 2-8, got {views}", field="views")
     if seed < 0:
         raise ConfigError(f"must be >= 0 (numpy's SeedSequence takes no negative seeds), got {seed}", field="seed")
-    import cv2
-
     from handvis.io.atomic import atomic_path, write_json
     from handvis.joints import JOINT_NAMES
     from handvis.metrics import visibility_metrics
@@ -104,9 +115,7 @@ def render_demo(out: str | Path = "handvis-demo", scenes: int = 24, views: int =
                 if hand.presence is not None:
                     pred_presence[f, v] = hand.presence
             name = f"scene{f:02d}_cam{v}.png"
-            overlay = draw_hands(view["image"], hands, threshold=threshold)
-            with atomic_path(out / "overlays" / name) as tmp:
-                cv2.imwrite(str(tmp), overlay[..., ::-1])
+            write_png(out / "overlays" / name, draw_hands(view["image"], hands, threshold=threshold))
             scene_rec["views"].append({
                 "overlay": f"overlays/{name}", "box": None if view["box"] is None else np.asarray(view["box"]).tolist(),
                 "hands": [h.to_dict(threshold) for h in hands],
@@ -167,9 +176,7 @@ def demo_image(image_path: str | Path, out: str | Path, boxes: str | Path | None
 
     The JSON is the one ``handvis predict`` writes for an image (docs/json_schema.md).
     """
-    import cv2
-
-    from handvis.io.atomic import atomic_path, write_json
+    from handvis.io.atomic import write_json
     from handvis.data.base import read_image_rgb
     from handvis.detectors import default_detector_kind, make_detector
     from handvis.inference.pipeline import HandVisibilityPipeline, image_record
@@ -182,8 +189,7 @@ def demo_image(image_path: str | Path, out: str | Path, boxes: str | Path | None
     hands = pipe(image, name=Path(image_path).name)
     out = Path(out)
     stem = Path(image_path).stem
-    with atomic_path(out / f"{stem}.png") as tmp:
-        cv2.imwrite(str(tmp), draw_hands(image, hands, threshold=threshold)[..., ::-1])
+    write_png(out / f"{stem}.png", draw_hands(image, hands, threshold=threshold))
     write_json(out / f"{stem}.json", image_record(Path(image_path).name, image, hands, model=str(model),
                                                   threshold=threshold))
     print(f"{len(hands)} hand(s) in {image_path} (detector: {kind}); wrote {out / (stem + '.png')}")

@@ -178,11 +178,12 @@ def ensure_writable_dir(folder: str | Path, *, field: str) -> Path:
 
 
 @contextlib.contextmanager
-def exclusive(folder: str | Path, what: str) -> Iterator[None]:
+def exclusive(folder: str | Path, what: str, *, lock_file: str | None = ".lock") -> Iterator[None]:
     """Hold an advisory lock on ``folder/.lock`` (released by the OS if the process dies).
 
     A second process on the same folder gets a ConfigError at once instead of both
-    writing the same checkpoints. A no-op where ``fcntl`` is missing (Windows).
+    writing the same checkpoints. ``lock_file=None`` locks the folder itself, which adds no
+    file to it (for folders that are a dataset). A no-op where ``fcntl`` is missing (Windows).
     """
     from handvis.errors import ConfigError
 
@@ -191,14 +192,16 @@ def exclusive(folder: str | Path, what: str) -> Iterator[None]:
     except ImportError:
         yield
         return
-    path = Path(folder) / ".lock"
-    fh = open(path, "a+")
+    if lock_file is None:
+        fd = os.open(folder, os.O_RDONLY)
+    else:
+        fd = os.open(Path(folder) / lock_file, os.O_RDWR | os.O_CREAT | os.O_APPEND, 0o666)
     try:
         try:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             raise ConfigError(f"another {what} is using this folder; wait for it or use another one",
                               path=folder) from None
         yield
     finally:
-        fh.close()
+        os.close(fd)

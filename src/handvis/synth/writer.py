@@ -11,15 +11,19 @@ Multi-view: ``<out>/multiview/scene_<index:05d>/scene.json`` + ``images/`` (hand
 """
 from __future__ import annotations
 
+import collections
 import functools
+import itertools
 import multiprocessing as mp
+import os
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Iterator
 
 import cv2
 import numpy as np
 from tqdm import tqdm
 
+from handvis.errors import ConfigError
 from handvis.io import atomic
 from handvis.synth.samples import MultiviewSample, Sample, render_hand_sample, sample_multiview
 
@@ -27,6 +31,9 @@ SPLITS: tuple[str, ...] = ("TRAIN", "VAL", "TEST")
 SUBSET_SUFFIX = "_synth_img"
 MULTIVIEW_DIR = "multiview"
 _STREAM_HINT, _STREAM_MULTIVIEW, _STREAM_SPEC = 0, 1, 2
+# Sides of the rendered images, in pixels. Under 32 a hand is a few pixels wide; over 2048 a render
+# takes about 0.5 GB per worker (100 bytes a pixel) and several seconds, and no hand crop needs more.
+SIZE_RANGE = (32, 2048)
 
 
 def sample_rng(seed: int, index: int, stream: int = _STREAM_HINT) -> np.random.Generator:
@@ -126,6 +133,8 @@ def write_multiview_scene(out: str | Path, seed: int, index: int, n_views: int =
     folder = Path(out) / MULTIVIEW_DIR / f"scene_{index:05d}"
     if (folder / "scene.json").exists():
         return False
+    for part in (folder, folder / "images"):  # what a killed run of this scene left
+        atomic.remove_stale_temps(part)
     mv = sample_multiview(sample_rng(seed, index, _STREAM_MULTIVIEW), n_views, width, height, look=look)
     names = [f"images/000000_cam{i}.jpg" for i in range(n_views)]
     for name, view in zip(names, mv.views):
@@ -139,30 +148,85 @@ def _init_worker() -> None:
     cv2.setNumThreads(1)  # one process per core; cv2's own threads would oversubscribe
 
 
-def _call(fn: Callable[[int], bool], index: int) -> bool:
-    return fn(index)
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask, else the machine's count)."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
 
 
-def run_parallel(fn: Callable[[int], bool], indices: Iterable[int], workers: int = 1, desc: str = "synth") -> int:
+def capped_workers(requested: int, work: int, cores: int | None = None) -> int:
+    """Processes to start for ``work`` samples: ``requested`` (0 = all cores), never more than the
+    cores (more only compete for them) nor than the samples (an idle process still costs its start)."""
+    cores = usable_cores() if cores is None else cores
+    wanted = cores if requested <= 0 else requested
+    return max(1, min(wanted, cores, work))
+
+
+# At most this many chunks per worker are queued at once: enough that no worker waits for the next
+# chunk, few enough that memory does not grow with the number of samples.
+IN_FLIGHT_PER_WORKER = 2
+MAX_CHUNK = 16
+
+
+def _call_many(fn: Callable[[int], bool], indices: list[int]) -> int:
+    return sum(bool(fn(i)) for i in indices)
+
+
+def _chunks(indices: Iterable[int], size: int) -> Iterator[list[int]]:
+    it = iter(indices)
+    while True:
+        chunk = list(itertools.islice(it, size))
+        if not chunk:
+            return
+        yield chunk
+
+
+def run_parallel(fn: Callable[[int], bool], indices: Iterable[int], workers: int = 1, desc: str = "synth",
+                 total: int | None = None) -> int:
     """Apply ``fn`` (picklable, e.g. a functools.partial of a module function) to every index.
 
-    Uses spawn-started processes when workers > 1. Returns how many calls returned True.
+    The indices are consumed lazily, in chunks of at most 16, and at most ``2 * workers`` chunks are
+    queued at a time: memory does not grow with their number (``range(10**9)`` is fine) and the first
+    samples are written at once. Uses spawn-started processes when workers > 1. ``total`` (default:
+    ``len(indices)`` where it has one) only sizes the progress bar. Returns how many calls returned True.
     """
-    indices = list(indices)
+    if total is None and hasattr(indices, "__len__"):
+        total = len(indices)
     done = 0
-    with tqdm(total=len(indices), desc=desc, disable=None, unit="img") as bar:
+    with tqdm(total=total, desc=desc, disable=None, unit="img") as bar:
         if workers <= 1:
             for i in indices:
                 done += bool(fn(i))
                 bar.update()
-        else:
-            ctx = mp.get_context("spawn")
-            with ctx.Pool(workers, initializer=_init_worker) as pool:
-                chunk = max(1, min(16, len(indices) // (workers * 8)))
-                for ok in pool.imap_unordered(functools.partial(_call, fn), indices, chunksize=chunk):
-                    done += bool(ok)
-                    bar.update()
+            return done
+        chunk = max(1, min(MAX_CHUNK, (total or 0) // (workers * 8)))
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(workers, initializer=_init_worker) as pool:
+            pending: collections.deque = collections.deque()  # (AsyncResult, chunk length), oldest first
+
+            def collect_oldest() -> int:
+                result, length = pending.popleft()
+                written = result.get()  # re-raises a worker's exception here
+                bar.update(length)
+                return written
+
+            for batch in _chunks(indices, chunk):
+                if len(pending) >= IN_FLIGHT_PER_WORKER * workers:
+                    done += collect_oldest()
+                pending.append((pool.apply_async(_call_many, (fn, batch)), len(batch)))
+            while pending:
+                done += collect_oldest()
     return done
+
+
+def _check_common(seed: int, sizes: Iterable[int], field: str) -> None:
+    """Refuse a seed numpy cannot take and image sides the renderer should not be asked for."""
+    if seed < 0:
+        raise ConfigError(f"must be >= 0 (numpy's SeedSequence takes no negative seeds), got {seed}", field="seed")
+    lo, hi = SIZE_RANGE
+    if any(not lo <= s <= hi for s in sizes):
+        raise ConfigError(f"image sides must be {lo}-{hi} px, got {tuple(sizes)}", field=field)
 
 
 def write_hint_dataset(out: str | Path, n: int, seed: int = 0, size: int = 256, workers: int = 1,
@@ -170,15 +234,31 @@ def write_hint_dataset(out: str | Path, n: int, seed: int = 0, size: int = 256, 
                        look: str = "plain", occluders: bool | None = None) -> int:
     """Write ``n`` single-hand images in the HInt layout (subsets ``<SPLIT>_<name>_img``); returns how many
     were newly written. The name changes only the folders, never the renders; ``look`` is
-    "plain", "photo" or "small" (``handvis.synth.photo``); ``occluders`` as in :func:`write_hint_sample`."""
+    "plain", "photo" or "small" (``handvis.synth.photo``); ``occluders`` as in :func:`write_hint_sample`.
+
+    The samples are rendered and written as they are drawn (memory does not grow with ``n``); a
+    second writer on the same ``out`` is refused, and temporary files that a killed run left in the
+    subset folders are removed first.
+    """
+    _check_common(seed, (size,), "size")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
     fn = functools.partial(write_hint_sample, str(out), seed, size=size, val_frac=val_frac,
                            test_frac=test_frac, quality=quality, name=name, look=look, occluders=occluders)
-    return run_parallel(fn, range(n), workers, "synth images")
+    with atomic.exclusive(out, "handvis synth", lock_file=None):
+        for split in SPLITS:
+            atomic.remove_stale_temps(out / f"{split}_{name}_img")
+        return run_parallel(fn, range(n), workers, "synth images")
 
 
 def write_multiview_dataset(out: str | Path, n_scenes: int, n_views: int = 4, seed: int = 0, width: int = 320,
                             height: int = 240, workers: int = 1, quality: int = 92, look: str = "plain") -> int:
-    """Write ``n_scenes`` multi-view scenes; returns how many were newly written."""
+    """Write ``n_scenes`` multi-view scenes, streamed as :func:`write_hint_dataset` does; returns how many
+    were newly written."""
+    _check_common(seed, (width, height), "width/height")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
     fn = functools.partial(write_multiview_scene, str(out), seed, n_views=n_views, width=width,
                            height=height, quality=quality, look=look)
-    return run_parallel(fn, range(n_scenes), workers, "synth scenes")
+    with atomic.exclusive(out, "handvis synth", lock_file=None):
+        return run_parallel(fn, range(n_scenes), workers, "synth scenes")
