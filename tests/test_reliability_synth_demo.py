@@ -235,6 +235,27 @@ def test_a_billion_images_stream_in_the_memory_of_twenty_and_a_kill_leaves_only_
     assert {k: after[k] for k in expected} == expected
 
 
+def test_ctrl_c_stops_a_parallel_synth_with_one_line(tmp_path):
+    """Ctrl-C reaches the whole process group; the workers used to print a traceback each."""
+    out = tmp_path / "synth"
+    proc = subprocess.Popen([*SYNTH, "--out", str(out), "--n", "100000", "--workers", "2", *SMALL],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
+                            start_new_session=True, preexec_fn=_limit_memory)
+    folder = out / "TRAIN_synth_img"
+    deadline = time.monotonic() + 300  # a guard against a hang, not a measurement
+    while not folder.is_dir() or not any(p.suffix == ".json" for p in folder.iterdir()):
+        assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read() if proc.poll() is not None else "hung"
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)
+    try:
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    lines = [line for line in err.replace("\r", "\n").splitlines() if line.strip() and "synth images" not in line]
+    assert proc.returncode == 130 and lines == ["handvis synth: interrupted"], err[-3000:]
+
+
 def test_a_resumed_run_removes_the_temporary_files_a_killed_one_left(tmp_path):
     hint = tmp_path / "TRAIN_synth_img"
     hint.mkdir()

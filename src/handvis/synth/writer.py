@@ -16,6 +16,7 @@ import functools
 import itertools
 import multiprocessing as mp
 import os
+import signal
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
@@ -146,6 +147,9 @@ def write_multiview_scene(out: str | Path, seed: int, index: int, n_views: int =
 
 def _init_worker() -> None:
     cv2.setNumThreads(1)  # one process per core; cv2's own threads would oversubscribe
+    # Ctrl-C reaches the whole process group: the main process stops the pool and prints one line,
+    # the workers (terminated by it) would each print a traceback.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def usable_cores() -> int:
