@@ -120,5 +120,5 @@ def run(args: argparse.Namespace) -> int:
                   f"-> {os.path.join(args.out, synth_writer.MULTIVIEW_DIR)}")
     except OSError as exc:  # a full disk (--n 10**9 fills one) or a folder made read-only during the run
         raise ConfigError(f"cannot write there ({exc.strerror or exc}); the samples written so far are whole "
-                          "and a rerun resumes after them", path=exc.filename or args.out, field="--out") from None
+                          "and a rerun keeps them", path=exc.filename or args.out, field="--out") from None
     return 0
