@@ -355,3 +355,27 @@ def test_the_same_video_twice_is_refused(tmp_path):
     video.write_bytes(b"not read: refused before opening")
     with pytest.raises(ConfigError, match="given twice"):
         read_headers([video, tmp_path / "." / "cam01.mp4"])
+
+
+def test_the_detection_cache_follows_the_visibility_model(tmp_path):
+    """A new default model or calibration must not reuse visibilities cached by the old one."""
+    from handvis.capture.detect import _cache_key, _settings
+
+    video = tmp_path / "cam01.mp4"
+    video.write_bytes(b"x")
+    default = _cache_key(video, _settings())
+    assert default == _cache_key(video, _settings())
+
+    class Net:
+        config = {"backbone": "lite"}
+        calibration = None
+
+    class Pipe:
+        net, score_at = Net(), "keypoints"
+
+    other = Pipe()
+    assert _cache_key(video, _settings(pipeline=other)) != default
+    calibrated = Pipe()
+    calibrated.net = Net()
+    calibrated.net.calibration = {"bias": 1.684}
+    assert _cache_key(video, _settings(pipeline=calibrated)) != _cache_key(video, _settings(pipeline=other))

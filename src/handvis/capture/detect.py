@@ -21,6 +21,7 @@ second run (or a run after a crash) skips detection for the views already done.
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from dataclasses import dataclass, fields
@@ -106,11 +107,27 @@ def _cache_key(video: Path, settings: dict) -> str:
     return hashlib.sha1(blob.encode()).hexdigest()
 
 
+def _model_key(pipeline: Any = None) -> str:
+    """What the cached visibilities depend on: the default model's shipped config (its calibration
+    included), or a given pipeline's model config. A new default model or calibration is a new cache."""
+    if pipeline is None:
+        from handvis.models.net import DEFAULT_MODEL, SHIPPED
+
+        config = SHIPPED[DEFAULT_MODEL] / "config.json"
+        return DEFAULT_MODEL + ":" + hashlib.sha1(config.read_bytes()).hexdigest()[:16]
+    net = getattr(pipeline, "net", None)
+    cfg = getattr(net, "config", None)
+    described = json.dumps({"config": dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else repr(cfg),
+                            "calibration": repr(getattr(net, "calibration", None)),
+                            "score_at": getattr(pipeline, "score_at", None)}, sort_keys=True, default=str)
+    return hashlib.sha1(described.encode()).hexdigest()[:16]
+
+
 def _settings(crop_size: int = 256, min_crop: float = 96.0, pose_scale: float = 0.5, max_frames: int | None = None,
-              min_detection: float = 0.2, min_tracking: float = 0.3) -> dict:
+              min_detection: float = 0.2, min_tracking: float = 0.3, pipeline: Any = None) -> dict:
     """What the cached detections depend on (besides the video)."""
     return {"crop": crop_size, "min_crop": min_crop, "pose_scale": pose_scale, "max_frames": max_frames,
-            "min_detection": min_detection, "min_tracking": min_tracking, "version": 6}
+            "min_detection": min_detection, "min_tracking": min_tracking, "model": _model_key(pipeline), "version": 6}
 
 
 def load_cached(video: str | Path, cache_dir: str | Path, max_frames: int | None = None) -> "ViewDetections | None":
@@ -139,7 +156,7 @@ def detect_view(video: str | Path, *, cache_dir: str | Path | None = None, crop_
 
     video = Path(video)
     info = video_info(video)
-    settings = _settings(crop_size, min_crop, pose_scale, max_frames, min_detection, min_tracking)
+    settings = _settings(crop_size, min_crop, pose_scale, max_frames, min_detection, min_tracking, pipeline)
     cache_path = None
     if cache_dir is not None:
         cache_path = Path(cache_dir) / f"{video.stem}.npz"
