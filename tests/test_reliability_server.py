@@ -238,3 +238,104 @@ def test_errors_do_not_show_server_paths(server, monkeypatch):
     status, body = server.post(png_bytes(), "hand.png")
     assert status == 500 and "/srv" not in body["error"] and "secret" not in body["error"]
     assert public_message("bad file /home/alice/data/x.png: y") == "bad file <x.png>: y"
+
+
+# ----------------------------------------------------------------------------- 6. the queue is bounded by bytes
+
+def _burst(srv: Server, payloads: list[tuple[bytes, str]]) -> list[tuple[int, dict, dict]]:
+    """Send every payload at once (one thread each); (status, body, headers) per request, in order."""
+    barrier, results = threading.Barrier(len(payloads)), [None] * len(payloads)
+
+    def one(i: int, data: bytes, name: str) -> None:
+        barrier.wait()
+        conn = http.client.HTTPConnection("127.0.0.1", srv.port, timeout=60)
+        try:
+            conn.request("POST", f"/api/predict?name={name}", body=data)
+            r = conn.getresponse()
+            results[i] = (r.status, json.loads(r.read()), dict(r.getheaders()))
+        except OSError as exc:
+            results[i] = (type(exc).__name__, {}, {})
+        finally:
+            conn.close()
+    threads = [threading.Thread(target=one, args=(i, d, n)) for i, (d, n) in enumerate(payloads)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(90)
+    return results
+
+
+def _settles_to_zero(app, wait: float = 5.0) -> bool:
+    """The handler gives its bytes back just after the client has its answer."""
+    deadline = time.monotonic() + wait
+    while app.queued_bytes and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return app.queued_bytes == 0
+
+
+def test_a_burst_of_fifty_small_images_is_served_with_the_default_limits():
+    # The count of 16 waiting uploads refused 31 of these 50; small images fit the byte budget.
+    srv = Server(timeout=10.0, max_connections=128)  # the defaults of DemoServer and `handvis serve`
+    try:
+        assert srv.app.max_queue is None and srv.app.max_queue_bytes >= 200_000
+        results = _burst(srv, [(png_bytes(), "hand.png")] * 50)
+        assert [r[0] for r in results] == [200] * 50, [r[0] for r in results]
+        assert _settles_to_zero(srv.app)  # every reservation given back
+    finally:
+        srv.close()
+
+
+def test_uploads_over_the_byte_budget_get_503_with_retry_after_and_are_not_kept():
+    big = np.random.default_rng(0).integers(0, 256, (200, 160, 3), dtype=np.uint8)  # noise: ~96 KB as PNG
+    data = cv2.imencode(".png", big)[1].tobytes()
+    assert 60_000 < len(data) < 100_000
+    srv = Server(timeout=10.0, max_queue_bytes=250_000)  # room for two of them, not three
+    try:
+        srv.app._lock.acquire()  # the prediction slot is taken: uploads wait (holding their bytes)
+        try:
+            results = [None] * 2
+            waiting = [threading.Thread(target=lambda i=i: results.__setitem__(i, srv.post(data, "a.png")))
+                       for i in range(2)]
+            for t in waiting:
+                t.start()
+            deadline = time.monotonic() + 10
+            while srv.app.queued_bytes < 2 * len(data) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert srv.app.queued_bytes == 2 * len(data)
+            refused = _burst(srv, [(data, "b.png")] * 3)
+            for status, body, headers in refused:
+                assert status == 503, status
+                assert "try again" in body["error"] and "--max-queue-mb" in body["error"]
+                assert headers.get("Retry-After") == "2"
+            assert srv.app.queued_bytes == 2 * len(data)  # the refused bodies were dropped, not held
+        finally:
+            srv.app._lock.release()
+        for t in waiting:
+            t.join(30)
+        assert [r[0] for r in results] == [200, 200]
+        assert _settles_to_zero(srv.app)
+        assert srv.post(data, "c.png")[0] == 200
+    finally:
+        srv.close()
+
+
+def test_a_queue_smaller_than_one_upload_is_refused():
+    from handvis.errors import ConfigError
+
+    pipe = HandVisibilityPipeline(fixed_net(), WholeImageDetector())
+    with pytest.raises(ConfigError, match="max-queue-mb"):
+        DemoApp(pipe, detector_label="x", max_upload_bytes=20 << 20, max_queue_bytes=1 << 20)
+
+
+def test_the_default_byte_budget_follows_the_free_memory(monkeypatch):
+    from handvis.web import queue as S
+
+    monkeypatch.setattr(S, "available_memory", lambda: 400 << 20)
+    assert S.default_queue_bytes(20 << 20) == 100 << 20  # a quarter of the free memory
+    monkeypatch.setattr(S, "available_memory", lambda: 64 << 30)
+    assert S.default_queue_bytes(20 << 20) == 256 << 20
+    monkeypatch.setattr(S, "available_memory", lambda: None)
+    assert S.default_queue_bytes(20 << 20) == 256 << 20
+    monkeypatch.setattr(S, "available_memory", lambda: 8 << 20)
+    assert S.default_queue_bytes(20 << 20) == 20 << 20  # never below one largest upload
+    assert S.available_memory() is None or S.available_memory() > 0

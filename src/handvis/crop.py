@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 import torch
 
+from handvis._check import as_side, as_sides, check_array
 from handvis.errors import BoxError, ConfigError, ShapeError
 
 CROP_SIZE = 256
@@ -65,15 +66,13 @@ def check_image(image_rgb) -> None:
 
 def boxes_and_sides(boxes, is_right) -> tuple[np.ndarray, np.ndarray]:
     """Boxes (N, 4) xyxy float64 and sides (N,) bool from what a caller passes (one box, a list of
-    boxes; one side for all or one per box); ShapeError naming ``boxes`` / ``is_right`` otherwise."""
-    b = np.asarray(boxes, dtype=np.float64)
+    boxes; one side for all or one per box, each True/False, 0/1 or "right"/"left"/"r"/"l", see
+    ``handvis._check.as_side``); ShapeError / ArgumentError naming ``boxes`` / ``is_right`` otherwise."""
+    b = check_array(boxes, None, field="boxes")  # a string ("0 0 10 10") or a dict is named, not parsed
     if b.size % 4 or (b.ndim > 1 and b.shape[-1] != 4):
         raise ShapeError(f"boxes must be (N, 4) x0 y0 x1 y1, got shape {b.shape}", field="boxes")
     b = b.reshape(-1, 4)
-    sides = np.asarray(is_right, dtype=bool).reshape(-1)
-    if sides.size not in (1, len(b)):
-        raise ShapeError(f"is_right must be one side or one per box ({len(b)}), got {sides.size}", field="is_right")
-    return b, np.broadcast_to(sides, (len(b),)).copy()
+    return b, as_sides(is_right, len(b), field="is_right")
 
 
 def validate_box(box, image_shape: tuple[int, ...] | None = None, *, min_side: float = 1.0) -> np.ndarray:
@@ -107,7 +106,7 @@ def crop_window(box, image_shape: tuple[int, ...], *, is_right: bool = True,
     side = max(expand * max(w, h), 1.0)
     left, top = cx - side / 2.0, cy - side / 2.0
     # Python's round (half to even) on purpose: it is what the published crop uses.
-    return CropWindow(math.floor(left), math.floor(top), max(round(side), 1), size, bool(is_right))
+    return CropWindow(math.floor(left), math.floor(top), max(round(side), 1), size, as_side(is_right))
 
 
 def crop_hand(image_rgb: np.ndarray, box, is_right: bool = True, *, size: int = CROP_SIZE,
@@ -117,11 +116,12 @@ def crop_hand(image_rgb: np.ndarray, box, is_right: bool = True, *, size: int = 
     Args:
         image_rgb: (H, W, 3) uint8 RGB image.
         box: (4,) xyxy box in pixels.
-        is_right: False mirrors the crop so that a left hand looks like a right hand.
+        is_right: False (or 0, "left", "l") mirrors the crop so that a left hand looks like a right hand.
     Returns:
         crop (size, size, 3) uint8 and the CropWindow to map points back.
     """
     check_image(image_rgb)
+    is_right = as_side(is_right)
     height, width = image_rgb.shape[:2]
     win = crop_window(box, image_rgb.shape, is_right=is_right, size=size, expand=expand)
     x0, y0, x1, y1 = validate_box(box)
@@ -145,9 +145,8 @@ def crop_hand(image_rgb: np.ndarray, box, is_right: bool = True, *, size: int = 
 
 def crop_hands(image_rgb: np.ndarray, boxes, is_right, *, size: int = CROP_SIZE,
                expand: float = EXPAND) -> tuple[np.ndarray, list[CropWindow]]:
-    """Crop several hands of one image: boxes (N, 4) xyxy, is_right (N,) -> (N, size, size, 3) uint8."""
-    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-    sides = np.broadcast_to(np.asarray(is_right, dtype=bool), (len(boxes),))
+    """Crop several hands of one image: boxes (N, 4) xyxy, is_right (N,) or one for all -> (N, size, size, 3) uint8."""
+    boxes, sides = boxes_and_sides(boxes, is_right)
     crops, windows = [], []
     for box, right in zip(boxes, sides):
         crop, win = crop_hand(image_rgb, box, bool(right), size=size, expand=expand)

@@ -57,9 +57,22 @@ class ConfigError(HandvisError):
     """A configuration file or a key=value override is invalid."""
 
 
+class ArgumentError(ConfigError, ValueError, TypeError):
+    """A Python API argument of the wrong type or an absurd value (``min_views="two"``, ``batch_size=-1``).
+
+    Also a ValueError and a TypeError: what such an argument raised before it was checked, so code
+    that caught those keeps working.
+    """
+
+
 class CacheMismatchError(HandvisError):
     """A feature cache was made with other settings than the ones requested."""
 
 
 class ShapeError(HandvisError, ValueError):
     """Array arguments have inconsistent shapes."""
+
+
+class HandvisWarning(UserWarning):
+    """Something a user should know that does not stop the work (the command line prints it on one
+    line: ``handvis VERB: warning: ...``)."""

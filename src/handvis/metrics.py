@@ -28,6 +28,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
+from handvis._check import check_number
 from handvis.errors import ShapeError
 from handvis.joints import VISIBLE_THRESHOLD
 
@@ -195,6 +196,7 @@ def visibility_metrics(probs, targets, mask=None, threshold: float = VISIBLE_THR
         within_hand_auc``, ``n_within_hand`` (hands with both classes), ``per_joint_ap`` (J,)
         and ``n`` (the number of samples N).
     """
+    threshold = check_number(threshold, "threshold", minimum=0.0, maximum=1.0)
     p, t, valid = _prepare(probs, targets, mask)
     pv, tv = p[valid], t[valid]
     counts = _counts_at(pv, tv, np.asarray([threshold], dtype=np.float64))

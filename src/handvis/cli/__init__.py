@@ -10,9 +10,10 @@ import argparse
 import importlib
 import os
 import sys
+import warnings
 
 from handvis import __version__
-from handvis.errors import HandvisError
+from handvis.errors import HandvisError, HandvisWarning
 
 # verb -> its module, which defines HELP, EXAMPLES, add_arguments(parser) and run(args).
 # One module per verb under handvis.cli; library modules never parse arguments.
@@ -190,16 +191,29 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     # FFmpeg's own lines ("moov atom not found") before handvis's one-line error on a broken video
     os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
-    try:
-        if args.verb in THREADED_VERBS:
-            configure_threads(getattr(args, "threads", None))
-        return int(args._run(args) or 0)
-    except HandvisError as exc:
-        print(f"handvis {args.verb}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"handvis {args.verb}: interrupted", file=sys.stderr)
-        return 130
+    with warnings.catch_warnings():
+        warnings.showwarning = _one_line_warnings(args.verb, warnings.showwarning)
+        try:
+            if args.verb in THREADED_VERBS:
+                configure_threads(getattr(args, "threads", None))
+            return int(args._run(args) or 0)
+        except HandvisError as exc:
+            print(f"handvis {args.verb}: error: {exc}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print(f"handvis {args.verb}: interrupted", file=sys.stderr)
+            return 130
+
+
+def _one_line_warnings(verb: str, original):
+    """handvis's own warnings as one line on stderr, ``handvis VERB: warning: ...`` (no source line);
+    others as before."""
+    def showwarning(message, category, filename, lineno, file=None, line=None):
+        if isinstance(category, type) and issubclass(category, HandvisWarning):
+            print(f"handvis {verb}: warning: {message}", file=sys.stderr)
+        else:
+            original(message, category, filename, lineno, file, line)
+    return showwarning
 
 
 if __name__ == "__main__":

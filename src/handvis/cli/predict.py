@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import warnings
@@ -11,7 +12,7 @@ import cv2
 import numpy as np
 
 from handvis.io.atomic import atomic_path, ensure_writable_dir, write_json
-from handvis.errors import ConfigError, ImageReadError
+from handvis.errors import ConfigError, HandvisWarning, ImageReadError
 from handvis.joints import VISIBLE_THRESHOLD
 
 HELP = "predict per-joint visibility for images, folders and videos (overlays + JSON)"
@@ -51,7 +52,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="visibility threshold for the 'visible' flags in the JSON (default 0.5)")
     p.add_argument("--save-crops", action="store_true", help="also write each hand's 256x256 crop")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
-    p.add_argument("--dtype", choices=("fp32", "bf16", "fp16"), default=None, help="backbone precision")
+    p.add_argument("--dtype", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
+                   help="backbone precision: auto (default) is bf16 where the device runs it natively (a CUDA GPU "
+                        "with bf16, a CPU with AVX512-BF16 or AMX), else fp32; bf16 on other CPUs is emulated, "
+                        "several times slower")
     p.add_argument("--batch-size", type=int, default=32, help="most hand crops per forward pass")
     p.add_argument("--frame-skip", type=int, default=1, help="videos: process every K-th frame (default 1 = all)")
     p.add_argument("--max-frames", type=int, default=None, help="videos: most frames to process")
@@ -208,7 +212,7 @@ class SizeGuard:
             else:
                 warnings.warn(f"{name or 'image'}: dropped a hand box: {np.round(d.box, 1).tolist()} is more than "
                               f"{self.factor:g} times the {image_rgb.shape[1]}x{image_rgb.shape[0]} image",
-                              stacklevel=2)
+                              HandvisWarning, stacklevel=2)
         return keep
 
     def __getattr__(self, item):  # lookup(), entries, close(), ... of the wrapped detector
@@ -237,23 +241,35 @@ def build_pipeline(args: argparse.Namespace, *, video: bool = False):
                                   dtype=args.dtype, conf=args.conf, batch_size=args.batch_size)
 
 
-def _unlisted(detector, name: str, video: bool = False) -> bool:
-    """True when ``detector`` reads a boxes file that has no entry for ``name``."""
-    lookup = getattr(detector, "lookup", None)
-    if lookup is None:
-        return False
-    if not video:
-        return lookup(name) is None
-    stems = {name, Path(name).stem}
-    return not any(k.split("#", 1)[0] in stems or Path(k.split("#", 1)[0]).stem in stems
-                   for k in getattr(detector, "entries", {}))
+@contextlib.contextmanager
+def warnings_to_stderr(verb: str = "predict"):
+    """The warnings raised inside the block, each as one line on stderr as it comes
+    ("handvis predict: warning: ..."), whatever filters or hooks were set around it."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("default")
+
+        def show(message, category, filename, lineno, file=None, line=None):
+            print(f"handvis {verb}: warning: {message}", file=sys.stderr)
+        warnings.showwarning = show
+        yield
 
 
 def run_settings(args: argparse.Namespace) -> dict:
     """What a video's results depend on besides the frame step, smoothing and threshold (which
     process_video adds): a resumed run must have the same."""
     return {"model": str(args.model), "detector": args.detector, "boxes": args.boxes, "keypoints": args.keypoints,
-            "score_at": getattr(args, "score_at", "keypoints"), "dtype": args.dtype, "conf": args.conf}
+            "score_at": getattr(args, "score_at", "keypoints"), "dtype": _settings_dtype(args), "conf": args.conf}
+
+
+def _settings_dtype(args: argparse.Namespace) -> str | None:
+    """The dtype a run's settings record: as given, and for auto what it picked, None for fp32 (what
+    runs from before --dtype auto recorded for the default), so their resume still matches."""
+    if args.dtype not in (None, "auto"):
+        return args.dtype
+    from handvis.io.devices import auto_dtype, dtype_name, resolve_device  # noqa: PLC0415
+
+    picked = dtype_name(auto_dtype(resolve_device(args.device)))
+    return None if picked == "fp32" else picked
 
 
 def _say(line: str) -> None:
@@ -286,7 +302,7 @@ def run(args: argparse.Namespace) -> int:
     max_pixels = max_pixels_from(getattr(args, "max_pixels", None))
     distributed.init()  # under torchrun each rank predicts its block of the inputs (docs/distributed.md)
     args.device = distributed.local_device(args.device)
-    resolve_device(args.device), resolve_dtype(args.dtype)  # before any output folder is made
+    resolve_dtype(args.dtype, resolve_device(args.device))  # before any output folder is made
     images, videos, problems = collect_inputs(args.paths)
     images, videos = _unique(images), _unique(videos)  # the same file given twice is predicted once
     for msg in problems:
@@ -336,10 +352,7 @@ def run(args: argparse.Namespace) -> int:
                 failed += 1
         if not batch:
             continue
-        for path in names:
-            if _unlisted(pipe.detector, path.name):
-                print(f"handvis predict: warning: {path}: the boxes file {args.boxes} has no entry for "
-                      f"'{path.name}' (nor '{path.stem}'): no hands", file=sys.stderr)
+        # (a boxes file without an entry for an image says so itself: one of the warnings printed here)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             results = pipe.predict_batch(batch, names=[p.name for p in names])
@@ -375,13 +388,12 @@ def run(args: argparse.Namespace) -> int:
                                      f"{max_pixels / 1e6:.3g} megapixels (--max-pixels or $HANDVIS_MAX_PIXELS)",
                                      path=path)
             vpipe = build_pipeline(args, video=True)  # a fresh detector: MediaPipe tracks within one video
-            if _unlisted(vpipe.detector, path.name, video=True):
-                print(f"handvis predict: warning: {path}: the boxes file {args.boxes} has no entry for any frame "
-                      f"of '{path.name}': no hands", file=sys.stderr)
-            summary = process_video(vpipe, path, out / video_names[path].parent, frame_skip=args.frame_skip,
-                                    max_frames=args.max_frames, smoothing=args.smoothing, resume=args.resume,
-                                    threshold=args.threshold, write_video=not args.no_video,
-                                    settings=run_settings(args))
+            # (a boxes file that lists no frame of the video warns, once, from its first frame)
+            with warnings_to_stderr():
+                summary = process_video(vpipe, path, out / video_names[path].parent, frame_skip=args.frame_skip,
+                                        max_frames=args.max_frames, smoothing=args.smoothing, resume=args.resume,
+                                        threshold=args.threshold, write_video=not args.no_video,
+                                        settings=run_settings(args))
             totals["videos"] += 1
             wrote = f"{summary.jsonl}" + (f", {summary.video}" if summary.video else "")
             _say(f"{path}: {summary.processed} frames predicted, {summary.reused} reused -> {wrote}")

@@ -20,6 +20,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from handvis._check import as_side
 from handvis.errors import AnnotationError
 from handvis.joints import NUM_JOINTS
 from handvis.data.base import MIN_BBOX_SIDE, DatasetReport, HandCropDataset, HandRecord, check_box_xyxy, float_array
@@ -46,9 +47,9 @@ def parse_line(obj: Any, folder: Path, where: str) -> dict:
     if "box" not in obj:
         raise AnnotationError("missing", path=where, field="box")
     box = check_box_xyxy(float_array(obj["box"], (4,), path=where, field_name="box"), path=where, field_name="box")
-    is_right = obj.get("is_right")
-    if not isinstance(is_right, bool):
-        raise AnnotationError("expected true or false", path=where, field="is_right")
+    if "is_right" not in obj:
+        raise AnnotationError("missing (true for a right hand, false for a left one)", path=where, field="is_right")
+    is_right = as_side(obj["is_right"], "is_right", path=where, error=AnnotationError)  # "left" is left, not true
     target = _labels(obj, "visibility", where, None)
     mask = _labels(obj, "mask", where, np.ones(NUM_JOINTS, np.float32))
     presence = _labels(obj, "presence", where, mask.copy())

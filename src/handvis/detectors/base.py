@@ -12,6 +12,9 @@ from typing import Any, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
+from handvis._check import as_side, check_array, check_number
+from handvis.errors import ShapeError
+
 
 @dataclass
 class Detection:
@@ -29,11 +32,18 @@ class Detection:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        self.box = np.asarray(self.box, dtype=np.float64).reshape(4)
-        self.is_right = bool(self.is_right)
-        self.score = float(self.score)
+        box = check_array(self.box, None, field="box")
+        if box.size != 4:
+            raise ShapeError(f"a Detection's box must be 4 numbers x0 y0 x1 y1, got shape {box.shape}", field="box")
+        self.box = box.reshape(4)
+        self.is_right = as_side(self.is_right, "is_right")  # "left" is a left hand, not a true value
+        self.score = check_number(self.score, "score", allow_inf=True)
         if self.keypoints is not None:
-            self.keypoints = np.asarray(self.keypoints, dtype=np.float64).reshape(21, 2)
+            kp = check_array(self.keypoints, None, field="keypoints")
+            if kp.size != 42:
+                raise ShapeError(f"a Detection's keypoints must be (21, 2) pixels, got shape {kp.shape}",
+                                 field="keypoints")
+            self.keypoints = kp.reshape(21, 2)
 
 
 @runtime_checkable
@@ -61,8 +71,8 @@ class WholeImageDetector:
     """
 
     def __init__(self, is_right: bool = True, expand: float = 1.25):
-        self.is_right = bool(is_right)
-        self.expand = float(expand)
+        self.is_right = as_side(is_right, "is_right")
+        self.expand = check_number(expand, "expand", above=0.0)
 
     def __call__(self, image_rgb: np.ndarray, name: str | None = None) -> list[Detection]:
         h, w = image_rgb.shape[:2]

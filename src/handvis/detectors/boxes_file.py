@@ -9,9 +9,11 @@ Format: an object mapping an image name to a list of hands::
       "clip.mp4": [...]              # every frame of a video without its own entry
     }
 
-``score`` (default 1.0) and ``keypoints`` (default none) are optional. A name is
-looked up as given, then by its file name, then by its stem; a name that is not in
-the file has no hands.
+``score`` (default 1.0) and ``keypoints`` (default none) are optional; ``is_right`` is true or
+false, or "right"/"left" ("r"/"l", any case). A name is looked up as given, then by its file
+name, then by its stem; a name that is not in the file has no hands, and the detector says so
+once per image (a :class:`~handvis.errors.HandvisWarning`): "the boxes file boxes.json has no
+entry for 'x.jpg' (nor 'x'): no hands", for a video once when no frame of it is listed.
 """
 from __future__ import annotations
 
@@ -22,7 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from handvis.errors import AnnotationError
+from handvis._check import as_side
+from handvis.errors import AnnotationError, HandvisWarning
 from handvis.detectors.base import Detection
 
 
@@ -32,6 +35,7 @@ class BoxesFileDetector:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self.entries = load_boxes_file(self.path)
+        self._warned: set[str | None] = set()
 
     def lookup(self, name: str | None) -> list[Detection] | None:
         """The detections listed for ``name``, or None when the file does not list it."""
@@ -54,7 +58,34 @@ class BoxesFileDetector:
         return None
 
     def __call__(self, image_rgb: np.ndarray, name: str | None = None) -> list[Detection]:
-        return self.lookup(name) or []
+        found = self.lookup(name)
+        if found is None:
+            self._warn_unlisted(name)
+            return []
+        return found
+
+    def lists_video(self, name: str) -> bool:
+        """Whether any entry is for a frame of the video ``name`` (or the whole video)."""
+        names = {name, Path(name).name, Path(name).stem}
+        return any(k.split("#", 1)[0] in names or Path(k.split("#", 1)[0]).stem in names for k in self.entries)
+
+    def _warn_unlisted(self, name: str | None) -> None:
+        """One warning per image (per video) the file has no entry for: its hands are not silently none."""
+        if name is None:
+            key, text = None, (f"the boxes file {self.path} lists hands by image name, and an image came without "
+                               "one: no hands (pass its file name: pipeline(image, name='x.jpg'))")
+        elif "#" in str(name):  # a video frame: frames without an entry are frames without listed hands
+            key = str(name).rsplit("#", 1)[0]
+            if self.lists_video(key):
+                return
+            text = f"{key}: the boxes file {self.path} has no entry for any frame of '{Path(key).name}': no hands"
+        else:
+            key = str(name)
+            text = (f"{key}: the boxes file {self.path} has no entry for '{Path(key).name}' "
+                    f"(nor '{Path(key).stem}'): no hands")
+        if key not in self._warned:
+            self._warned.add(key)
+            warnings.warn(text, HandvisWarning, stacklevel=3)
 
 
 def load_boxes_file(path: str | Path) -> dict[str, list[Detection]]:
@@ -77,7 +108,7 @@ def load_boxes_file(path: str | Path) -> dict[str, list[Detection]]:
         unknown.update(k for hand in hands for k in hand if k not in KNOWN_KEYS)
     if unknown:  # a typo ("keypoint") would otherwise be dropped without a word; extra fields are fine
         warnings.warn(f"{path}: ignored key(s) {', '.join(map(repr, sorted(unknown)))} (a hand has "
-                      f"{', '.join(sorted(KNOWN_KEYS))})", stacklevel=2)
+                      f"{', '.join(sorted(KNOWN_KEYS))})", HandvisWarning, stacklevel=2)
     return out
 
 
@@ -96,9 +127,7 @@ def _parse_hand(hand: Any, path: Path, where: str) -> Detection:
     if "is_right" not in hand:
         raise AnnotationError("missing (true for a right hand, false for a left one)", path=path,
                               field=f"{where}.is_right")
-    side = hand["is_right"]
-    if not isinstance(side, bool):
-        raise AnnotationError(f"must be true or false, got {side!r}", path=path, field=f"{where}.is_right")
+    side = as_side(hand["is_right"], f"{where}.is_right", path=path, error=AnnotationError)
     score = hand.get("score", 1.0)
     if isinstance(score, bool) or not isinstance(score, (int, float)) or not 0.0 <= score <= 1.0:
         raise AnnotationError(f"must be a confidence in [0, 1], got {score!r}", path=path, field=f"{where}.score")

@@ -2,10 +2,13 @@
 
 All hands of all images given to ``predict_batch`` go through the network
 together, in chunks of ``batch_size``, so a batch of images costs a few forward
-passes rather than one per hand.
+passes rather than one per hand; each chunk's crops are cut just before its forward
+pass, so memory stays bounded by ``batch_size`` however many hands there are.
 """
 from __future__ import annotations
 
+import inspect
+import os
 import warnings
 from dataclasses import dataclass, field
 from typing import Any, Sequence
@@ -13,10 +16,11 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
+from handvis._check import as_side, check_array, check_int, check_number
 from handvis.io.devices import resolve_device, resolve_dtype
 from handvis.crop import boxes_and_sides, check_image, crop_hands, crop_to_image, image_to_crop, to_tensor, validate_box
 from handvis.detectors.base import Detection
-from handvis.errors import BoxError, ConfigError, ShapeError
+from handvis.errors import BoxError, ConfigError, HandvisWarning, ShapeError
 from handvis.joints import JOINT_NAMES, NUM_JOINTS, VISIBLE_THRESHOLD
 from handvis.models.net import DEFAULT_MODEL
 
@@ -49,7 +53,7 @@ class HandResult:
 
     def visible(self, threshold: float = VISIBLE_THRESHOLD) -> np.ndarray:
         """(21,) bool: visibility >= threshold."""
-        return np.asarray(self.visibility) >= threshold
+        return np.asarray(self.visibility) >= check_number(threshold, "threshold", minimum=0.0, maximum=1.0)
 
     def to_dict(self, threshold: float = VISIBLE_THRESHOLD) -> dict[str, Any]:
         """JSON-ready dict (schema: docs/json_schema.md)."""
@@ -108,31 +112,30 @@ class HandVisibilityPipeline:
             them, so the visibility belongs to the points drawn, written and triangulated; else at
             its own landmarks) or "model" (always at its own landmarks; the keypoints returned are
             still the detector's under "auto"). Other models see only the crop.
-        device, dtype: where and in which precision the network runs (a passed module is moved).
-        conf: detections with a lower score are dropped.
-        batch_size: most crops per forward pass.
+        device, dtype: where and in which precision the network runs (a passed module is moved);
+            dtype "auto" is bf16 where the device runs it natively, else fp32 (handvis.io.devices).
+        conf: detections with a lower score are dropped (a number in [0, 1]).
+        batch_size: most crops per forward pass, and most crops held in memory at once.
     """
 
     def __init__(self, model: Any = DEFAULT_MODEL, detector=None, *, keypoints: Any = "auto",
                  score_at: str = "keypoints", device: str = "cpu", dtype: str | torch.dtype | None = None,
                  conf: float = 0.5, batch_size: int = 32):
         self.device = resolve_device(device)
-        self.dtype = resolve_dtype(dtype)
+        self.dtype = resolve_dtype(dtype, self.device)
         if isinstance(model, torch.nn.Module):
             net = model.to(self.device)
             if self.dtype is not None:  # VisibilityNet casts only its backbone; the head stays float32
                 net = net.to_dtype(self.dtype) if hasattr(net, "to_dtype") else net.to(self.dtype)
+        elif not isinstance(model, (str, os.PathLike)):
+            raise ConfigError(f"model must be a model name ('lite', 'synth', 'wilor', ...), a model folder or file, or "
+                              f"an nn.Module, got {type(model).__name__} {_short_repr(model)}", field="model")
         else:
             from handvis.models.net import load_model  # noqa: PLC0415 (heavy; only when loading by name)
 
             net = load_model(model, device=str(self.device), dtype=self.dtype)
         self.net = net.eval()
-        if isinstance(detector, str):  # a detector by name: 'mediapipe', 'yolo', 'whole' (or a boxes file path)
-            from handvis.detectors import make_detector  # noqa: PLC0415
-
-            detector = (make_detector("boxes", boxes=detector) if detector.endswith(".json")
-                        else make_detector(detector, device=str(self.device)))
-        self.detector = detector
+        self.detector = _as_detector(detector, self.device)
         if not (keypoints in KEYPOINT_SOURCES or keypoints is None or callable(keypoints)):
             raise ConfigError(f"keypoints must be one of {', '.join(KEYPOINT_SOURCES)} or a keypoint source, "
                               f"got {keypoints!r}", field="keypoints")
@@ -140,13 +143,8 @@ class HandVisibilityPipeline:
         if score_at not in SCORE_AT:
             raise ConfigError(f"score_at must be one of {', '.join(SCORE_AT)}, got {score_at!r}", field="score_at")
         self.score_at = score_at
-        try:
-            self.conf = float(conf)
-        except (TypeError, ValueError):
-            raise ConfigError(f"conf must be a number in [0, 1], got {conf!r}", field="conf") from None
-        if batch_size < 1:
-            raise ConfigError(f"batch_size must be at least 1, got {batch_size}", field="batch_size")
-        self.batch_size = int(batch_size)
+        self.conf = check_number(conf, "conf", minimum=0.0, maximum=1.0)  # conf=2 would drop every hand
+        self.batch_size = check_int(batch_size, "batch_size", minimum=1)
 
     # -- detection -----------------------------------------------------------------------
     def detect(self, image_rgb: np.ndarray, name: str | None = None) -> list[Detection]:
@@ -168,7 +166,7 @@ class HandVisibilityPipeline:
             try:
                 validate_box(d.box, shape)
             except BoxError as exc:
-                warnings.warn(f"{name or 'image'}: dropped a hand box: {exc}", stacklevel=3)
+                warnings.warn(f"{name or 'image'}: dropped a hand box: {exc}", HandvisWarning, stacklevel=3)
                 continue
             keep.append(d)
         return keep
@@ -187,49 +185,69 @@ class HandVisibilityPipeline:
 
     def predict_detections(self, images: Sequence[np.ndarray], detections: Sequence[Sequence[Detection]]
                            ) -> list[list[HandResult]]:
-        """Visibility for given detections per image (no detector involved)."""
+        """Visibility for given detections per image (no detector involved).
+
+        The hands go through the network ``batch_size`` at a time, each chunk cropped just
+        before its forward pass: 10,000 hands hold ``batch_size`` crops in memory, not 10,000
+        (the results are those of the same forward passes over all crops at once)."""
+        if isinstance(images, np.ndarray) and images.ndim == 3:
+            raise ShapeError("images must be a list of images (one (H, W, 3) array was given: pass [image])",
+                             field="images")
+        if isinstance(detections, (str, bytes, dict)) or not hasattr(detections, "__len__"):
+            raise ShapeError(f"detections must be one list of Detection per image, got {type(detections).__name__}",
+                             field="detections")
         if len(images) != len(detections):
             raise ShapeError(f"one list of detections per image: {len(images)} images, {len(detections)} lists",
                              field="detections")
-        crops, windows, given = [], [], []
-        for img, dets in zip(images, detections):
+        hands: list[tuple[int, Detection, bool]] = []  # (image index, detection, is_right) in output order
+        for i, (img, dets) in enumerate(zip(images, detections)):
             check_image(img)
-            if dets:
-                boxes = np.stack([d.box for d in dets])
-                sides = np.array([d.is_right for d in dets])
-                c, w = crop_hands(img, boxes, sides)
-                crops.append(c)
-                windows += w
-                given += [d.keypoints for d in dets]
-        all_crops = np.concatenate(crops) if crops else np.zeros((0, 256, 256, 3), np.uint8)
-        at = None
+            for d, side in _checked_detections(dets, i):
+                validate_box(d.box, img.shape)  # every box before the first forward pass, not mid-way
+                hands.append((i, d, side))
         # (with keypoints="none" the detector's keypoints are still where the joints are read, only not returned)
-        if self.score_at == "keypoints" and self.keypoints != "model" and any(kp is not None for kp in given):
-            at = np.stack([np.full((NUM_JOINTS, 2), np.nan) if kp is None
-                           else image_to_crop(np.asarray(kp, np.float64).reshape(NUM_JOINTS, 2), win)
-                           for kp, win in zip(given, windows)])
-        vis, pres, landmarks = self._run_crops(all_crops, landmarks=self.keypoints in ("auto", "model"),
-                                               keypoints=at)
-        out, k = [], 0
-        for dets in detections:
-            hands = []
-            for d in dets:
-                kp = d.keypoints
-                if landmarks is not None and (self.keypoints == "model" or kp is None):
-                    kp = crop_to_image(landmarks[k], windows[k])
-                if self.keypoints in ("none", None):
-                    kp = None
-                hands.append(HandResult(box=d.box.copy(), is_right=d.is_right, score=d.score, visibility=vis[k],
-                                        keypoints=kp, presence=None if pres is None else pres[k],
-                                        extra=dict(d.extra)))
-                k += 1
-            out.append(hands)
+        read_at = (self.score_at == "keypoints" and self.keypoints != "model"
+                   and any(d.keypoints is not None for _, d, _ in hands))
+        n = len(hands)
+        vis, pres, landmarks = np.zeros((n, NUM_JOINTS)), [], []
+        windows: list = []
+        for start in range(0, n, self.batch_size):
+            chunk = hands[start:start + self.batch_size]
+            crops, wins = [], []
+            for i in sorted({i for i, _, _ in chunk}):  # the hands of one image are consecutive
+                mine = [(d, side) for j, d, side in chunk if j == i]
+                c, w = crop_hands(images[i], np.stack([d.box for d, _ in mine]), np.array([s for _, s in mine]))
+                crops.append(c)
+                wins += w
+            at = None
+            if read_at:
+                at = np.stack([np.full((NUM_JOINTS, 2), np.nan) if d.keypoints is None
+                               else image_to_crop(np.asarray(d.keypoints, np.float64).reshape(NUM_JOINTS, 2), win)
+                               for (_, d, _), win in zip(chunk, wins)])
+            v, p, lm = self._run_crops(np.concatenate(crops), landmarks=self.keypoints in ("auto", "model"),
+                                       keypoints=at)
+            vis[start:start + len(chunk)] = v
+            pres.append(p)
+            landmarks.append(lm)
+            windows += wins
+        pres = np.concatenate(pres) if pres and all(p is not None for p in pres) else None
+        landmarks = np.concatenate(landmarks) if landmarks and all(lm is not None for lm in landmarks) else None
+        out: list[list[HandResult]] = [[] for _ in detections]
+        for k, (i, d, side) in enumerate(hands):
+            kp = d.keypoints
+            if landmarks is not None and (self.keypoints == "model" or kp is None):
+                kp = crop_to_image(landmarks[k], windows[k])
+            if self.keypoints in ("none", None):
+                kp = None
+            out[i].append(HandResult(box=d.box.copy(), is_right=side, score=d.score, visibility=vis[k],
+                                     keypoints=kp, presence=None if pres is None else pres[k], extra=dict(d.extra)))
         return out
 
     def predict_boxes(self, image_rgb: np.ndarray, boxes, is_right, scores=None) -> list[HandResult]:
         """Visibility for hand boxes (N, 4) xyxy with sides (N,), skipping the detector."""
+        check_image(image_rgb)
         boxes, sides = boxes_and_sides(boxes, is_right)
-        scores = np.ones(len(boxes)) if scores is None else np.asarray(scores, np.float64).reshape(-1)
+        scores = np.ones(len(boxes)) if scores is None else check_array(scores, None, field="scores").reshape(-1)
         if len(scores) != len(boxes) or not np.all((scores >= 0) & (scores <= 1)):  # (NaN fails too)
             raise ShapeError(f"scores must be one confidence in [0, 1] per box ({len(boxes)}), got "
                              f"{scores.tolist()}", field="scores")
@@ -244,7 +262,7 @@ class HandVisibilityPipeline:
         where the embedded models read each joint (see the class).
         """
         if keypoints is not None:
-            keypoints = np.asarray(keypoints, np.float64)
+            keypoints = check_array(keypoints, None, field="keypoints")
             if keypoints.shape != (len(crops), NUM_JOINTS, 2):
                 raise ConfigError(f"keypoints must be ({len(crops)}, {NUM_JOINTS}, 2) crop pixels, got "
                                   f"{keypoints.shape}", field="keypoints")
@@ -287,3 +305,55 @@ class HandVisibilityPipeline:
         joints = np.concatenate(lms).astype(np.float64) if lms and len(lms) == len(vis) else None
         return np.concatenate(vis).astype(np.float64), presence, joints
 
+
+
+def _as_detector(detector: Any, device: torch.device):
+    """The pipeline's detector from what a caller passes (ConfigError naming ``detector`` otherwise):
+    None (no detector: predict_boxes / predict_detections only), a detector name of
+    ``handvis.detectors.make_detector`` ('body', 'mediapipe', 'yolo', 'whole', ...), a boxes file
+    (``.json``), or a callable ``detector(image_rgb, name=None) -> [Detection]`` (handvis.detectors.base)."""
+    if detector is None:
+        return None
+    if isinstance(detector, (str, os.PathLike)):
+        from handvis.detectors import make_detector  # noqa: PLC0415 (heavy; only when a name is given)
+
+        text = os.fspath(detector)
+        if text.lower().endswith(".json") or not isinstance(detector, str) or os.path.isfile(text):
+            return make_detector("boxes", boxes=text)
+        return make_detector(text, device=str(device))
+    accepts = ("a detector name (boxes file .json, body, mediapipe, yolo, whole) or a callable "
+               "detector(image_rgb, name=None) -> [Detection] (handvis.detectors)")
+    if not callable(detector):
+        raise ConfigError(f"detector must be {accepts}, got {type(detector).__name__} {_short_repr(detector)}",
+                          field="detector")
+    try:
+        signature = inspect.signature(detector)
+    except (TypeError, ValueError):  # a builtin or C callable: nothing to check before the first image
+        return detector
+    try:
+        signature.bind(None, name=None)
+    except TypeError:
+        hint = (f" (a class was given: pass an instance, {detector.__name__}(...))" if isinstance(detector, type)
+                else "")
+        raise ConfigError(f"detector {_short_repr(detector)} cannot be called as detector(image_rgb, name=None) "
+                          f"-> [Detection]{hint}; it takes {signature}", field="detector") from None
+    return detector
+
+
+def _short_repr(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _checked_detections(dets: Any, i: int) -> list[tuple[Detection, bool]]:
+    """One image's detections with their sides (ShapeError / ArgumentError naming ``detections[i][j]``)."""
+    if dets is None or isinstance(dets, (str, bytes, dict, Detection)) or not hasattr(dets, "__iter__"):
+        raise ShapeError(f"detections[{i}] must be a list of Detection (one list per image), got "
+                         f"{type(dets).__name__}", field="detections")
+    out = []
+    for j, d in enumerate(dets):
+        if not isinstance(d, Detection):
+            raise ShapeError(f"detections[{i}][{j}] must be a handvis.detectors.Detection(box, is_right, score), "
+                             f"got {type(d).__name__}", field="detections")
+        out.append((d, as_side(d.is_right, f"detections[{i}][{j}].is_right")))
+    return out

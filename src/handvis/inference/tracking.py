@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from handvis.errors import ConfigError
+from handvis._check import check_int, check_number
 from handvis.inference.pipeline import HandResult
 
 _EPS = 1e-6
@@ -106,17 +106,13 @@ class HandTracker:
 
     def __init__(self, iou_threshold: float = 0.3, max_age: int = 30, smoothing: float = 0.0, *,
                  gate: float = 1.0, hands_per_side: int | None = 1, dedupe_iou: float = 0.5):
-        if not 0.0 <= smoothing < 1.0:
-            raise ConfigError(f"smoothing must be in [0, 1), got {smoothing}", field="smoothing")
-        if hands_per_side is not None and hands_per_side < 1:
-            raise ConfigError(f"hands_per_side must be at least 1 or None, got {hands_per_side}",
-                              field="hands_per_side")
-        self.iou_threshold = float(iou_threshold)
-        self.max_age = int(max_age)
-        self.smoothing = float(smoothing)
-        self.gate = float(gate)
-        self.hands_per_side = hands_per_side
-        self.dedupe_iou = float(dedupe_iou)
+        self.iou_threshold = check_number(iou_threshold, "iou_threshold", minimum=0.0, maximum=1.0)
+        self.max_age = check_int(max_age, "max_age", minimum=0)
+        self.smoothing = check_number(smoothing, "smoothing", minimum=0.0, below=1.0)
+        self.gate = check_number(gate, "gate", minimum=0.0, allow_inf=True)
+        self.hands_per_side = None if hands_per_side is None else check_int(hands_per_side, "hands_per_side",
+                                                                             minimum=1)
+        self.dedupe_iou = check_number(dedupe_iou, "dedupe_iou", minimum=0.0, maximum=1.0)
         self.tracks: list[Track] = []
         self.next_id = 0
         self.step = 0  # processed frames so far

@@ -35,6 +35,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
+from handvis._check import check_bool, check_int, check_number
 from handvis.io.atomic import write_text
 from handvis.errors import ConfigError, ImageReadError
 from handvis.joints import VISIBLE_THRESHOLD
@@ -163,8 +164,8 @@ def read_frames(path: str | Path, *, frame_skip: int = 1, max_frames: int | None
     count raises VideoDecodeError after the frames it did decode.
     """
     path = Path(path)
-    if frame_skip < 1:
-        raise ConfigError(f"frame_skip must be at least 1, got {frame_skip}", field="frame_skip")
+    frame_skip = check_int(frame_skip, "frame_skip", minimum=1)
+    max_frames = None if max_frames is None else check_int(max_frames, "max_frames", minimum=1)
     cap = _open(path)
     announced = max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), 0)
     index = yielded = 0
@@ -247,6 +248,12 @@ def process_video(pipeline: HandVisibilityPipeline, path: str | Path, out_dir: s
     """
     from tqdm import tqdm  # noqa: PLC0415
 
+    frame_skip = check_int(frame_skip, "frame_skip", minimum=1)
+    max_frames = None if max_frames is None else check_int(max_frames, "max_frames", minimum=1)
+    smoothing = check_number(smoothing, "smoothing", minimum=0.0, below=1.0)
+    threshold = check_number(threshold, "threshold", minimum=0.0, maximum=1.0)
+    batch_frames = check_int(batch_frames, "batch_frames", minimum=1)
+    resume, write_video = check_bool(resume, "resume"), check_bool(write_video, "write_video")
     path, out_dir = Path(path), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     info = video_info(path)
@@ -262,7 +269,7 @@ def process_video(pipeline: HandVisibilityPipeline, path: str | Path, out_dir: s
         write_text(jsonl_path, "".join(json.dumps(done[k]) + "\n" for k in sorted(done)))
     if settings is not None:
         write_text(settings_path, json.dumps(settings, indent=1, sort_keys=True) + "\n")
-    warm_up: list[np.ndarray] = []  # the stored frames just before the next new one
+    warm_up: list[tuple[int, np.ndarray]] = []  # the stored frames just before the next new one
     tracker = tracker or HandTracker(smoothing=smoothing)
     writer, tmp_video = None, None
     if write_video:
@@ -311,11 +318,11 @@ def process_video(pipeline: HandVisibilityPipeline, path: str | Path, out_dir: s
                         tracker.restore(hands)
                         counts["reused"] += 1
                         emit(index, frame, hands)
-                        warm_up = (warm_up + [frame])[max(0, len(warm_up) + 1 - WARM_UP_FRAMES):]
+                        warm_up = (warm_up + [(index, frame)])[max(0, len(warm_up) + 1 - WARM_UP_FRAMES):]
                         continue
                     if pipeline.detector is not None:  # its own tracking picks up where the stored run was
-                        for old in warm_up:  # (the detector alone: keypoint sources and filters keep no state)
-                            pipeline.detector(old)
+                        for old_index, old in warm_up:  # (the detector alone: keypoint sources keep no state)
+                            pipeline.detector(old, name=f"{path.name}#{old_index}")
                     warm_up = []
                     pending.append((index, frame))
                     if len(pending) >= batch_frames:

@@ -53,7 +53,8 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-from handvis.crop import crop_hands, crop_to_image, to_tensor, validate_box
+from handvis._check import check_bool, check_int, check_number
+from handvis.crop import boxes_and_sides, crop_hands, crop_to_image, to_tensor, validate_box
 from handvis.detectors.base import Detection
 from handvis.detectors.mediapipe_hands import detection_from_landmarks
 from handvis.errors import BoxError, ConfigError, ShapeError
@@ -162,14 +163,14 @@ class MediaPipeVisibility:
                  box_margin: float = 0.12, batch_size: int = 32, num_threads: int | None = 1):
         if labels is not None and labels not in LABEL_CONVENTIONS:
             raise ConfigError(f"labels must be one of {LABEL_CONVENTIONS} or None, got {labels!r}", field="labels")
+        self.threshold = check_number(threshold, "threshold", minimum=0.0, maximum=1.0)
+        self.mirrored = check_bool(mirrored, "mirrored")
+        self.box_margin = check_number(box_margin, "box_margin", minimum=0.0, maximum=10.0)
+        self.num_threads = None if num_threads is None else check_int(num_threads, "num_threads", minimum=1)
         self.pipeline = HandVisibilityPipeline(model=_as_model(model), device=device, dtype=dtype,
                                                batch_size=batch_size)
         self.net = self.pipeline.net
-        self.threshold = float(threshold)
         self.labels = labels
-        self.mirrored = bool(mirrored)
-        self.box_margin = float(box_margin)
-        self.num_threads = num_threads
         self.has_presence: bool | None = _model_has_presence(self.net)
 
     def detections(self, image_rgb: np.ndarray, results: Any) -> tuple[list[MediaPipeHand], list[Detection]]:
@@ -275,7 +276,7 @@ def add_visibility(image_rgb: np.ndarray, results: Any, *, model: Any = DEFAULT_
         addon = MediaPipeVisibility(model, device=device)
     else:
         addon = _default_instance(str(_as_model(model)), str(device))
-    addon.threshold = float(threshold)
+    addon.threshold = check_number(threshold, "threshold", minimum=0.0, maximum=1.0)
     return addon(image_rgb, results, return_hands=return_hands)
 
 
@@ -314,9 +315,12 @@ class OnePassTracker:
                               "or mediapipe_hand, e.g. the default 'lite' or 'synth'), got "
                               f"{getattr(getattr(self.net, 'config', None), 'backbone', type(self.net).__name__)}",
                               field="model")
+        if detect is not None and not callable(detect):
+            raise ConfigError(f"detect must be a callable detect(image_rgb) -> MediaPipe results (e.g. "
+                              f"mp.solutions.hands.Hands().process), got {type(detect).__name__}", field="detect")
         self.detect = detect
-        self.min_hand_flag = float(min_hand_flag)
-        self.redetect_every = int(redetect_every)
+        self.min_hand_flag = check_number(min_hand_flag, "min_hand_flag", minimum=0.0, maximum=1.0)
+        self.redetect_every = check_int(redetect_every, "redetect_every", minimum=0)
         self.frame = 0
         self.tracks: list[Detection] = []
 
@@ -349,8 +353,8 @@ class OnePassTracker:
     def predict(self, image_rgb: np.ndarray, boxes, is_right, extras: Sequence[dict] | None = None
                 ) -> list[HandResult]:
         """One forward for hand boxes (N, 4) xyxy with sides (N,): landmarks + visibility + presence."""
-        boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
-        sides = np.broadcast_to(np.asarray(is_right, bool), (len(boxes),))
+        check_image(image_rgb)
+        boxes, sides = boxes_and_sides(boxes, is_right)  # "left" is a left hand, never a true value
         if len(boxes) == 0:
             return []
         crops, windows = crop_hands(image_rgb, boxes, sides)

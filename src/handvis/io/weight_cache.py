@@ -18,6 +18,12 @@ verified on download and on first use. When unknown (we could not read the
 real files when writing this), the sha256 of what was downloaded is recorded
 in ``<file>.sha256`` and later uses are checked against that record; a
 warning says so once per file.
+
+Using the cache never needs to write into it: a read-only cache (a shared lab
+folder, a container image) works. The digest of a verified file is remembered
+with its size and mtime in ``<file>.sha256`` only where the folder is writable
+(write bits set and the filesystem lets us), else for this process only, so an
+unchanged multi-GB file is hashed once per process there instead of once ever.
 """
 from __future__ import annotations
 
@@ -102,7 +108,10 @@ def _sidecar(path: Path) -> Path:
 
 def _read_sidecar(side: Path) -> tuple[str, int, int]:
     """(digest, size, mtime_ns) recorded next to a file; size/mtime -1 when absent."""
-    parts = side.read_text().split()
+    try:
+        parts = side.read_text().split()
+    except (OSError, UnicodeDecodeError):  # absent or unreadable: no record
+        return "", -1, -1
     digest = parts[0].lower() if parts else ""
     try:
         return digest, int(parts[2]), int(parts[3])
@@ -110,20 +119,54 @@ def _read_sidecar(side: Path) -> tuple[str, int, int]:
         return digest, -1, -1
 
 
+# resolved path -> (size, mtime_ns, sha256) of the files verified in this process
+_verified: dict[str, tuple[int, int, str]] = {}
+
+
+def writable_dir(folder: str | Path) -> bool:
+    """Whether handvis may write into ``folder``: it has write bits and the OS allows it. (As root,
+    ``os.access`` says yes to a folder made read-only with chmod; its mode still says no.)"""
+    try:
+        mode = Path(folder).stat().st_mode
+    except OSError:
+        return False
+    return bool(mode & 0o222) and os.access(folder, os.W_OK)
+
+
+def file_sha256(path: str | Path) -> str:
+    """The sha256 of ``path``, from its up-to-date sidecar or this process's record where there is one
+    (a multi-GB file is not hashed twice), else hashed now; nothing is written."""
+    path = Path(path)
+    st = path.stat()
+    recorded, size, mtime = _read_sidecar(_sidecar(path))
+    if recorded and (size, mtime) == (st.st_size, st.st_mtime_ns):
+        return recorded
+    seen = _verified.get(str(path.resolve()))
+    if seen is not None and seen[:2] == (st.st_size, st.st_mtime_ns):
+        return seen[2]
+    digest = sha256_file(path)
+    _verified[str(path.resolve())] = (st.st_size, st.st_mtime_ns, digest)
+    return digest
+
+
 def verify(path: str | Path, entry: HubFile | None) -> str:
     """Check ``path`` against the known (or recorded) sha256; return its digest.
 
-    The digest is recorded with the file's size and mtime in ``<file>.sha256``,
-    so an unchanged multi-GB file is not hashed again on every use; a truncated
+    The digest is recorded with the file's size and mtime in ``<file>.sha256`` where the
+    folder is writable (else in this process only: nothing is written into a read-only
+    cache), so an unchanged multi-GB file is not hashed again on every use; a truncated
     or replaced file changes size/mtime and is hashed and compared.
     Raises CheckpointError when it does not match: a corrupt or replaced file.
     """
     path = Path(path)
     side = _sidecar(path)
     st = path.stat()
-    recorded, size, mtime = _read_sidecar(side) if side.exists() else ("", -1, -1)
+    recorded, size, mtime = _read_sidecar(side)
+    seen = _verified.get(str(path.resolve()))
     if recorded and size == st.st_size and mtime == st.st_mtime_ns:
         digest = recorded  # verified when recorded; the file has not changed since
+    elif seen is not None and seen[:2] == (st.st_size, st.st_mtime_ns):
+        digest = seen[2]  # verified earlier in this process (a read-only cache keeps no sidecar)
     else:
         digest = sha256_file(path)
     expected = entry.sha256 if entry else None
@@ -138,12 +181,23 @@ def verify(path: str | Path, entry: HubFile | None) -> str:
         raise CheckpointError(f"sha256 {digest} differs from the one recorded at download ({recorded}, "
                               f"in {side.name}); the file changed or is truncated; delete both and "
                               "download again", path=path)
-    if not recorded or size != st.st_size or mtime != st.st_mtime_ns:
-        write_text(side, f"{digest}  {path.name}  {st.st_size}  {st.st_mtime_ns}\n")
+    _verified[str(path.resolve())] = (st.st_size, st.st_mtime_ns, digest)
+    written = False
+    if (not recorded or size != st.st_size or mtime != st.st_mtime_ns) and writable_dir(path.parent):
+        try:
+            write_text(side, f"{digest}  {path.name}  {st.st_size}  {st.st_mtime_ns}\n")
+            written = True
+        except OSError:  # a read-only mount, a full disk: the record is only an optimisation
+            pass
     if entry and not (expected or prefix) and entry.name not in _warned_unknown:
         _warned_unknown.add(entry.name)
-        warnings.warn(f"{entry.name}: no published sha256 is known; recorded {digest[:16]}... in {side}",
-                      stacklevel=2)
+        if recorded:
+            where = f"checked against the sha256 recorded at download ({side})"
+        elif written:
+            where = f"recorded {digest[:16]}... in {side}"
+        else:
+            where = f"its sha256 {digest[:16]}... could not be recorded (the cache folder is read-only)"
+        warnings.warn(f"{entry.name}: no published sha256 is known; {where}", stacklevel=2)
     return digest
 
 

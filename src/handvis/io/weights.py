@@ -61,8 +61,11 @@ def read_checkpoint(path: str | Path, *, trust_checkpoint: bool = False) -> Any:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError("no such checkpoint file", path=path)
-    if path.suffix == ".safetensors":
+    kind = checkpoint_kind(path)
+    if kind == "safetensors" or (path.suffix == ".safetensors" and kind is None):
         return read_safetensors(path)
+    if kind is None:  # neither zip, pickle nor safetensors: never a file to "trust"
+        raise CheckpointError(not_a_checkpoint(path), path=path)
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
@@ -91,6 +94,51 @@ def read_checkpoint(path: str | Path, *, trust_checkpoint: bool = False) -> Any:
     except Exception as e:  # anything the pickle raises: it is not a usable checkpoint
         raise CheckpointError(f"cannot read the checkpoint ({type(e).__name__}: {str(e)[:200]})",
                               path=path) from None
+
+
+def checkpoint_kind(path: str | Path) -> str | None:
+    """"zip" (torch.save's format, TorchScript), "pickle" (torch's legacy format: a protocol 2+
+    pickle), "tar" (torch's format before 1.0), "safetensors" or None, from the first bytes (the
+    magic numbers); nothing is unpickled."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(512)
+    except OSError:
+        return None
+    if head[:4] in (b"PK\x03\x04", b"PK\x05\x06"):
+        return "zip"
+    if head[257:262] == b"ustar":
+        return "tar"
+    if len(head) >= 2 and head[0] == 0x80 and 2 <= head[1] <= 5:
+        return "pickle"
+    if len(head) >= 10 and head[8:9] == b"{":  # u64 little-endian header length, then the JSON header
+        n = int.from_bytes(head[:8], "little")
+        try:
+            if 2 <= n <= 100_000_000 and n + 8 <= os.path.getsize(path):
+                return "safetensors"
+        except OSError:
+            return None
+    return None
+
+
+def not_a_checkpoint(path: str | Path) -> str:
+    """The message for a file that is no checkpoint at all (its first bytes shown)."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(24)
+    except OSError as e:
+        return f"{path.name} cannot be read ({e.strerror or e})"
+    if not head:
+        return f"{path.name} is not a PyTorch checkpoint: the file is empty (a failed or interrupted copy?)"
+    if head.startswith(b"version https://git-lfs"):
+        return (f"{path.name} is not a PyTorch checkpoint but a Git LFS pointer to one: fetch the file itself "
+                "(git lfs pull, or download it again)")
+    text = head.decode("ascii", "replace") if all(32 <= b < 127 or b in (9, 10, 13) for b in head) else None
+    shown = repr(text) if text is not None else head[:16].hex(" ")
+    what = "text" if text is not None else "bytes"
+    return (f"{path.name} is not a PyTorch checkpoint (it starts with {what} {shown}, not a zip, pickle or "
+            "safetensors header); the file is corrupt, truncated or another kind of file")
 
 
 def pickle_problem(path: str | Path) -> str:

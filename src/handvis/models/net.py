@@ -11,6 +11,7 @@ builds one from a :class:`ModelConfig`.
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +19,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from handvis.errors import CheckpointError, ConfigError
+from handvis._check import check_bool
+from handvis.errors import ArgumentError, CheckpointError, ConfigError
 from handvis.errors import ShapeError
 from handvis.models.backbones import BACKBONES, build_backbone, canonical_name
 from handvis.models.config import ModelConfig
@@ -156,16 +158,18 @@ class VisibilityNet(nn.Module):
         ``reads_keypoints`` reads each joint (see ``outputs_and_landmarks``).
         """
         from handvis import crop
+        from handvis._check import check_array, check_int
 
-        if int(batch_size) < 1:
-            raise ConfigError(f"batch_size must be at least 1, got {batch_size}", field="batch_size")
+        batch_size = check_int(batch_size, "batch_size", minimum=1)
+        crop.check_image(image_rgb)
         boxes, sides = crop.boxes_and_sides(boxes, is_right)
         if len(boxes) == 0:
             return np.zeros((0, 21), dtype=np.float32)
         if keypoints is not None:
-            keypoints = np.asarray(keypoints, dtype=np.float64)
+            keypoints = check_array(keypoints, None, field="keypoints")
             if keypoints.shape != (len(boxes), 21, 2):
-                raise ShapeError(f"keypoints must be ({len(boxes)}, 21, 2) image pixels, got {keypoints.shape}")
+                raise ShapeError(f"keypoints must be ({len(boxes)}, 21, 2) image pixels, got {keypoints.shape}",
+                                 field="keypoints")
         was_training = self.training
         self.eval()
         try:
@@ -219,8 +223,9 @@ def build_model(config: ModelConfig | dict, *, pretrained: bool | None = None,
 def _finish(net: VisibilityNet, device, dtype) -> VisibilityNet:
     from handvis.io.devices import resolve_device, resolve_dtype
 
-    net.to(resolve_device(device))
-    net.to_dtype(resolve_dtype(dtype))
+    dev = resolve_device(device)
+    net.to(dev)
+    net.to_dtype(resolve_dtype(dtype, dev))
     return net.eval()
 
 
@@ -245,13 +250,26 @@ def load_model(name_or_path: str | Path = DEFAULT_MODEL, *, head: str | Path | N
     ``backbone`` is a path or hub name of the backbone weights; ``head`` a
     path or hub name of a head checkpoint (best.pt layout or our folder).
     ``backbone_kwargs`` sets the encoder's size (tiny test models).
-    ``dtype`` casts the backbone (torch.bfloat16 or "bf16", ...); the head stays float32.
+    ``dtype`` casts the backbone (torch.bfloat16 or "bf16", ...; "auto": bf16 where ``device`` runs it
+    natively, else fp32, see handvis.io.devices); the head stays float32.
     ``device`` and ``dtype`` are checked before anything loads (handvis.io.devices).
     """
     from handvis.io import weights as W
     from handvis.io.devices import resolve_device, resolve_dtype
 
-    resolve_device(device), resolve_dtype(dtype)  # fail before minutes of loading, naming the argument
+    resolve_dtype(dtype, resolve_device(device))  # fail before minutes of loading, naming the argument
+    if not isinstance(name_or_path, (str, os.PathLike)):
+        raise ArgumentError(f"name_or_path must be a model name ({', '.join(SHIPPED)}, wilor, hamer, ...), a model "
+                            f"folder or a checkpoint file, got {type(name_or_path).__name__} {name_or_path!r}",
+                            field="name_or_path")
+    for arg, value in (("head", head), ("backbone", backbone), ("mano_mean", mano_mean)):
+        if value is not None and not isinstance(value, (str, os.PathLike)):
+            raise ArgumentError(f"{arg} must be a file path or hub name, got {type(value).__name__} {value!r}",
+                                field=arg)
+    if backbone_kwargs is not None and not isinstance(backbone_kwargs, dict):
+        raise ArgumentError(f"backbone_kwargs must be a dict, got {type(backbone_kwargs).__name__}",
+                            field="backbone_kwargs")
+    trust_checkpoint = check_bool(trust_checkpoint, "trust_checkpoint")
 
     name = str(name_or_path)
     opts = dict(backbone=backbone, trust_checkpoint=trust_checkpoint, backbone_kwargs=backbone_kwargs,

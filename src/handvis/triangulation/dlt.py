@@ -36,11 +36,11 @@ from typing import Any
 
 import numpy as np
 
-from handvis._check import check_array
+from handvis._check import check_array, check_bool, check_choice, check_int, check_number
 from handvis.errors import CalibrationError, HandvisError, ShapeError
 from handvis.triangulation.dlt_fast import triangulate_fast
 
-__all__ = ["TriangulationResult", "triangulate", "check_projections", "InvalidWeightsError"]
+__all__ = ["TriangulationResult", "triangulate", "check_projections", "check_options", "InvalidWeightsError"]
 
 
 class InvalidWeightsError(HandvisError, ValueError):
@@ -248,6 +248,17 @@ def _triangulate_fast_batch(pts: np.ndarray, w: np.ndarray, Pn: np.ndarray, pp: 
     return _finish(X_c.T, ratio_f, behind, angle_f, num_views, batch, J, min_views, max_sv_ratio, min_angle_deg)
 
 
+def check_options(*, min_views: Any = 2, method: Any = "fast", depth_reweight: Any = False, min_weight: Any = 1e-6,
+                  max_sv_ratio: Any = 0.5, min_angle_deg: Any = 1.0, chunk_size: Any = 16_384) -> tuple:
+    """:func:`triangulate`'s options checked and converted, in its order; ArgumentError (also a
+    ValueError and a TypeError) naming the option otherwise: "min_views must be an integer >= 1, got 'two'"."""
+    return (check_int(min_views, "min_views", minimum=1), check_choice(method, METHODS, "method"),
+            check_bool(depth_reweight, "depth_reweight"), check_number(min_weight, "min_weight", minimum=0.0, below=1.0),
+            check_number(max_sv_ratio, "max_sv_ratio", above=0.0, allow_inf=True),
+            check_number(min_angle_deg, "min_angle_deg", minimum=0.0, below=180.0),
+            check_int(chunk_size, "chunk_size", minimum=1))
+
+
 def triangulate(points_2d: Any, projections: Any, weights: Any = None, *, min_views: int = 2,
                 method: str = "fast", depth_reweight: bool = False, min_weight: float = 1e-6,
                 max_sv_ratio: float = 0.5, min_angle_deg: float = 1.0,
@@ -271,6 +282,9 @@ def triangulate(points_2d: Any, projections: Any, weights: Any = None, *, min_vi
     between used rays is below min_angle_deg; ``behind_camera`` when a used camera sees
     the point at depth <= 0. See the module docstring for the weighting convention.
     """
+    min_views, method, depth_reweight, min_weight, max_sv_ratio, min_angle_deg, chunk_size = check_options(
+        min_views=min_views, method=method, depth_reweight=depth_reweight, min_weight=min_weight,
+        max_sv_ratio=max_sv_ratio, min_angle_deg=min_angle_deg, chunk_size=chunk_size)
     pts = _as_points(points_2d)
     P = check_projections(projections, pts)
     *batch, V, J, _ = pts.shape
@@ -283,10 +297,6 @@ def triangulate(points_2d: Any, projections: Any, weights: Any = None, *, min_vi
         if pb != batch:
             raise ShapeError(f"per-frame projections of shape {P.shape} do not match points_2d of shape "
                              f"{pts.shape} (batch {batch})", field="projections")
-    if int(min_views) < 1:
-        raise ValueError("min_views must be >= 1")
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     Pn = _normalize_projections(P)
     C = _centers(Pn)                                                            # (..., V, 3)
     pp = np.einsum("...vrk,...vk->...vr", Pn[..., :2, :3], Pn[..., 2, :3])      # principal points

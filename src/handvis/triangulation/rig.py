@@ -18,7 +18,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from handvis._check import check_array
+from handvis._check import check_array, check_bool
 from handvis.triangulation.camera import Camera
 from handvis.errors import CalibrationError, ShapeError
 from handvis.geometry import rodrigues, rq_decomposition
@@ -204,6 +204,7 @@ def prepare_projections(cameras_or_projections: Any, points_2d: Any, *, undistor
     A rig gives its (V, 3, 4) projections and the points undistorted with its distortion
     (``undistort=True``); arrays are returned as given (the array layer checks them).
     """
+    undistort = check_bool(undistort, "undistort")
     rig = _as_rig(cameras_or_projections)
     if rig is None:
         return cameras_or_projections, dlt._as_points(points_2d)

@@ -13,8 +13,9 @@ from typing import Any
 
 import numpy as np
 
-from handvis.triangulation.dlt import (TriangulationResult, _as_points, _broadcast_weights, check_projections,
-                                       triangulate)
+from handvis._check import check_choice, check_int, check_number
+from handvis.triangulation.dlt import (METHODS, TriangulationResult, _as_points, _broadcast_weights, check_options,
+                                       check_projections, triangulate)
 from handvis.triangulation.errors_stats import project_points
 
 __all__ = ["triangulate_ransac", "triangulate_irls"]
@@ -39,6 +40,13 @@ def triangulate_ransac(points_2d: Any, projections: Any, weights: Any = None, *,
     ``threshold_px`` (ties: lower mean inlier error). The best candidate's inliers are then
     re-triangulated with the prior weights. Fewer than ``min_views`` inliers -> NaN + flag.
     """
+    threshold_px = check_number(threshold_px, "threshold_px", above=0.0)
+    max_pairs = check_int(max_pairs, "max_pairs", minimum=1)
+    if seed is not None:
+        seed = check_int(seed, "seed", minimum=0)
+    min_views = check_int(min_views, "min_views", minimum=1)
+    method = check_choice(method, METHODS, "method")
+    check_options(**kwargs)  # the DLT's own options, named before any work (an unknown one: TypeError)
     pinhole = _as_points(points_2d)
     P = check_projections(projections, pinhole)
     *batch, V, J, _ = pinhole.shape
@@ -97,8 +105,12 @@ def triangulate_irls(points_2d: Any, projections: Any, weights: Any = None, *, l
     so that the residual being reweighted is the pixel error. loss: "huber" (weight
     min(1, c/r)) or "cauchy" (1 / (1 + (r/c)^2)), c = ``scale_px``.
     """
-    if loss not in ("huber", "cauchy"):
-        raise ValueError(f"loss must be 'huber' or 'cauchy', got {loss!r}")
+    loss = check_choice(loss, ("huber", "cauchy"), "loss")
+    scale_px = check_number(scale_px, "scale_px", above=0.0)
+    iterations = check_int(iterations, "iterations", minimum=0)
+    min_views = check_int(min_views, "min_views", minimum=1)
+    method = check_choice(method, METHODS, "method")
+    check_options(**kwargs)
     pinhole = _as_points(points_2d)
     P = check_projections(projections, pinhole)
     prior = _prior(pinhole, weights)

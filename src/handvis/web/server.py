@@ -13,10 +13,13 @@ Limits, so that whoever can reach the server cannot exhaust it (docs/reliability
 a request needs a Content-Length no larger than ``max_upload_bytes`` (missing,
 negative or chunked bodies are refused before anything is read); an image's
 pixel count is read from its header and refused above ``max_pixels`` before it
-is decoded; at most ``max_queue`` uploads wait for the one prediction slot (more
-get 503); at most ``max_connections`` connections are open at once (more get
-503); a connection idle for ``timeout`` seconds is closed. Error messages never
-show server paths.
+is decoded; the uploads being received or waiting for the one prediction slot
+hold at most ``max_queue_bytes`` between them (default 256 MB, or a quarter of the
+available memory where that is less), reserved from their Content-Length before
+a byte is read (one more gets 503 with Retry-After), so a burst of small images is
+served and a flood of large ones cannot exhaust memory; at most ``max_connections``
+connections are open at once (more get 503); a connection idle for ``timeout``
+seconds is closed. Error messages never show server paths.
 
 Hands come from MediaPipe when it is installed, else the whole image is one hand
 box (the page says which); a box typed on the page overrides both.
@@ -44,6 +47,7 @@ from handvis.errors import HandvisError
 from handvis.io.imagesize import DEFAULT_MAX_PIXELS, image_kind, image_size
 from handvis.joints import JOINT_NAMES, VISIBLE_THRESHOLD
 from handvis.inference.pipeline import HandVisibilityPipeline
+from handvis.web.queue import UploadQueue
 
 WEB_DIR = Path(__file__).resolve().parent  # index.html lies beside this module
 IMAGE_TYPES = {".png": "png", ".jpg": "jpeg", ".jpeg": "jpeg", ".webp": "webp", ".bmp": "bmp"}
@@ -83,13 +87,20 @@ class DemoApp:
         max_upload_bytes: larger bodies are refused with 413.
         max_video_frames: videos are cut after this many processed frames.
         max_pixels: images (and video frames) with more pixels are refused with 413, from the header.
-        max_queue: uploads waiting for the prediction slot; one more is answered 503.
+        max_queue_bytes: the uploads being received, waiting or predicted hold at most this many
+            bytes between them (reserved from each Content-Length before its body is read); one
+            more is answered 503 with Retry-After. Default :func:`default_queue_bytes`.
+        max_queue: optionally also a count: at most this many uploads wait for the prediction
+            slot (None: the bytes and the connection cap bound them).
         timeout: seconds a connection may stay silent (idle keep-alive or a stalled upload).
     """
 
     def __init__(self, pipeline: HandVisibilityPipeline, *, detector_label: str, model_label: str = "",
                  max_upload_bytes: int = 20 << 20, max_video_frames: int = 60, threshold: float = VISIBLE_THRESHOLD,
-                 max_pixels: int = DEFAULT_MAX_PIXELS, max_queue: int = 16, timeout: float = 30.0):
+                 max_pixels: int = DEFAULT_MAX_PIXELS, max_queue: int | None = None,
+                 max_queue_bytes: int | None = None, timeout: float = 30.0):
+        from handvis._check import check_int  # noqa: PLC0415
+
         self.pipeline = pipeline
         self.detector_label = detector_label
         self.model_label = model_label
@@ -97,17 +108,24 @@ class DemoApp:
         self.max_video_frames = int(max_video_frames)
         self.threshold = float(threshold)
         self.max_pixels = int(max_pixels)
-        self.max_queue = int(max_queue)
+        self.max_queue = None if max_queue is None else check_int(max_queue, "max_queue", minimum=0)
+        self.queue = UploadQueue(max_queue_bytes, self.max_upload_bytes)  # the bytes held, reserved per upload
+        self.max_queue_bytes = self.queue.budget
         self.timeout = float(timeout)
         self._lock = threading.Lock()  # one prediction at a time: bounded memory, detectors are not thread-safe
-        # The prediction slot plus the waiting room: a full one answers 503 at once instead of piling up threads.
-        self._slots = threading.BoundedSemaphore(1 + self.max_queue)
+        # The prediction slot plus the waiting room (when counted): a full one answers 503 at once.
+        self._slots = None if self.max_queue is None else threading.BoundedSemaphore(1 + self.max_queue)
+
+    @property
+    def queued_bytes(self) -> int:
+        """Bytes reserved by the uploads being received, waiting or predicted."""
+        return self.queue.held
 
     def info(self) -> dict[str, Any]:
         return {"model": self.model_label, "detector": self.detector_label,
                 "max_upload_mb": round(self.max_upload_bytes / (1 << 20), 3), "max_upload_bytes": self.max_upload_bytes,
                 "max_video_frames": self.max_video_frames, "threshold": self.threshold,
-                "max_pixels": self.max_pixels,
+                "max_pixels": self.max_pixels, "max_queue_mb": round(self.max_queue_bytes / (1 << 20), 3),
                 "joint_names": list(JOINT_NAMES), "image_types": sorted(IMAGE_TYPES), "video_types": sorted(VIDEO_TYPES)}
 
     def predict(self, data: bytes, name: str, query: dict[str, str]) -> dict[str, Any]:
@@ -143,16 +161,18 @@ class DemoApp:
                                   f"is {self.max_pixels / 1e6:.1f} (handvis serve --max-pixels)")
             if box is not None:
                 _check_box_fits(box, width, height)
-        if not self._slots.acquire(blocking=False):
+        if self._slots is not None and not self._slots.acquire(blocking=False):
             raise UploadError(HTTPStatus.SERVICE_UNAVAILABLE,
-                              f"the server is busy ({self.max_queue} uploads waiting); try again in a moment")
+                              f"the server is busy ({self.max_queue} uploads waiting, --max-queue); try again in a "
+                              "moment")
         try:
             with self._lock:
                 if ext in IMAGE_TYPES:
                     return self._image(data, name, box, is_right)
                 return self._video(data, name, ext, box, is_right)
         finally:
-            self._slots.release()
+            if self._slots is not None:
+                self._slots.release()
 
     def _too_large(self, n: int) -> str:
         return (f"the upload is {n / (1 << 20):.1f} MB; the limit is {self.max_upload_bytes / (1 << 20):.1f} MB "
@@ -332,6 +352,18 @@ def make_handler(app: DemoApp):
                 self._drain(length, limit=min(app.max_upload_bytes, 1 << 24))
                 self._json(HTTPStatus.REQUEST_ENTITY_TOO_LARGE, {"error": app._too_large(length)})
                 return
+            # Memory for the body is reserved before it is read: the uploads held at once fit the budget.
+            if not app.queue.reserve(length):
+                message = app.queue.busy_message()
+                self._drain(length, limit=min(length, 1 << 24))  # read and dropped, never kept
+                self._json(HTTPStatus.SERVICE_UNAVAILABLE, {"error": message})
+                return
+            try:
+                self._answer(length, query)
+            finally:
+                app.queue.release(length)
+
+        def _answer(self, length: int, query: dict[str, str]) -> None:
             data = self.rfile.read(length)
             if len(data) < length:  # the client went away (or timed out) mid-upload
                 self.close_connection = True
@@ -378,7 +410,7 @@ class DemoServer(ThreadingHTTPServer):
     daemon_threads = True
     request_queue_size = 128  # the listen backlog (the standard library's 5 resets bursts of connections)
 
-    def __init__(self, address, handler, *, max_connections: int = 32):
+    def __init__(self, address, handler, *, max_connections: int = 128):
         self.max_connections = int(max_connections)
         self._open = threading.BoundedSemaphore(self.max_connections)
         super().__init__(address, handler)
@@ -415,7 +447,7 @@ class DemoServer(ThreadingHTTPServer):
 
 
 def make_server(app: DemoApp, host: str = "127.0.0.1", port: int = 7860, *,
-                max_connections: int = 32) -> DemoServer:
+                max_connections: int = 128) -> DemoServer:
     """A ready server (port 0 picks a free port: read ``server.server_address``)."""
     return DemoServer((host, port), make_handler(app), max_connections=max_connections)
 

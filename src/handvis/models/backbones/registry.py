@@ -196,6 +196,4 @@ def load_weight_file(bb: nn.Module, weights: str | Path | None, default: str, *,
 
 def weights_ref(path: Path, name: str | Path) -> dict:
     """Name + sha256 of the backbone weights (stored with heads trained on them)."""
-    side = path.with_name(path.name + ".sha256")
-    text = side.read_text().strip() if side.exists() else ""
-    return {"name": Path(str(name)).name, "sha256": text.split()[0] if text else cache.sha256_file(path)}
+    return {"name": Path(str(name)).name, "sha256": cache.file_sha256(path)}
