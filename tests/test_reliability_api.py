@@ -376,3 +376,28 @@ def test_video_tracker_and_metric_arguments_name_themselves(tmp_path):
     p = np.full((4, 21), 0.6)
     with pytest.raises(ArgumentError, match="threshold"):
         visibility_metrics(p, p > 0.5, threshold=2)
+
+
+@pytest.mark.parametrize("call, field", [
+    (lambda pipe: crop_module.crop_hand(IMG, BOX, True, size="256"), "size"),
+    (lambda pipe: crop_module.crop_hand(IMG, BOX, True, size=0), "size"),
+    (lambda pipe: crop_module.crop_hand(IMG, BOX, True, expand=-1), "expand"),
+    (lambda pipe: crop_module.crop_hand(IMG, "1 2 3 4", True), "box"),
+    (lambda pipe: handvis.visibility_metrics("a", "b"), "probs"),
+    (lambda pipe: pipe.predict_crops("crops"), "crops"),
+    (lambda pipe: pipe.predict_crops(np.zeros((1, 256, 256, 3), np.float32)), "crops"),  # 0..1 crops: black
+    (lambda pipe: pipe.predict_batch("abc"), "image"),
+    (lambda pipe: pipe.predict_batch(IMG), "images"),
+    (lambda pipe: pipe.predict_batch([IMG], names=["a.png", "b.png"]), "names"),
+    (lambda pipe: HandVisibilityPipeline(tiny_net(), lambda im, name=None: "hands")(IMG), "detector"),
+    (lambda pipe: HandVisibilityPipeline(tiny_net(), "whole", keypoints=lambda im, d: 5)(IMG), "keypoints"),
+    (lambda pipe: HandVisibilityPipeline(tiny_net(), "whole", keypoints=lambda im, d: [np.zeros(5)])(IMG),
+     "keypoints"),
+    (lambda pipe: pipeline_module.image_record("a.png", IMG, [], model="m", threshold=2), "threshold"),
+])
+def test_more_api_inputs_name_the_argument(call, field):
+    pipe = HandVisibilityPipeline(tiny_net(), "whole")
+    with pytest.raises(HandvisError) as exc:
+        call(pipe)
+    one_line(exc.value, field)
+    assert exc.value.field == field or exc.value.field.startswith(field)

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 import torch
 
-from handvis._check import as_side, as_sides, check_array
+from handvis._check import as_side, as_sides, check_array, check_int, check_number
 from handvis.errors import BoxError, ConfigError, ShapeError
 
 CROP_SIZE = 256
@@ -82,7 +82,7 @@ def validate_box(box, image_shape: tuple[int, ...] | None = None, *, min_side: f
     (or a side below ``min_side``), or lies entirely outside an image of ``image_shape``, or is
     more than ``MAX_BOX_RATIO`` times the image's larger side.
     """
-    b = np.asarray(box, dtype=np.float64).reshape(-1)
+    b = check_array(box, None, field="box", error=BoxError).reshape(-1)
     if b.size != 4 or not np.all(np.isfinite(b)):
         raise BoxError(f"a box must be 4 finite numbers x0 y0 x1 y1, got {np.asarray(box).tolist()}", field="box")
     x0, y0, x1, y1 = b
@@ -100,6 +100,8 @@ def validate_box(box, image_shape: tuple[int, ...] | None = None, *, min_side: f
 def crop_window(box, image_shape: tuple[int, ...], *, is_right: bool = True,
                 size: int = CROP_SIZE, expand: float = EXPAND) -> CropWindow:
     """The integer crop window for ``box`` (xyxy pixels) in an image of ``image_shape``."""
+    size = check_int(size, "size", minimum=1)
+    expand = check_number(expand, "expand", above=0.0, maximum=4.0)  # 1.25 by default; more is a mistake
     x0, y0, x1, y1 = validate_box(box, image_shape)
     w, h = x1 - x0, y1 - y0
     cx, cy = x0 + w / 2.0, y0 + h / 2.0

@@ -28,7 +28,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from handvis._check import check_number
+from handvis._check import check_array, check_number
 from handvis.errors import ShapeError
 from handvis.joints import VISIBLE_THRESHOLD
 
@@ -109,8 +109,8 @@ def roc_auc(scores, labels) -> float:
 # ---------------------------------------------------------------- (N, J) metrics
 def _prepare(probs, targets, mask) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """-> probs (N, J) float64, targets (N, J) bool, valid (N, J) bool."""
-    p = np.asarray(probs, dtype=np.float64)
-    t = np.asarray(targets, dtype=np.float64)
+    p = check_array(probs, None, field="probs")  # a string or a dict is named, not parsed
+    t = check_array(targets, None, field="targets")
     if p.ndim == 1:
         p = p[:, None]
     if t.ndim == 1:
@@ -120,7 +120,7 @@ def _prepare(probs, targets, mask) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if mask is None:
         valid = np.ones(p.shape, dtype=bool)
     else:
-        m = np.asarray(mask, dtype=np.float64)
+        m = check_array(mask, None, field="mask")
         if m.ndim == 1:
             m = m[:, None]
         if m.shape != p.shape:

@@ -90,6 +90,7 @@ def image_record(name: str, image_rgb: np.ndarray, hands: Sequence[HandResult], 
                  threshold: float = VISIBLE_THRESHOLD) -> dict[str, Any]:
     """The per-image JSON object that `handvis predict` and `handvis demo --image` write
     (docs/json_schema.md)."""
+    threshold = check_number(threshold, "threshold", minimum=0.0, maximum=1.0)
     return {"file": name, "width": int(image_rgb.shape[1]), "height": int(image_rgb.shape[0]),
             "model": model, "threshold": threshold, "hands": [h.to_dict(threshold) for h in hands]}
 
@@ -152,11 +153,27 @@ class HandVisibilityPipeline:
         if self.detector is None:
             raise ConfigError("this pipeline has no detector; pass detector=... or call predict_boxes",
                               field="detector")
-        dets = [d for d in self.detector(image_rgb, name=name) if d.score >= self.conf]
-        dets = self._usable(dets, image_rgb.shape, name)
+        check_image(image_rgb)
+        found = self.detector(image_rgb, name=name)
+        if not isinstance(found, (list, tuple)) or not all(isinstance(d, Detection) for d in found):
+            raise ConfigError(f"the detector must return a list of Detection, got {type(found).__name__}"
+                              + (f" of {type(found[0]).__name__}" if isinstance(found, (list, tuple)) and found else ""),
+                              field="detector")
+        dets = self._usable([d for d in found if d.score >= self.conf], image_rgb.shape, name)
         if callable(self.keypoints) and dets:
-            for d, kp in zip(dets, self.keypoints(image_rgb, dets)):
-                d.keypoints = None if kp is None else np.asarray(kp, np.float64).reshape(NUM_JOINTS, 2)
+            given = self.keypoints(image_rgb, dets)
+            if not isinstance(given, (list, tuple)) or len(given) != len(dets):
+                raise ConfigError(f"the keypoint source must return one (21, 2) array or None per detection "
+                                  f"({len(dets)}), got {type(given).__name__}"
+                                  + (f" of {len(given)}" if isinstance(given, (list, tuple)) else ""),
+                                  field="keypoints")
+            for j, (d, kp) in enumerate(zip(dets, given)):
+                if kp is not None:
+                    kp = check_array(kp, None, field=f"keypoints[{j}]")
+                    if kp.size != NUM_JOINTS * 2:
+                        raise ShapeError(f"the keypoint source gave keypoints[{j}] of shape {kp.shape}, not "
+                                         f"({NUM_JOINTS}, 2)", field="keypoints")
+                d.keypoints = None if kp is None else kp.reshape(NUM_JOINTS, 2)
         return dets
 
     @staticmethod
@@ -179,7 +196,12 @@ class HandVisibilityPipeline:
     def predict_batch(self, images: Sequence[np.ndarray], names: Sequence[str | None] | None = None
                       ) -> list[list[HandResult]]:
         """Detect in every image, then run all hands of all images through the network together."""
+        if isinstance(images, np.ndarray) and images.ndim == 3:
+            raise ShapeError("images must be a list of images (one (H, W, 3) array was given: pass [image])",
+                             field="images")
         names = list(names) if names is not None else [None] * len(images)
+        if len(names) != len(images):
+            raise ShapeError(f"one name per image: {len(images)} images, {len(names)} names", field="names")
         dets = [self.detect(img, name) for img, name in zip(images, names)]
         return self.predict_detections(images, dets)
 
@@ -261,6 +283,12 @@ class HandVisibilityPipeline:
         ``keypoints`` (N, 21, 2) in crop pixels (NaN rows: none), with ``score_at="keypoints"``:
         where the embedded models read each joint (see the class).
         """
+        if isinstance(crops, torch.Tensor):
+            crops = crops.cpu().numpy()
+        if not isinstance(crops, np.ndarray) or crops.dtype != np.uint8 or crops.ndim != 4 or crops.shape[-1] != 3:
+            raise ConfigError("crops must be an (N, 256, 256, 3) uint8 RGB array (handvis.crop.crop_hands), got "
+                              + (f"{crops.dtype} {crops.shape}" if isinstance(crops, np.ndarray)
+                                 else type(crops).__name__), field="crops")
         if keypoints is not None:
             keypoints = check_array(keypoints, None, field="keypoints")
             if keypoints.shape != (len(crops), NUM_JOINTS, 2):
@@ -315,12 +343,14 @@ def _as_detector(detector: Any, device: torch.device):
     if detector is None:
         return None
     if isinstance(detector, (str, os.PathLike)):
-        from handvis.detectors import make_detector  # noqa: PLC0415 (heavy; only when a name is given)
+        from handvis.detectors import DETECTORS, make_detector  # noqa: PLC0415 (heavy; only when a name is given)
 
         text = os.fspath(detector)
+        if isinstance(detector, str) and text in DETECTORS:
+            return make_detector(text, device=str(device))
         if text.lower().endswith(".json") or not isinstance(detector, str) or os.path.isfile(text):
             return make_detector("boxes", boxes=text)
-        return make_detector(text, device=str(device))
+        return make_detector(text, device=str(device))  # an unknown name: the error lists the detectors
     accepts = ("a detector name (boxes file .json, body, mediapipe, yolo, whole) or a callable "
                "detector(image_rgb, name=None) -> [Detection] (handvis.detectors)")
     if not callable(detector):
