@@ -56,7 +56,10 @@ def run(args: argparse.Namespace) -> int:
     common = dict(out=args.out, model=args.model, device=args.device, threshold=args.threshold)
     try:
         if args.image:
-            demo_image(args.image, boxes=args.boxes, **common)
+            from handvis.cli.predict import warnings_to_stderr  # noqa: PLC0415
+
+            with warnings_to_stderr("demo"):  # e.g. a boxes file without an entry for the image
+                demo_image(args.image, boxes=args.boxes, **common)
         else:
             render_demo(scenes=args.scenes, views=args.views, seed=args.seed, **common)
     except OSError as exc:  # a full disk or a folder made read-only while the demo writes (inputs raise HandvisError)
