@@ -92,8 +92,10 @@ class ViewDetections:
             # a damaged cache file (a full disk, a copy cut short) is detected again, never fatal
             import warnings
 
+            from handvis.errors import HandvisWarning
+
             warnings.warn(f"{path}: damaged detection cache ({type(exc).__name__}); detecting this view again",
-                          stacklevel=2)
+                          HandvisWarning, stacklevel=2)
             return None
         values["width"], values["height"] = int(values["width"]), int(values["height"])
         values["fps"] = float(values["fps"])

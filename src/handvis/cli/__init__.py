@@ -220,9 +220,7 @@ def _one_line_warnings(verb: str, original):
     """handvis's own warnings as one line on stderr, ``handvis VERB: warning: ...`` (no source line);
     others as before."""
     def showwarning(message, category, filename, lineno, file=None, line=None):
-        ours = isinstance(category, type) and (issubclass(category, HandvisWarning) or (
-            issubclass(category, UserWarning) and f"{os.sep}handvis{os.sep}" in str(filename)))
-        if ours:
+        if isinstance(category, type) and issubclass(category, HandvisWarning):
             print(f"handvis {verb}: warning: {message}", file=sys.stderr)
         else:
             original(message, category, filename, lineno, file, line)
