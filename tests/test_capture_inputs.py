@@ -379,3 +379,17 @@ def test_the_detection_cache_follows_the_visibility_model(tmp_path):
     calibrated.net = Net()
     calibrated.net.calibration = {"bias": 1.684}
     assert _cache_key(video, _settings(pipeline=calibrated)) != _cache_key(video, _settings(pipeline=other))
+
+
+def test_two_views_keep_a_real_shift_and_drop_an_unsupported_one():
+    """With two cameras no view can be left out: the shift must beat no shift on both views' own error."""
+    rig = rig4().subset([0, 1])
+    body, hands = scene(F=40, seed=11)
+    shifted, _ = detections(rig, body, hands, offsets=(0, 3), seed=11, false=0.0)
+    logs = []
+    res = reconstruct(shifted, rig, offsets=None, max_offset=5, filter="none", log=logs.append)
+    assert res.offsets.tolist() == [0, 3] and any("shifted: +3 frames is clearly better" in x for x in logs)
+    body, hands = scene(F=12, seed=12)
+    short, _ = detections(rig, body, hands, offsets=(0, 0), seed=12, false=0.0, noise=4.0)
+    res = reconstruct(short, rig, offsets=None, max_offset=5, filter="none", log=lambda *_: None)
+    assert res.offsets.tolist() == [0, 0]

@@ -25,8 +25,8 @@ from handvis.capture.filters import choose_filter, smooth
 from handvis.capture.outputs import UNIT_METRES
 from handvis.capture.inputs import (NoHandsError, check_common_frames, check_detections, check_frame_rates, check_sizes,
                                     fit_to_videos, match_cameras, read_headers)
-from handvis.capture.sync import (SyncResult, clearly_better, estimate_offsets, estimate_offsets_hands,
-                                  refine_by_leaving_out)
+from handvis.capture.sync import (SyncResult, check_pair_shift, clearly_better, estimate_offsets,
+                                  estimate_offsets_hands, refine_by_leaving_out)
 from handvis.capture.timestamps import FrameTable, gather_frames, read_timestamps, table_from_offsets
 
 CAPTURE_WEIGHTS = ("auto", "visibility", "uniform")  # reconstruct(weights=...)
@@ -295,6 +295,8 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
             off = sync.offsets
             if V >= 3:   # leaving a view out needs two others to triangulate from
                 off = refine_by_leaving_out(body_u, body_w, P, off, max_offset=max_offset, names=rig.names, log=log)
+            else:
+                off = check_pair_shift(body_u, body_w, P, off, names=rig.names, log=log)
         else:
             hands_u = [_undistort(rig, v, d.hands) for v, d in enumerate(dets)]
             sync = estimate_offsets_hands(hands_u, P, max_offset=max_offset) or sync

@@ -27,7 +27,8 @@ from handvis.errors import ConfigError
 from handvis.triangulation.dlt import triangulate
 from handvis.triangulation.errors_stats import project_points
 
-__all__ = ["SyncResult", "estimate_offsets", "estimate_offsets_hands", "parse_offsets", "clearly_better"]
+__all__ = ["SyncResult", "estimate_offsets", "estimate_offsets_hands", "parse_offsets", "clearly_better",
+           "loo_costs", "refine_by_leaving_out", "check_pair_shift"]
 
 
 @dataclass
@@ -314,3 +315,43 @@ def refine_by_leaving_out(points: list[np.ndarray], weights: list[np.ndarray], p
         if off.min() < 0:
             off -= off.min()
     return off - off.min()
+
+
+def _frame_costs(points: list[np.ndarray], weights: list[np.ndarray], P: np.ndarray, shifts: np.ndarray) -> np.ndarray:
+    """(F_0,) per frame of view 0, the median reprojection error of the views triangulated together with
+    view v shifted by shifts[v] (NaN where a frame cannot be scored)."""
+    base = -int(shifts.min())
+    starts = base + shifts
+    out = np.full(len(points[0]), np.nan)
+    F = min(len(p) - int(s) for p, s in zip(points, starts))
+    if F <= 0:
+        return out
+    pts = np.stack([p[int(s):int(s) + F] for p, s in zip(points, starts)], axis=1)   # (F, V, J, 2)
+    w = np.stack([q[int(s):int(s) + F] for q, s in zip(weights, starts)], axis=1)    # (F, V, J)
+    res = triangulate(pts, P, w, min_views=2)
+    err = np.linalg.norm(project_points(res.points_3d, P) - pts, axis=-1)            # (F, V, J)
+    err = np.where((w > 0) & res.valid[:, None, :], err, np.nan).reshape(F, -1)
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        out[base:base + F] = np.nanmedian(err, axis=1)
+    return out
+
+
+def check_pair_shift(points: list[np.ndarray], weights: list[np.ndarray], projections: np.ndarray,
+                     offsets: np.ndarray, *, names: list[str] | None = None, log=None) -> np.ndarray:
+    """Two views: keep the estimated shift only where it clearly beats no shift on the per-frame
+    reprojection error of the keypoints triangulated from both (with two views no view can be left out)."""
+    off = np.asarray(offsets, int)
+    shift = int(off[1] - off[0])
+    if shift == 0:
+        return off - off.min()
+    P = np.asarray(projections, float)
+    a = _frame_costs(points, weights, P, np.array([0, shift]))
+    b = _frame_costs(points, weights, P, np.array([0, 0]))
+    better, why = clearly_better(a, b)
+    name = (names or ["view0", "view1"])[1]
+    if log:
+        log(f"sync: {name} {'shifted' if better else 'not shifted'}: {shift:+d} frames "
+            f"{'is' if better else 'would not be'} clearly better ({why})")
+    return off - off.min() if better else np.zeros_like(off)
