@@ -236,8 +236,8 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
     weighting), "uniform" (every detected joint alike), a function ``(points_2d (F, H, V, 21, 2),
     visibility (F, H, V, 21), rig) -> weights (F, H, V, 21)`` applied after a uniform association (for
     benchmarks: an oracle), or "auto": both, keeping the one with the
-    lower leave-one-view-out median on this recording (on pose2sim-demo uniform: 12.5 against
-    13.2 px). The output ``visibility`` is the model's either way. frame_table: which frame of each
+    lower leave-one-view-out median on this recording (pose2sim-demo: uniform, 12.5 against
+    13.1 px; caliscope-charuco: visibility, 6.23 against 6.27 px). The output ``visibility`` is the model's either way. frame_table: which frame of each
     view belongs to each capture frame (from timestamps); else ``offsets``, else estimated."""
     from handvis.triangulation.rig import triangulate_ransac  # takes the rig (undistorts)
 
@@ -285,7 +285,7 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
         # The body first: 33 landmarks in nearly every frame of every view give a smooth cost whose
         # minimum does not depend on the hand detector. Each view's shift is then the one that the other
         # views predict best (leaving it out), kept only where it clearly beats no shift: on pose2sim-demo
-        # cam03 +4 (27.6 px against 35.2 at 0, in 75 of 96 frames), on caliscope-charuco none.
+        # cam03 +4 (27.6 px against 35.7 at 0, lower in 75 of 96 frames), on caliscope-charuco none.
         # Hands where there is no body; their minimum is refined where it is unclear, and an estimate
         # that does not clearly beat no shift is dropped the same way.
         body_w = [np.where(d.body_vis >= 0.5, d.body_vis, 0.0) for d in dets]
