@@ -71,20 +71,30 @@ def parse_offsets(text: str, num_views: int) -> np.ndarray | None:
     return arr - arr.min()
 
 
+def _aligned_errors(points: list[np.ndarray], weights: list[np.ndarray], P: np.ndarray, shifts: np.ndarray
+                    ) -> tuple[np.ndarray, int]:
+    """Reprojection errors (F, V, J) (NaN where unused) of the views triangulated together with view v
+    shifted by shifts[v] (frame k of view 0 = k + s_v), and the frame of view 0 where they start."""
+    base = -int(shifts.min())
+    starts = base + shifts
+    F = max(min(len(p) - int(s) for p, s in zip(points, starts)), 0)
+    pts = np.stack([p[int(s):int(s) + F] for p, s in zip(points, starts)], axis=1)   # (F, V, J, 2)
+    w = np.stack([q[int(s):int(s) + F] for q, s in zip(weights, starts)], axis=1)    # (F, V, J)
+    if F == 0:
+        return np.full(w.shape, np.nan), base
+    res = triangulate(pts, P, w, min_views=2)
+    err = np.linalg.norm(project_points(res.points_3d, P) - pts, axis=-1)            # (F, V, J)
+    return np.where((w > 0) & res.valid[:, None, :], err, np.nan), base
+
+
 def _cost(points: list[np.ndarray], weights: list[np.ndarray], P: np.ndarray, shifts: np.ndarray,
           min_frames: int) -> float:
     """Median reprojection error with view v shifted by shifts[v] (frame k of view 0 = k + s_v)."""
-    base = -int(shifts.min())
-    starts = base + shifts
-    F = min(len(p) - int(s) for p, s in zip(points, starts))
-    if F < min_frames:
+    err, _ = _aligned_errors(points, weights, P, shifts)
+    if len(err) < min_frames:
         return np.nan
-    pts = np.stack([p[int(s):int(s) + F] for p, s in zip(points, starts)], axis=1)   # (F, V, J, 2)
-    w = np.stack([q[int(s):int(s) + F] for q, s in zip(weights, starts)], axis=1)    # (F, V, J)
-    res = triangulate(pts, P, w, min_views=2)
-    err = np.linalg.norm(project_points(res.points_3d, P) - pts, axis=-1)            # (F, V, J)
-    used = (w > 0) & res.valid[:, None, :]
-    return float(np.median(err[used])) if used.sum() >= min_frames else np.nan
+    used = err[np.isfinite(err)]
+    return float(np.median(used)) if used.size >= min_frames else np.nan
 
 
 def estimate_offsets(points: list[np.ndarray], weights: list[np.ndarray], projections: np.ndarray, *,
@@ -320,21 +330,12 @@ def refine_by_leaving_out(points: list[np.ndarray], weights: list[np.ndarray], p
 def _frame_costs(points: list[np.ndarray], weights: list[np.ndarray], P: np.ndarray, shifts: np.ndarray) -> np.ndarray:
     """(F_0,) per frame of view 0, the median reprojection error of the views triangulated together with
     view v shifted by shifts[v] (NaN where a frame cannot be scored)."""
-    base = -int(shifts.min())
-    starts = base + shifts
+    err, base = _aligned_errors(points, weights, P, shifts)
     out = np.full(len(points[0]), np.nan)
-    F = min(len(p) - int(s) for p, s in zip(points, starts))
-    if F <= 0:
-        return out
-    pts = np.stack([p[int(s):int(s) + F] for p, s in zip(points, starts)], axis=1)   # (F, V, J, 2)
-    w = np.stack([q[int(s):int(s) + F] for q, s in zip(weights, starts)], axis=1)    # (F, V, J)
-    res = triangulate(pts, P, w, min_views=2)
-    err = np.linalg.norm(project_points(res.points_3d, P) - pts, axis=-1)            # (F, V, J)
-    err = np.where((w > 0) & res.valid[:, None, :], err, np.nan).reshape(F, -1)
     import warnings
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        out[base:base + F] = np.nanmedian(err, axis=1)
+        out[base:base + len(err)] = np.nanmedian(err.reshape(len(err), -1), axis=1)
     return out
 
 
