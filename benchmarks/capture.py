@@ -14,14 +14,16 @@ Routes, each on the same frames (the capture's synchronisation):
   2 hands), each hand's side from MediaPipe's label, every view that has that side, unweighted DLT of
   the undistorted points;
 - capture (default flags; the time is of this run, from the videos to the last file, detection
-  included unless ``--reuse``), and capture with ``--weights uniform`` / ``--weights visibility``;
+  included unless ``--reuse``), and capture with ``--weights uniform`` / ``visibility`` / ``camera-noise``
+  (visibility x each camera's noise, fitted on the even frames);
 - oracle: capture whose weights are 1 where a view's joint agrees with the other views (leave-one-view-out
   error below tau = max(8 px, 12 % of the hand's box diagonal)) and 0.05 elsewhere, as in
   ``benchmarks/real_hands.py``; "gain" = (uniform - visibility) / (uniform - oracle) of the
   leave-one-view-out median.
 
 Figures over the joints each route outputs: reprojection error mean / median against the 2D
-detections of the views used; leave-one-view-out median (joints with >= 3 views); both hands output
+detections of the views used; leave-one-view-out median (joints with >= 3 views), over all frames and
+over the odd frames only (those the camera noise was not fitted on); both hands output
 (>= 11 joints) in the frames where the body's wrists are visible in >= 2 views (all frames where no
 body is found); median distance of the hand's wrist to the wrist triangulated from MediaPipe Pose.
 The CPU (``torch.backends.cpu.get_cpu_capability()``) and the load average are printed with the times.
@@ -163,6 +165,7 @@ def figures(reproj, loo, valid, seen, X, body_wrists, views, units) -> dict:
             warnings.simplefilter("ignore", RuntimeWarning)
             return {"reprojection mean (px)": np.nanmean(reproj), "reprojection median (px)": np.nanmedian(reproj),
                     "leave-one-view-out median (px)": np.nanmedian(loo),
+                    "the same, held-out frames (px)": np.nanmedian(loo[1::2]),
                     "both hands output (%)": 100 * cov["both_fraction"],
                     "wrist to body wrist (cm)": np.nanmedian(wd) * 100 * UNIT_METRES[units],
                     "views per joint": float(views.sum(1)[views.any(1)].mean()) if views.any() else np.nan}
@@ -184,7 +187,8 @@ def run_one(name: str, rec: dict, out: Path, reuse: bool) -> dict:
     quick = dict(kw, overlays=False, plot=False, offsets=None if rec.get("timestamps") else default.offsets,
                  timestamps=rec.get("timestamps"))
     runs = {"capture (default)": default}
-    for label, weights in (("uniform", "uniform"), ("visibility", "visibility"), ("oracle", oracle)):
+    for label, weights in (("uniform", "uniform"), ("visibility", "visibility"), ("camera-noise", "camera-noise"),
+                           ("oracle", oracle)):
         runs[label] = run_capture(videos, rec["calibration"], folder, weights=weights, write=True, **quick)
     rig = load_calibration(rec["calibration"]).subset([list(load_calibration(rec["calibration"]).names).index(str(n))
                                                        for n in default.camera_names])
@@ -215,11 +219,16 @@ def print_result(name: str, res: dict) -> None:
         d, p = t["capture (default)"][k], t["plain"][k]
         rel = f"{100 * (d - p) / p:+.0f} %" if np.isfinite(d) and np.isfinite(p) and p else ""
         print(f"| {k} | " + " | ".join(cells) + f" | {rel} |")
-    key = "leave-one-view-out median (px)"
-    u, v, o = t["uniform"][key], t["visibility"][key], t["oracle"][key]
-    gain = (u - v) / (u - o) if u > o else float("nan")
-    print(f"visibility against uniform: {v:.2f} vs {u:.2f} px; oracle {o:.2f} px; gain {100 * gain:.0f} % of the "
-          "oracle's (target >= 30 %, visibility <= uniform)")
+    for key in ("leave-one-view-out median (px)", "the same, held-out frames (px)"):
+        u, o = t["uniform"][key], t["oracle"][key]
+        parts = []
+        for label in ("visibility", "camera-noise"):
+            w = t[label][key]
+            gain = (u - w) / (u - o) if u > o else float("nan")
+            parts.append(f"{label} {w:.2f} px ({100 * gain:+.0f} % of the oracle's gain)")
+        print(f"{key}: uniform {u:.2f}, oracle {o:.2f}; " + "; ".join(parts))
+    print("(targets: weighted <= uniform and >= 30 % of the oracle's gain; camera-noise is fitted on the even "
+          "frames, so the held-out row is the honest one)")
 
 
 def main() -> None:

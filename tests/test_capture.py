@@ -368,14 +368,39 @@ def test_capture_weights_auto_keeps_the_weighting_this_recording_prefers(world):
     for informative in (True, False):
         d = _displaced_where(dets, informative)
         res = reconstruct(d, rig, offsets=[0, 0, 0, 0], weights="auto", log=lambda *_: None)
-        compared = res.figures["weights_compared"]
+        compared = res.figures["weights_compared"]       # held-out frames' leave-one-view-out medians
+        assert set(compared) == {"visibility", "uniform", "camera-noise"}
         assert res.figures["weights"] == min(compared, key=compared.get)
-        assert res.figures["leave_one_out_median_px"] == pytest.approx(min(compared.values()))
+        held_out = res.leave_one_out[1::2]                  # the frames the camera noise was not fitted on
+        assert np.nanmedian(held_out) == pytest.approx(min(compared.values()))
         chosen[informative] = res.figures["weights"]
         assert np.nanmax(res.visibility) == 1.0 and np.nanmin(res.visibility) == 0.05  # the model's, either way
-    assert chosen == {True: "visibility", False: "uniform"}
+    # equal cameras: the camera noise adds nothing, so informative visibility wins with or without it
+    assert chosen[True] in ("visibility", "camera-noise") and chosen[False] == "uniform"
     with pytest.raises(ConfigError, match="weights"):
         reconstruct(dets, rig, offsets=[0, 0, 0, 0], weights="median")
+
+
+def test_a_noisy_camera_is_learned_from_the_recording_and_weighted_down(world):
+    from handvis.capture.weighting import CameraNoise, fit_frames
+
+    rig, body, hands = world
+    dets, _ = detections(rig, body, hands, seed=4, false=0.0, miss=0.0, noise=0.5)
+    rng = np.random.default_rng(3)
+    noisy = dets[2].hands + rng.normal(0, 5.0, dets[2].hands.shape)      # camera 2: 10x the others' noise
+    dets[2] = dataclasses.replace(dets[2], hands=noisy)
+    uniform = reconstruct(dets, rig, offsets=[0, 0, 0, 0], weights="uniform", log=lambda *_: None)
+    noise = CameraNoise(uniform.leave_one_out, fit_frames(len(uniform.leave_one_out)))
+    per_camera = np.median(noise.sigma, axis=1)
+    assert per_camera.argmax() == 2 and per_camera[2] > 2 * per_camera.min()   # the others see it in their residuals too
+    res = reconstruct(dets, rig, offsets=[0, 0, 0, 0], weights="auto", log=lambda *_: None)
+    assert res.figures["weights"] == "camera-noise"
+    compared = res.figures["weights_compared"]
+    assert compared["camera-noise"] < 0.8 * compared["uniform"]
+    assert res.figures["camera_noise_px"][rig.names[2]] == pytest.approx(per_camera[2], abs=0.01)
+    # without residuals (2 views: none can be left out) every camera counts alike
+    two = CameraNoise(np.full((6, 2, 2, 21), np.nan), np.ones(6, bool))
+    assert np.all(two.sigma == two.sigma[0, 0])
 
 
 def test_sync_description_says_when_no_other_shift_could_be_scored():

@@ -28,8 +28,9 @@ from handvis.capture.inputs import (NoHandsError, check_common_frames, check_det
 from handvis.capture.sync import (SyncResult, check_pair_shift, clearly_better, estimate_offsets,
                                   estimate_offsets_hands, refine_by_leaving_out)
 from handvis.capture.timestamps import FrameTable, gather_frames, read_timestamps, table_from_offsets
+from handvis.capture.weighting import CameraNoise, fit_frames, visibility_weight
 
-CAPTURE_WEIGHTS = ("auto", "visibility", "uniform")  # reconstruct(weights=...)
+CAPTURE_WEIGHTS = ("auto", "visibility", "uniform", "camera-noise")  # reconstruct(weights=...)
 
 __all__ = ["CaptureResult", "run_capture", "reconstruct", "match_cameras", "NoHandsError"]
 
@@ -70,20 +71,6 @@ class CaptureResult:
 
 # The adult wrist-to-middle-knuckle length (joint 0 to 9), about 9-10 cm: the ruler every hand carries
 HAND_WRIST_TO_MCP_M = 0.095
-
-
-# The weight of a joint the model calls certainly hidden, relative to a visible one. Measured with
-# benchmarks/capture.py (leave-one-view-out median, visibility weights against uniform and the oracle):
-# a floor of 0.05 (the probability used as it is) gained 14 % of the oracle's gain on caliscope-charuco
-# and lost 0.8 px on pose2sim-demo; 0.3 gains 41 % there and loses 0.7 px. The model's probabilities on
-# real hands are off by about 0.12 on average (expected calibration error): a probability of 0.05 is not
-# evidence enough to cut a view's say in a joint 20-fold.
-VISIBILITY_FLOOR = 0.3
-
-
-def visibility_weight(visibility: np.ndarray) -> np.ndarray:
-    """Triangulation weight of each view's joint from its visibility probability: floor + (1 - floor) p."""
-    return VISIBILITY_FLOOR + (1.0 - VISIBILITY_FLOOR) * np.clip(visibility, 0.0, 1.0)
 
 
 def guess_units(rig: CameraRig, points_3d: np.ndarray | None = None) -> tuple[str, str]:
@@ -235,9 +222,11 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
     each view's joint in association and triangulation: "visibility" (the model's, the paper's
     weighting), "uniform" (every detected joint alike), a function ``(points_2d (F, H, V, 21, 2),
     visibility (F, H, V, 21), rig) -> weights (F, H, V, 21)`` applied after a uniform association (for
-    benchmarks: an oracle), or "auto": both, keeping the one with the
-    lower leave-one-view-out median on this recording (pose2sim-demo: uniform, 12.5 against
-    13.1 px; caliscope-charuco: visibility, 6.23 against 6.27 px). The output ``visibility`` is the model's either way. frame_table: which frame of each
+    benchmarks: an oracle), "camera-noise" (visibility x each camera's noise at each joint, learned
+    from this recording's leave-one-view-out residuals: :mod:`handvis.capture.weighting`), or "auto":
+    all three, keeping the one with the lowest leave-one-view-out median on the frames the noise was
+    not fitted on (caliscope-charuco: camera-noise; pose2sim-demo: camera-noise by 0.1 px; pose2sim
+    resampled to 10 and 6 fps: uniform). The output ``visibility`` is the model's either way. frame_table: which frame of each
     view belongs to each capture frame (from timestamps); else ``offsets``, else estimated."""
     from handvis.triangulation.rig import triangulate_ransac  # takes the rig (undistorts)
 
@@ -246,26 +235,10 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
         weights = getattr(prior_fn, "__name__", "custom")
     elif weights not in CAPTURE_WEIGHTS:
         raise ConfigError(f"weights must be one of {', '.join(CAPTURE_WEIGHTS)}, got {weights!r}", field="--weights")
-    if weights == "auto":
+    if weights in ("auto", "camera-noise"):
         opts = dict(max_offset=max_offset, filter=filter, cutoff_hz=cutoff_hz, ransac_px=ransac_px, pair_px=pair_px,
                     add_px=add_px, units=units, frame_table=frame_table)
-        by_vis = reconstruct(dets, rig, offsets=offsets, weights="visibility", log=log, **opts)
-        uniform = reconstruct(dets, rig, offsets=None if frame_table is not None else by_vis.offsets,
-                              weights="uniform", log=lambda *_: None, **opts)
-        key = "leave_one_out_median_px"
-        a, b = by_vis.figures[key], uniform.figures[key]
-        best = uniform if (np.isfinite(b) and not a <= b) else by_vis
-        if np.isfinite(a) or np.isfinite(b):
-            log(f"weights: {best.figures['weights']} (leave-one-view-out median {a:.2f} px weighted by visibility, "
-                f"{b:.2f} px uniform)")
-        else:  # leaving a view out needs a joint seen by 3 or more views
-            log("weights: visibility (no joint is seen by 3 or more views, so the two cannot be compared by "
-                "leaving a view out)")
-        best.figures["weights_compared"] = {"visibility": a, "uniform": b}
-        best.sync = by_vis.sync
-        best.timings = {k: by_vis.timings.get(k, 0.0) + uniform.timings.get(k, 0.0) for k in by_vis.timings}
-        return best
-
+        return _learned_weights(dets, rig, offsets, weights, opts, log)
     timings: dict[str, float] = {}
     V = len(dets)
     if V != len(rig):
@@ -397,6 +370,41 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
                            seen_views=seen_views, reprojection=reproj, leave_one_out=loo, sync=sync,
                            frames=table.frames, figures=figures, timings=timings, units=units)
     return result
+
+
+def _learned_weights(dets, rig: CameraRig, offsets, mode: str, opts: dict, log) -> CaptureResult:
+    """``--weights auto`` / ``camera-noise``: reconstructions weighted by visibility, uniformly, and by
+    visibility x each camera's noise (:class:`handvis.capture.weighting.CameraNoise`, fitted on every
+    other frame of the uniform one); ``auto`` keeps the one with the lowest leave-one-view-out median on
+    the frames the noise was not fitted on (visibility first on a tie), ``camera-noise`` the last."""
+    by_vis = reconstruct(dets, rig, offsets=offsets, weights="visibility", log=log, **opts)
+    same_sync = None if opts.get("frame_table") is not None else by_vis.offsets
+    quiet = lambda *_: None  # noqa: E731 (the first run already said what sync and filter did)
+    uniform = reconstruct(dets, rig, offsets=same_sync, weights="uniform", log=quiet, **opts)
+    fitted = fit_frames(len(uniform.leave_one_out))
+    noise = CameraNoise(uniform.leave_one_out, fitted)
+    learned = reconstruct(dets, rig, offsets=same_sync, weights=noise, log=quiet, **opts)
+    learned.figures["weights"] = "camera-noise"
+    runs = {"visibility": by_vis, "uniform": uniform, "camera-noise": learned}
+    held_out = {k: r.leave_one_out[~fitted] for k, r in runs.items()}
+    medians = {k: float(np.nanmedian(e)) if np.isfinite(e).any() else float("nan") for k, e in held_out.items()}
+    log(noise.describe(rig.names))
+    if mode == "camera-noise":
+        best = learned
+    elif not any(np.isfinite(m) for m in medians.values()):   # leaving a view out needs >= 3 views
+        best = by_vis
+        log("weights: visibility (no joint is seen by 3 or more views, so the weightings cannot be compared by "
+            "leaving a view out)")
+    else:
+        name = min((k for k in runs if np.isfinite(medians[k])), key=lambda k: medians[k])
+        best = runs[name]
+        log(f"weights: {name} (leave-one-view-out median on the frames the camera noise was not fitted on: "
+            + ", ".join(f"{k} {m:.2f} px" for k, m in medians.items()) + ")")
+    best.figures["weights_compared"] = medians
+    best.figures["camera_noise_px"] = dict(zip(rig.names, np.median(noise.sigma, axis=1).round(2).tolist()))
+    best.sync = by_vis.sync
+    best.timings = {k: sum(r.timings.get(k, 0.0) for r in runs.values()) for k in by_vis.timings}
+    return best
 
 
 def _keep_zero_unless_clearly_better(dets, rig, off: np.ndarray, *, log=print, **kw) -> np.ndarray:

@@ -51,10 +51,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "filter, since a low-pass there removes hand movement; the summary says which)")
     parser.add_argument("--ransac-px", type=float, default=15.0,
                         help="inlier threshold of the robust triangulation in px (default 15)")
-    parser.add_argument("--weights", choices=("auto", "visibility", "uniform"), default="auto",
+    parser.add_argument("--weights", choices=("auto", "visibility", "uniform", "camera-noise"), default="auto",
                         help="how views' joints are weighted in association and triangulation: 'visibility' (the "
-                             "model's, as in the paper), 'uniform', or 'auto' (default): both, keeping the one with the "
-                             "lower leave-one-view-out median on this recording")
+                             "model's, as in the paper), 'uniform', 'camera-noise' (visibility x each camera's noise "
+                             "at each joint, learned from this recording's leave-one-view-out residuals on every "
+                             "other frame), or 'auto' (default): all three, keeping the one with the lowest "
+                             "leave-one-view-out median on the frames the noise was not fitted on")
     parser.add_argument("--units", help=f"units of the calibration for the TRC file: {', '.join(TRC_UNITS)} "
                         "(default: guessed, mm or m)")
     parser.add_argument("--no-overlays", action="store_true", help="skip the overlay videos")
