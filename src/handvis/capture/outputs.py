@@ -95,8 +95,12 @@ def summary_table(result) -> str:
             ("sides set by the body's wrists", f"{_num(fig['sides_from_body'], '.0f', 100)} %")]
     if "weights" in fig:
         compared = fig.get("weights_compared")
-        rows.append(("weights", fig["weights"] + ("" if not compared else " (leave-one-view-out median: " + ", ".join(
-            f"{k} {_num(v, '.1f')} px" for k, v in compared.items()) + ")")))
+        rows.append(("weights", fig["weights"] + ("" if not compared else
+                                                  " (leave-one-view-out median on the odd frames: " + ", ".join(
+            f"{k} {_num(v, '.2f')} px" for k, v in compared.items()) + ")")))
+    if fig.get("camera_noise_px"):
+        rows.append(("camera noise, median over joints (px)", ", ".join(
+            f"{k} {_num(v, '.1f')}" for k, v in fig["camera_noise_px"].items())))
     if result.timings:
         rows.append(("time (s)", ", ".join(f"{k} {v:.1f}" for k, v in result.timings.items())))
     w = max(len(r[0]) for r in rows)
