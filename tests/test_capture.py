@@ -398,6 +398,9 @@ def test_a_noisy_camera_is_learned_from_the_recording_and_weighted_down(world):
     compared = res.figures["weights_compared"]
     assert compared["camera-noise"] < 0.8 * compared["uniform"]
     assert res.figures["camera_noise_px"][rig.names[2]] == pytest.approx(per_camera[2], abs=0.01)
+    explicit = reconstruct(dets, rig, offsets=[0, 0, 0, 0], weights="camera-noise", log=lambda *_: None)
+    assert explicit.figures["weights"] == "camera-noise"
+    np.testing.assert_allclose(explicit.points_3d, res.points_3d, equal_nan=True)
     # without residuals (2 views: none can be left out) every camera counts alike
     two = CameraNoise(np.full((6, 2, 2, 21), np.nan), np.ones(6, bool))
     assert np.all(two.sigma == two.sigma[0, 0])
