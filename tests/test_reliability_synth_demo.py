@@ -326,3 +326,29 @@ def test_demo_on_a_full_disk_is_one_line_naming_out_and_writes_no_empty_overlay(
     assert "--out" in lines[0] and "File too large" in lines[0], lines[0]
     # Before, cv2.imwrite only returned False and an empty overlay took the final name.
     assert not [p for p in out.rglob("*") if p.is_file()]
+
+
+def _ignores_sigint(pid: int) -> bool:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigIgn:"):
+            return bool(int(line.split()[1], 16) & (1 << (signal.SIGINT - 1)))
+    raise AssertionError(f"no SigIgn line for {pid}")
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").is_file(), reason="reads /proc")
+def test_pool_workers_ignore_ctrl_c_before_they_finish_starting():
+    """A worker still importing when Ctrl-C came printed a traceback (seen on a loaded machine): the
+    workers must ignore SIGINT from their start, not only once their initializer has run."""
+    import multiprocessing as mp
+
+    from handvis.synth.writer import _start_pool
+
+    before = signal.getsignal(signal.SIGINT)
+    pool = _start_pool(mp.get_context("spawn"), 2)
+    try:
+        pids = [p.pid for p in pool._pool]
+        assert len(pids) == 2 and all(_ignores_sigint(pid) for pid in pids)   # read at once, while they import
+        assert signal.getsignal(signal.SIGINT) is before                       # the parent's Ctrl-C is back
+    finally:
+        pool.terminate()
+        pool.join()

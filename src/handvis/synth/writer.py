@@ -17,6 +17,7 @@ import itertools
 import multiprocessing as mp
 import os
 import signal
+import threading
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
@@ -152,6 +153,20 @@ def _init_worker() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+def _start_pool(ctx, workers: int):
+    """A pool whose workers ignore Ctrl-C from their first instruction. ``_init_worker`` alone leaves a
+    window: a worker still importing when Ctrl-C comes (slow on a loaded machine) printed a traceback.
+    An ignored SIGINT is inherited through spawn's exec, and Python keeps an ignored SIGINT ignored at
+    start-up, so the parent ignores it while it starts them."""
+    if threading.current_thread() is not threading.main_thread():  # only the main thread may set handlers
+        return ctx.Pool(workers, initializer=_init_worker)
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        return ctx.Pool(workers, initializer=_init_worker)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def usable_cores() -> int:
     """The cores this process may run on (its affinity mask, else the machine's count)."""
     if hasattr(os, "sched_getaffinity"):
@@ -206,7 +221,7 @@ def run_parallel(fn: Callable[[int], bool], indices: Iterable[int], workers: int
             return done
         chunk = max(1, min(MAX_CHUNK, (total or 0) // (workers * 8)))
         ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init_worker) as pool:
+        with _start_pool(ctx, workers) as pool:
             pending: collections.deque = collections.deque()  # (AsyncResult, chunk length), oldest first
 
             def collect_oldest() -> int:
