@@ -28,6 +28,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--read-at", choices=("auto", "landmarks", "keypoints"), default="auto",
+                   help="where the embedded models read each hand's joints: 'auto' (default) at the dataset's "
+                        "keypoints where a JSONL record says they are a detector's (keypoints_from: the points "
+                        "handvis predict reads), else at the model's own landmarks; 'keypoints' at any "
+                        "keypoints given; 'landmarks' always at the model's own")
     p.add_argument("--examples", type=int, default=10, help="number of example crops to draw")
     p.add_argument("--trust-checkpoint", action="store_true", help="allow full unpickling of .pt checkpoints")
     p.add_argument("--quiet", action="store_true")
@@ -127,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
         datasets[s or "all"] = build_dataset(args.data, args.root, subsets=[s] if s else None, augment="none",
                                              min_bbox_side=args.min_box)
     result = predict_subsets(names, datasets, batch_size=args.batch_size, num_workers=args.workers,
-                             device=args.device, progress=not args.quiet)
+                             device=args.device, progress=not args.quiet, read_at=args.read_at)
     table = metrics_table(result, threshold=args.threshold,
                           labels={s: renderer_labels(ds) for s, ds in datasets.items()})
     save_predictions(result, out)

@@ -10,6 +10,8 @@ box jitter and followed by image augmentation) and returns a sample dict:
 - ``mask``: (21,) float32, 1 = the label is valid;
 - ``presence``: (21,) float32, 1 = inside the image (where unknown: the mask);
 - ``keypoints``: (21, 2) float32 crop pixels (NaN where unknown);
+- ``keypoints_given``: () bool, the keypoints are a detector's (JSONL ``keypoints_from``): the
+  points ``handvis predict`` reads a hand at, which ``handvis evaluate`` reads it at too;
 - ``meta``: dict with ``id`` (stable: sha1 of "subset/name"), ``subset``, ``index``,
   ``image`` and ``source`` paths, ``is_right`` and ``box`` (xyxy, before jitter).
 
@@ -64,6 +66,7 @@ class HandRecord:
     source: str
     id: str = ""
     depth: np.ndarray | None = None
+    keypoints_given: bool = False   # the keypoints are a detector's, the points predict reads (JSONL keypoints_from)
 
     def __post_init__(self):
         if not self.id:
@@ -266,6 +269,7 @@ class HandCropDataset(Dataset):
             "mask": torch.from_numpy(rec.mask.astype(np.float32)),
             "presence": torch.from_numpy(rec.presence.astype(np.float32)),
             "keypoints": torch.from_numpy(np.asarray(kp, np.float32)),
+            "keypoints_given": torch.tensor(bool(rec.keypoints_given and rec.keypoints is not None)),
             "keypoints_3d": torch.from_numpy(np.asarray(kp3, np.float32)),
             "meta": {
                 "id": rec.id, "subset": rec.subset, "index": int(index), "name": rec.name,

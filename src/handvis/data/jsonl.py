@@ -4,11 +4,18 @@ One object per line (blank lines and lines starting with ``#`` are ignored)::
 
     {"image": "imgs/0001.jpg", "box": [x0, y0, x1, y1], "is_right": true,
      "visibility": [21 values 0/1], "mask": [21, optional], "presence": [21, optional],
-     "keypoints": [[x, y] x 21, optional], "id": "optional name"}
+     "keypoints": [[x, y] x 21, optional], "keypoints_from": "optional: the detector that gave them",
+     "id": "optional name"}
 
 ``image`` is relative to the JSON-lines file (or absolute). ``visibility`` is the
-target (1 visible). ``mask`` defaults to all ones; ``presence`` defaults to the mask.
-The subset name is the file's stem. A malformed line raises AnnotationError naming
+target (1 visible). ``mask`` defaults to all ones; ``presence`` defaults to the mask. Also read, the
+spelling of labelled-hand files such as ``real-hands/*.jsonl``: ``box_xyxy`` for ``box``, ``side``
+("left" / "right") for ``is_right``, and ``visible`` (0, 1 or null = unlabelled, masked out; a hand
+whose ``visible`` is null has no labels and is skipped, counted as ``no_labels``) for ``visibility``;
+``side`` null (a source that did not keep it) is read as a right hand and counted as ``side_defaulted``.
+``keypoints_from`` says the keypoints are a detector's (e.g. ``handvis predict``'s), not an
+annotator's: ``handvis evaluate`` then reads the hand's joints at them, as predict does. The subset
+name is the file's stem. A malformed line raises AnnotationError naming
 ``file:line`` and the field; with ``strict=False`` it is counted (``malformed``)
 and skipped. Boxes with w or h below ``min_bbox_side`` are counted as ``small_box``.
 """
@@ -37,6 +44,15 @@ def _labels(obj: dict, key: str, where: str, default: np.ndarray | None) -> np.n
     return arr.astype(np.float32)
 
 
+def _first_key(obj: dict, keys: tuple[str, ...], where: str, why: str = "") -> str:
+    """The first of ``keys`` the line has (the others are accepted spellings), or AnnotationError."""
+    for k in keys:
+        if k in obj:
+            return k
+    also = f" (or {', '.join(repr(k) for k in keys[1:])})" if len(keys) > 1 else ""
+    raise AnnotationError(f"missing{also}{' ' + why if why else ''}", path=where, field=keys[0])
+
+
 def parse_line(obj: Any, folder: Path, where: str) -> dict:
     """Check one parsed line; returns image path, box, is_right, target, mask, presence, keypoints, name."""
     if not isinstance(obj, dict):
@@ -44,14 +60,22 @@ def parse_line(obj: Any, folder: Path, where: str) -> dict:
     image = obj.get("image")
     if not isinstance(image, str) or not image:
         raise AnnotationError("expected an image path string", path=where, field="image")
-    if "box" not in obj:
-        raise AnnotationError("missing", path=where, field="box")
-    box = check_box_xyxy(float_array(obj["box"], (4,), path=where, field_name="box"), path=where, field_name="box")
-    if "is_right" not in obj:
-        raise AnnotationError("missing (true for a right hand, false for a left one)", path=where, field="is_right")
-    is_right = as_side(obj["is_right"], "is_right", path=where, error=AnnotationError)  # "left" is left, not true
-    target = _labels(obj, "visibility", where, None)
+    box_key = _first_key(obj, ("box", "box_xyxy"), where)
+    box = check_box_xyxy(float_array(obj[box_key], (4,), path=where, field_name=box_key), path=where,
+                         field_name=box_key)
+    side_key = _first_key(obj, ("is_right", "side"), where, "(true / \"right\" for a right hand, false / \"left\" "
+                                                           "for a left one)")
+    side_unknown = side_key == "side" and obj["side"] is None   # such files: "the source did not keep it"
+    is_right = True if side_unknown else as_side(obj[side_key], side_key, path=where, error=AnnotationError)
     mask = _labels(obj, "mask", where, np.ones(NUM_JOINTS, np.float32))
+    if "visibility" not in obj and "visible" in obj:   # null = unlabelled (unsure), masked out
+        raw = [None] * NUM_JOINTS if obj["visible"] is None else obj["visible"]   # (a file's lines skip these)
+        if not isinstance(raw, list) or len(raw) != NUM_JOINTS:
+            raise AnnotationError(f"expected {NUM_JOINTS} values 0, 1 or null", path=where, field="visible")
+        if "mask" not in obj:
+            mask = np.array([v is not None for v in raw], np.float32)
+        obj = dict(obj, visibility=[0 if v is None else v for v in raw])
+    target = _labels(obj, "visibility", where, None)
     presence = _labels(obj, "presence", where, mask.copy())
     keypoints = None
     if obj.get("keypoints") is not None:
@@ -59,7 +83,8 @@ def parse_line(obj: Any, folder: Path, where: str) -> dict:
                                 field_name="keypoints").astype(np.float32)
     image_path = Path(image) if Path(image).is_absolute() else folder / image
     return {"image_path": image_path, "box": box, "is_right": is_right, "target": target, "mask": mask,
-            "presence": presence, "keypoints": keypoints, "name": str(obj.get("id", ""))}
+            "presence": presence, "keypoints": keypoints, "name": str(obj.get("id", "")),
+            "keypoints_given": keypoints is not None and bool(obj.get("keypoints_from")), "side_unknown": side_unknown}
 
 
 def scan_jsonl(path: str | Path, subset: str | None = None, *, min_bbox_side: float = MIN_BBOX_SIDE,
@@ -85,6 +110,9 @@ def scan_jsonl(path: str | Path, subset: str | None = None, *, min_bbox_side: fl
                 obj = json.loads(line)
             except ValueError as e:
                 raise AnnotationError(f"not valid JSON ({e})", path=where) from None
+            if isinstance(obj, dict) and "visibility" not in obj and "visible" in obj and obj["visible"] is None:
+                report.add(subset, "no_labels", where, "visible is null: a hand without labels")
+                continue
             item = parse_line(obj, path.parent, where)
         except AnnotationError as e:
             if strict:
@@ -101,8 +129,10 @@ def scan_jsonl(path: str | Path, subset: str | None = None, *, min_bbox_side: fl
         records.append(HandRecord(
             image_path=str(item["image_path"]), box=box, is_right=item["is_right"], target=item["target"],
             mask=item["mask"], presence=item["presence"], keypoints=item["keypoints"], subset=subset,
-            name=item["name"] or f"{number}", source=where))
+            name=item["name"] or f"{number}", source=where, keypoints_given=item["keypoints_given"]))
         report.add(subset, "kept")
+        if item["side_unknown"]:
+            report.add(subset, "side_defaulted", where, "side is null: read as a right hand")
     return records, report
 
 

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from handvis._check import check_choice
 from handvis.io.atomic import atomic_path, write_json, write_text
 from handvis.data.base import SkipUnreadable, collate, warn_unreadable
 from handvis.errors import HandvisError
@@ -66,11 +67,33 @@ def _backbone_key(backbone: torch.nn.Module) -> str:
     return f"{type(backbone).__name__}:{settings}:{module_fingerprint(backbone)}"
 
 
+READ_AT = ("auto", "landmarks", "keypoints")
+
+
+def _given_keypoints(batch: dict, read_at: str) -> torch.Tensor | None:
+    """(B, 21, 2) crop-pixel keypoints to read each hand at (NaN rows: at the model's own landmarks), or None."""
+    kp = batch.get("keypoints")
+    if read_at == "landmarks" or kp is None:
+        return None
+    rows = torch.isfinite(kp).all(-1).all(-1)
+    if read_at == "auto":
+        rows = rows & batch["keypoints_given"].bool()
+    if not rows.any():
+        return None
+    return torch.where(rows[:, None, None], kp, torch.full_like(kp, float("nan")))
+
+
 @torch.no_grad()
 def predict_subsets(nets: dict[str, torch.nn.Module], datasets: dict[str, Any], *, batch_size: int = 64,
-                    num_workers: int = 0, device: str = "cpu", progress: bool = True
+                    num_workers: int = 0, device: str = "cpu", progress: bool = True, read_at: str = "auto"
                     ) -> dict[str, dict[str, SubsetPredictions]]:
-    """Probabilities of every net on every subset: ``result[model][subset]``."""
+    """Probabilities of every net on every subset: ``result[model][subset]``.
+
+    read_at: where a model that reads keypoints (``reads_keypoints``: the embedded models) scores each
+    hand's joints: "auto" at the dataset's keypoints where they are a detector's (JSONL
+    ``keypoints_from``: the points ``handvis predict`` reads), else at its own landmarks; "keypoints" at
+    any keypoints the dataset has; "landmarks" always at its own."""
+    check_choice(read_at, READ_AT, "read_at")
     groups: dict[str, list[str]] = {}
     for name, net in nets.items():
         net.eval()
@@ -89,9 +112,15 @@ def predict_subsets(nets: dict[str, torch.nn.Module], datasets: dict[str, Any], 
                 skipped.extend(batch["unreadable"])
                 if not batch["ids"]:
                     continue
-                feat = first.features(batch["image"].to(device))
+                keypoints = _given_keypoints(batch, read_at)
+                feat = None
                 for n in names:
-                    out = nets[n].head_outputs(feat)
+                    net = nets[n]
+                    if keypoints is not None and getattr(net, "reads_keypoints", False):
+                        out = net.outputs_and_landmarks(batch["image"].to(device), keypoints.to(device))[0]
+                    else:
+                        feat = first.features(batch["image"].to(device)) if feat is None else feat
+                        out = net.head_outputs(feat)
                     acc[n]["p"].append(torch.sigmoid(out["visible"].float()).cpu().numpy())
                     if "presence" in out:
                         acc[n]["q"].append(torch.sigmoid(out["presence"].float()).cpu().numpy())
