@@ -87,6 +87,7 @@ def test_labelled_hand_files_spelling_is_read(tmp_path, hands):
     bad.write_text(json.dumps({"image": image, "side": "left", "visible": [1] * 21}) + "\n")
     with pytest.raises(AnnotationError, match=r"bad.jsonl:1.*box.*box_xyxy"):
         scan_jsonl(bad)
-    bad.write_text(json.dumps({"image": image, "box": recs[0]["box"], "side": "left", "visible": [1] * 20}) + "\n")
-    with pytest.raises(AnnotationError, match="visible"):
-        scan_jsonl(bad)
+    for visible in ([1] * 20, [2] + [1] * 20, [True] * 21):
+        bad.write_text(json.dumps({"image": image, "box": recs[0]["box"], "side": "left", "visible": visible}) + "\n")
+        with pytest.raises(AnnotationError, match="visible"):
+            scan_jsonl(bad)

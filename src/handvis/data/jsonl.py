@@ -70,7 +70,8 @@ def parse_line(obj: Any, folder: Path, where: str) -> dict:
     mask = _labels(obj, "mask", where, np.ones(NUM_JOINTS, np.float32))
     if "visibility" not in obj and "visible" in obj:   # null = unlabelled (unsure), masked out
         raw = [None] * NUM_JOINTS if obj["visible"] is None else obj["visible"]   # (a file's lines skip these)
-        if not isinstance(raw, list) or len(raw) != NUM_JOINTS:
+        if (not isinstance(raw, list) or len(raw) != NUM_JOINTS
+                or any(v is not None and (isinstance(v, bool) or v not in (0, 1)) for v in raw)):
             raise AnnotationError(f"expected {NUM_JOINTS} values 0, 1 or null", path=where, field="visible")
         if "mask" not in obj:
             mask = np.array([v is not None for v in raw], np.float32)

@@ -163,8 +163,8 @@ def _start_pool(ctx, workers: int):
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         return ctx.Pool(workers, initializer=_init_worker)
-    finally:
-        signal.signal(signal.SIGINT, previous)
+    finally:  # (None: a handler installed outside Python, which cannot be put back; the default is)
+        signal.signal(signal.SIGINT, previous if previous is not None else signal.SIG_DFL)
 
 
 def usable_cores() -> int:
