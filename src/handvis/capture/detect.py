@@ -8,10 +8,11 @@ MediaPipe's palm detector on the whole frame. So each frame of a view goes throu
    crop around each body wrist, upscaled, through a MediaPipe Hands of its own that tracks the
    hand -> hand candidates with 21 keypoints. Every hand found in a crop is kept, whatever side
    the crop was for: which hand it is gets decided later across views, by geometry
-   (:mod:`handvis.capture.associate`). When the body gives no wrist crop (no person found, or the
-   arms are off the frame: close-up footage of hands at a table), MediaPipe Hands runs on the
-   whole frame instead (up to two hands), where close-up hands are large enough for its palm
-   detector;
+   (:mod:`handvis.capture.associate`). MediaPipe Hands also reads the whole frame (``WHOLE_FRAME``):
+   where there is no person (close-up footage of hands at a table) it finds the hands, whose size
+   suits its palm detector; where there is one, its hands off that person or at one of their wrists
+   are kept too (feet and knees are not), so that a hand the wrist crops miss is still found; the
+   same hand found twice is kept once;
 3. the visibility model (the pipeline's default model, so a new embedded default is picked up
    without a change here) -> P(visible) of the 21 joints of every candidate.
 
@@ -38,6 +39,13 @@ from handvis.detectors.body_guided import BODY_ELBOW, BODY_HAND_POINTS, BODY_WRI
 __all__ = ["ViewDetections", "detect_view", "detect_all", "BODY_WRIST", "BODY_ELBOW", "BODY_HAND_POINTS", "MAX_CANDIDATES"]
 
 MAX_CANDIDATES = 4            # hand candidates kept per frame and view (storage width; at most 2 are found)
+# MediaPipe Hands also reads the whole frame of every frame, not only where the body gives no wrist
+# crop ("fallback"): on close-up footage with a person in view the wrist crops miss hands the
+# whole frame finds (caliscope-charuco cam_3: fewer hands than a plain full-frame MediaPipe in 30 of
+# 111 frames), so capture's hands are a superset of the plain route's. Measured with
+# benchmarks/capture.py: both hands 88.3 -> 89.2 % on caliscope-charuco (the plain route: 88.3 %),
+# leave-one-view-out 5.9 -> 6.0 px there and 12.5 -> 12.4 px on pose2sim-demo, 9-13 s more per run.
+WHOLE_FRAME = "others"
 
 
 @dataclass
@@ -129,7 +137,7 @@ def _settings(crop_size: int = 256, min_crop: float = 96.0, pose_scale: float = 
               min_detection: float = 0.2, min_tracking: float = 0.3, pipeline: Any = None) -> dict:
     """What the cached detections depend on (besides the video)."""
     return {"crop": crop_size, "min_crop": min_crop, "pose_scale": pose_scale, "max_frames": max_frames,
-            "min_detection": min_detection, "min_tracking": min_tracking, "model": _model_key(pipeline), "version": 6}
+            "min_detection": min_detection, "min_tracking": min_tracking, "model": _model_key(pipeline), "whole_frame": WHOLE_FRAME, "version": 7}
 
 
 def load_cached(video: str | Path, cache_dir: str | Path, max_frames: int | None = None) -> "ViewDetections | None":
@@ -171,9 +179,9 @@ def detect_view(video: str | Path, *, cache_dir: str | Path | None = None, crop_
     try:
         # Video mode: each side's MediaPipe Hands follows its wrist and tracks the hand (no palm
         # detection: faster, and it keeps motion-blurred hands the palm detector misses). Low
-        # thresholds: a false or wrong hand is rejected later by geometry, a missed one is lost; so
-        # the whole frame only where the body gives no wrist crop. One hand per side: at most 2.
-        detector = BodyGuidedHandsDetector(video=True, whole_frame="fallback", max_hands=2,
+        # thresholds: a false or wrong hand is rejected later by geometry, a missed one is lost.
+        # At most 2 hands per frame and view.
+        detector = BodyGuidedHandsDetector(video=True, whole_frame=WHOLE_FRAME, max_hands=2,
                                            min_detection=min_detection, min_tracking=min_tracking,
                                            crop_size=crop_size, min_crop=min_crop, pose_scale=pose_scale)
     except ImportError as exc:

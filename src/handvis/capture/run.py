@@ -225,7 +225,7 @@ def reconstruct(dets: Sequence[ViewDetections], rig: CameraRig, *, offsets: Sequ
     benchmarks: an oracle), "camera-noise" (visibility x each camera's noise at each joint, learned
     from this recording's leave-one-view-out residuals: :mod:`handvis.capture.weighting`), or "auto":
     all three, keeping the one with the lowest leave-one-view-out median on the frames the noise was
-    not fitted on (caliscope-charuco: camera-noise; pose2sim-demo: camera-noise by 0.1 px; pose2sim
+    not fitted on (caliscope-charuco: camera-noise; pose2sim-demo: camera-noise by 0.17 px; pose2sim
     resampled to 10 and 6 fps: uniform). The output ``visibility`` is the model's either way. frame_table: which frame of each
     view belongs to each capture frame (from timestamps); else ``offsets``, else estimated."""
     from handvis.triangulation.rig import triangulate_ransac  # takes the rig (undistorts)

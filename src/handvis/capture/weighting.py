@@ -10,13 +10,13 @@ Two things make a view's 2D joint less trustworthy than another's, and capture w
   camera and joint, fitted on one half of the frames (``fit_frames``) so that the other half can judge
   it. Weighting by its inverse square is the usual inverse-variance weighting of least squares.
 
-Measured on the real recordings (benchmarks/capture.py): the cameras of caliscope-charuco differ 2x
-(4.1 to 8.5 px median), and there the camera noise times visibility lowers the leave-one-view-out
-median of the held-out frames from 6.41 px (uniform) to 5.92 px, more than the oracle's 6.21;
-pose2sim-demo's differ too (9 to 17 px) and it gains a little (12.36 -> 12.30 px); on the same footage
-resampled to 10 and 6 fps (16 and 10 frames) what one half of the frames says does not hold on the
-other, and it loses (12.39 -> 13.13 px). So ``--weights auto`` (``run.reconstruct``) compares uniform,
-visibility and this on the held-out frames and keeps the best.
+Measured on the real recordings (benchmarks/capture.py, held-out frames): the cameras of
+caliscope-charuco differ 2x (4.1 to 8.5 px median), and there the camera noise times visibility lowers
+the leave-one-view-out median from 6.33 px (uniform) to 6.10 px, as low as the oracle's; pose2sim-demo's
+differ too (9 to 17 px) and it gains a little (12.38 -> 12.21 px, a third of the oracle's gain); on the
+same footage resampled to 10 and 6 fps (16 and 10 frames) what one half of the frames says does not
+hold on the other, and it loses (12.46 -> 13.09 px at 10 fps). So ``--weights auto``
+(``run.reconstruct``) compares uniform, visibility and this on the held-out frames and keeps the best.
 """
 from __future__ import annotations
 
