@@ -224,8 +224,10 @@ def print_result(name: str, res: dict) -> None:
         parts = []
         for label in ("visibility", "camera-noise"):
             w = t[label][key]
-            gain = (u - w) / (u - o) if u > o else float("nan")
-            parts.append(f"{label} {w:.2f} px ({100 * gain:+.0f} % of the oracle's gain)")
+            if u > o:
+                parts.append(f"{label} {w:.2f} px ({100 * (u - w) / (u - o):+.0f} % of the oracle's gain)")
+            else:  # no gain to share: say so instead of a ratio of nothing
+                parts.append(f"{label} {w:.2f} px (the oracle is no better than uniform here)")
         print(f"{key}: uniform {u:.2f}, oracle {o:.2f}; " + "; ".join(parts))
     print("(targets: weighted <= uniform and >= 30 % of the oracle's gain; camera-noise is fitted on the even "
           "frames, so the held-out row is the honest one)")
