@@ -242,6 +242,14 @@ def test_videos_partly_named_after_cameras_are_refused_not_paired_by_order():
         match_cameras([Path("cam01.mp4"), Path("x/cam01.mp4")], names)
 
 
+def test_a_calibration_missing_a_camera_is_named_as_such():
+    # every camera of the file has its video and one video is left over: the file lacks its camera
+    with pytest.raises(CalibrationError, match=r"cam_3.mp4 name\(s\) no camera of the calibration rig.toml "
+                                               r"\(cam_0, cam_1, cam_2\).*missing their camera") as info:
+        match_cameras([Path(f"cam_{i}.mp4") for i in range(4)], ["cam_0", "cam_1", "cam_2"], calibration="rig.toml")
+    assert "()" not in str(info.value)
+
+
 def _empty_view(n=5, width=1280, height=720):
     K = 4
     return ViewDetections(body=np.full((n, 33, 2), np.nan), body_vis=np.zeros((n, 33)),

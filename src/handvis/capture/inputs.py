@@ -72,8 +72,10 @@ def read_headers(videos: Sequence[str | Path]) -> list[VideoHeader]:
     return out
 
 
-def match_cameras(videos: Sequence[str | Path], names: Sequence[str], log=None) -> list[int]:
-    """Camera index (into ``names``) of each video; see the module docstring for the rule."""
+def match_cameras(videos: Sequence[str | Path], names: Sequence[str], log=None,
+                  calibration: str | Path | None = None) -> list[int]:
+    """Camera index (into ``names``) of each video; see the module docstring for the rule.
+    ``calibration``: the file the names come from, for the messages."""
     stems = [Path(v).stem for v in videos]
     named = [s in names for s in stems]
     repeated = sorted({s for s in stems if named[stems.index(s)] and stems.count(s) > 1})
@@ -84,9 +86,13 @@ def match_cameras(videos: Sequence[str | Path], names: Sequence[str], log=None) 
     if any(named):
         unnamed = [str(v) for v, ok in zip(videos, named) if not ok]
         free = [n for n in names if n not in stems]
-        raise CalibrationError(f"{', '.join(unnamed)} name(s) no camera of the calibration ({', '.join(names)}) "
-                               f"while the other videos do; rename them after their cameras ({', '.join(free)}) so "
-                               "that no two cameras are swapped", field="videos")
+        where = f"the calibration{f' {calibration}' if calibration is not None else ''} ({', '.join(names)})"
+        if not free:   # every camera has its video: the calibration lacks these videos' cameras
+            raise CalibrationError(f"{', '.join(unnamed)} name(s) no camera of {where}, and every camera there has "
+                                   "a video already: the calibration is missing their camera(s)", field="videos")
+        raise CalibrationError(f"{', '.join(unnamed)} name(s) no camera of {where} while the other videos do; "
+                               f"rename them after their cameras ({', '.join(free)}) so that no two cameras are "
+                               "swapped", field="videos")
     if len(videos) != len(names):
         raise CalibrationError(f"{len(videos)} videos but {len(names)} cameras ({', '.join(names)}), and no video is "
                                "named after a camera", field="cameras")

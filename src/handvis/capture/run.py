@@ -107,7 +107,7 @@ def check_inputs(videos: Sequence[str | Path], calibration: str | Path | CameraR
     headers = read_headers(videos)
     rig_all = calibration if isinstance(calibration, CameraRig) else load_calibration(calibration)
     source = getattr(rig_all[0], "source", None) if isinstance(calibration, CameraRig) else calibration
-    rig = rig_all.subset(match_cameras(videos, rig_all.names, log))
+    rig = rig_all.subset(match_cameras(videos, rig_all.names, log, source))
     check_sizes(headers, list(rig), source)
     fps = check_frame_rates(headers, have_timestamps=timestamps is not None)
     choose_filter(filter, fps, cutoff_hz)
