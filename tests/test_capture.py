@@ -404,6 +404,12 @@ def test_a_noisy_camera_is_learned_from_the_recording_and_weighted_down(world):
     # without residuals (2 views: none can be left out) every camera counts alike
     two = CameraNoise(np.full((6, 2, 2, 21), np.nan), np.ones(6, bool))
     assert np.all(two.sigma == two.sigma[0, 0])
+    assert noise.learned and not two.learned and "not learned" in two.describe(["a", "b"])
+    res2 = reconstruct(dets[:2], rig.subset([0, 1]), offsets=[0, 0], weights="auto", log=lambda *_: None)
+    assert "camera_noise_px" not in res2.figures    # no made-up per-camera figure where nothing was learned
+    from handvis.capture.outputs import summary_table
+    assert "not compared: no joint is seen by 3 or more views" in summary_table(res2)
+    assert "n/a px" not in summary_table(res2)
 
 
 def test_sync_description_says_when_no_other_shift_could_be_scored():

@@ -9,6 +9,7 @@ in front, i.e. along ``up x right``.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from itertools import product
 
@@ -62,7 +63,8 @@ def triangulate_body(points_2d: np.ndarray, weights: np.ndarray, projections: np
     res = triangulate(pts_s, P, w_s, min_views=2)
     err = np.linalg.norm(project_points(res.points_3d, P) - pts_s, axis=-1)              # (F, S, V, 33)
     used = (w_s > 0) & res.valid[:, :, None, :]
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)   # a frame with no body in two views: NaN, handled below
         cost = np.nanmedian(np.where(used, err, np.nan).reshape(F, S, -1), axis=-1)
     # fewer swaps win ties (and frames with no information keep the labels)
     cost = np.where(np.isfinite(cost), cost, np.inf) + 1e-6 * patterns.sum(1)[None]

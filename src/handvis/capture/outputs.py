@@ -94,10 +94,15 @@ def summary_table(result) -> str:
             ("units", f"{u}, {fig['units_how']}" if fig.get("units_how") else u),
             ("sides set by the body's wrists", f"{_num(fig['sides_from_body'], '.0f', 100)} %")]
     if "weights" in fig:
-        compared = fig.get("weights_compared")
-        rows.append(("weights", fig["weights"] + ("" if not compared else
-                                                  " (leave-one-view-out median on the odd frames: " + ", ".join(
-            f"{k} {_num(v, '.2f')} px" for k, v in compared.items()) + ")")))
+        compared = fig.get("weights_compared") or {}
+        if any(np.isfinite(v) for v in compared.values() if v is not None):
+            how = " (leave-one-view-out median on the odd frames: " + ", ".join(
+                f"{k} {_num(v, '.2f')} px" for k, v in compared.items()) + ")"
+        elif compared:   # two views: none can be left out
+            how = " (not compared: no joint is seen by 3 or more views)"
+        else:
+            how = ""
+        rows.append(("weights", fig["weights"] + how))
     if fig.get("camera_noise_px"):
         rows.append(("camera noise, median over joints (px)", ", ".join(
             f"{k} {_num(v, '.1f')}" for k, v in fig["camera_noise_px"].items())))

@@ -401,7 +401,8 @@ def _learned_weights(dets, rig: CameraRig, offsets, mode: str, opts: dict, log) 
         log(f"weights: {name} (leave-one-view-out median on the frames the camera noise was not fitted on: "
             + ", ".join(f"{k} {m:.2f} px" for k, m in medians.items()) + ")")
     best.figures["weights_compared"] = medians
-    best.figures["camera_noise_px"] = dict(zip(rig.names, np.median(noise.sigma, axis=1).round(2).tolist()))
+    if noise.learned:
+        best.figures["camera_noise_px"] = dict(zip(rig.names, np.median(noise.sigma, axis=1).round(2).tolist()))
     best.sync = by_vis.sync
     best.timings = {k: sum(r.timings.get(k, 0.0) for r in runs.values()) for k in by_vis.timings}
     return best

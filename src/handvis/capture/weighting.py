@@ -76,12 +76,18 @@ class CameraNoise:
                 sigma[v, j] = np.nanmedian(own[j])
         self.sigma = np.maximum(sigma, 0.5)          # below half a pixel is rounding, not a better camera
         self.counts = counts
+        # no residual at all (no joint seen by 3 or more views, e.g. two cameras): nothing was learned,
+        # every camera's noise is the same placeholder and the weights are visibility's
+        self.learned = bool(finite.any())
 
     def __call__(self, points_2d: np.ndarray, visibility: np.ndarray, rig=None) -> np.ndarray:
         scale = (np.median(self.sigma) / self.sigma) ** 2                      # (V, 21)
         return visibility_weight(np.nan_to_num(visibility, nan=0.0)) * scale[None, None]
 
     def describe(self, names) -> str:
+        if not self.learned:
+            return ("camera noise: not learned (no joint is seen by 3 or more views, so no view can be left out); "
+                    "its weights are visibility's")
         per_camera = np.median(self.sigma, axis=1)
         return "camera noise (median leave-one-view-out px over joints, fitted on every other frame): " + ", ".join(
             f"{n} {s:.1f}" for n, s in zip(names, per_camera))
