@@ -405,10 +405,14 @@ def test_a_noisy_camera_is_learned_from_the_recording_and_weighted_down(world):
     two = CameraNoise(np.full((6, 2, 2, 21), np.nan), np.ones(6, bool))
     assert np.all(two.sigma == two.sigma[0, 0])
     assert noise.learned and not two.learned and "not learned" in two.describe(["a", "b"])
+    few = np.full((6, 3, 2, 21), np.nan)
+    few[0, :, 0, :5] = [[2.0], [4.0], [9.0]]                          # 5 residuals per camera: too few to tell
+    short = CameraNoise(few, np.ones(6, bool))
+    assert not short.learned and "fewer than 20" in short.describe(["a", "b", "c"])
     res2 = reconstruct(dets[:2], rig.subset([0, 1]), offsets=[0, 0], weights="auto", log=lambda *_: None)
     assert "camera_noise_px" not in res2.figures    # no made-up per-camera figure where nothing was learned
     from handvis.capture.outputs import summary_table
-    assert "not compared: no joint is seen by 3 or more views" in summary_table(res2)
+    assert "not compared: no joint of the held-out frames is seen by 3 or more views" in summary_table(res2)
     assert "n/a px" not in summary_table(res2)
 
 

@@ -40,3 +40,29 @@ def test_only_the_protobuf_deprecation_warning_is_silenced():
 
 def test_install_command_avoids_jax_and_opencv_contrib():
     assert "--no-deps mediapipe==0.10.14" in INSTALL_COMMAND and "protobuf>=4.25.3,<5" in INSTALL_COMMAND
+
+
+
+READABLE = "/work/shared/data/real-hands/images/readable/rock_055f8be9.jpg"
+
+
+def test_handvis_predict_prints_none_of_mediapipes_start_up_lines(tmp_path):
+    """MediaPipe's graphs start their TFLite models in background threads that log after the
+    constructor returns; the body detector waits for them inside its filter (one blank image per
+    graph), so a run shows only handvis's own lines. Before, ``handvis predict`` on this photo
+    printed 9-10 "Feedback manager" lines."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import pytest
+
+    pytest.importorskip("mediapipe")
+    if not Path(READABLE).is_file():
+        pytest.skip("real-hands images not in /work/shared/data")
+    run = subprocess.run([sys.executable, "-m", "handvis", "predict", READABLE, "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert "hands" in run.stdout + run.stderr                     # it did find the photo's hands
+    out = run.stdout + run.stderr
+    assert "Feedback manager" not in out and "InitializeLog" not in out and "XNNPACK" not in out, out

@@ -99,7 +99,7 @@ def summary_table(result) -> str:
             how = " (leave-one-view-out median on the odd frames: " + ", ".join(
                 f"{k} {_num(v, '.2f')} px" for k, v in compared.items()) + ")"
         elif compared:   # two views: none can be left out
-            how = " (not compared: no joint is seen by 3 or more views)"
+            how = " (not compared: no joint of the held-out frames is seen by 3 or more views)"
         else:
             how = ""
         rows.append(("weights", fig["weights"] + how))

@@ -393,8 +393,8 @@ def _learned_weights(dets, rig: CameraRig, offsets, mode: str, opts: dict, log) 
         best = learned
     elif not any(np.isfinite(m) for m in medians.values()):   # leaving a view out needs >= 3 views
         best = by_vis
-        log("weights: visibility (no joint is seen by 3 or more views, so the weightings cannot be compared by "
-            "leaving a view out)")
+        log("weights: visibility (no joint of the held-out frames is seen by 3 or more views, so the weightings "
+            "cannot be compared by leaving a view out)")
     else:
         name = min((k for k in runs if np.isfinite(medians[k])), key=lambda k: medians[k])
         best = runs[name]

@@ -68,17 +68,18 @@ class CameraNoise:
         finite = np.isfinite(loo)
         overall = float(np.nanmedian(loo)) if finite.any() else 1.0
         sigma = np.full((V, J), overall)
+        self.camera_learned = counts.sum(1) >= MIN_RESIDUALS                   # (V,) a median of its own
         for v in range(V):
             own = per_joint[v]
-            if counts[v].sum() >= MIN_RESIDUALS:
+            if self.camera_learned[v]:
                 sigma[v] = np.nanmedian(own)
             for j in np.flatnonzero(counts[v] >= MIN_RESIDUALS):
                 sigma[v, j] = np.nanmedian(own[j])
         self.sigma = np.maximum(sigma, 0.5)          # below half a pixel is rounding, not a better camera
         self.counts = counts
-        # no residual at all (no joint seen by 3 or more views, e.g. two cameras): nothing was learned,
-        # every camera's noise is the same placeholder and the weights are visibility's
-        self.learned = bool(finite.any())
+        # no camera with residuals enough (no joint seen by 3 or more views, e.g. two cameras, or a few
+        # frames): nothing was learned, every camera's noise is the same and the weights are visibility's
+        self.learned = bool(self.camera_learned.any())
 
     def __call__(self, points_2d: np.ndarray, visibility: np.ndarray, rig=None) -> np.ndarray:
         scale = (np.median(self.sigma) / self.sigma) ** 2                      # (V, 21)
@@ -86,8 +87,10 @@ class CameraNoise:
 
     def describe(self, names) -> str:
         if not self.learned:
-            return ("camera noise: not learned (no joint is seen by 3 or more views, so no view can be left out); "
-                    "its weights are visibility's")
+            why = ("no joint of the fitted frames is seen by 3 or more views" if not self.counts.any() else
+                   f"fewer than {MIN_RESIDUALS} leave-one-view-out residuals per camera on the fitted frames")
+            return f"camera noise: not learned ({why}); its weights are visibility's"
         per_camera = np.median(self.sigma, axis=1)
         return "camera noise (median leave-one-view-out px over joints, fitted on every other frame): " + ", ".join(
-            f"{n} {s:.1f}" for n, s in zip(names, per_camera))
+            f"{n} {s:.1f}" if ok else f"{n} {s:.1f} (too few residuals: the recording's)"
+            for n, s, ok in zip(names, per_camera, self.camera_learned))

@@ -206,6 +206,14 @@ class BodyGuidedHandsDetector:
             self._whole = _Hands(hands, max_hands=max(2, self.max_hands), **opts)
             # the second look reads unrelated (painted, mirrored) frames: never in tracking mode
             self._look = _Hands(hands, max_hands=max(2, self.max_hands), **{**opts, "video": False}) if looks else None
+            # The graphs start their TFLite models in background threads, which log shortly after
+            # construction, outside this block; one blank image each waits for that here (and finds
+            # nothing, so every tracker starts empty).
+            blank = np.zeros((64, 64, 3), np.uint8)
+            self._pose.process(blank)
+            for stream in (*self._sides.values(), self._whole, self._look):
+                if stream is not None:
+                    stream(blank)
         self._presence = HandPresence()
         self.body = np.full((NUM_BODY, 2), np.nan)
         self.body_vis = np.zeros(NUM_BODY)
