@@ -189,3 +189,61 @@ def test_cli_simulate_without_out_writes_a_default_folder(tmp_path, monkeypatch,
     assert main(["triangulate", "--simulate", "20", "--views", "3", "--auc", "0.9", "--no-plot"]) == 0
     assert (tmp_path / "triangulation" / "triangulation.json").is_file()
     assert "wrote to triangulation/" in capsys.readouterr().out
+
+
+def _write_yaml(path, names, entries):
+    import cv2
+
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    fs.startWriteStruct("names", cv2.FileNode_SEQ)
+    for n in names:
+        fs.write("", n)
+    fs.endWriteStruct()
+    for key, value in entries.items():
+        fs.write(key, value)
+    fs.release()
+
+
+def test_easymocap_intri_and_extri_files_are_read_as_one_rig(tmp_path):
+    """EasyMocap writes intri.yml (K, dist) and extri.yml (R Rodrigues, Rot 3x3, T) side by side;
+    either file given reads both. Without its partner the missing half is named."""
+    rig = ring(3, seed=7)
+    for c in rig:
+        c.dist = np.array([-0.2, 0.05, 0.001, -0.002, 0.0])
+    names = [f"{i + 1:02d}" for i in range(3)]                  # EasyMocap's camera names: "01", "02", ...
+    cams = list(zip(names, _cams(rig)))
+    intri = {}
+    extri = {}
+    for n, (_, K, d, r, t) in cams:
+        intri[f"K_{n}"], intri[f"dist_{n}"] = K, d.reshape(1, 5)
+        extri[f"R_{n}"], extri[f"T_{n}"] = r.reshape(3, 1), t.reshape(3, 1)
+    extri["Rot_02"] = rig[1].R                                  # a 3x3 wins over the Rodrigues vector
+    _write_yaml(tmp_path / "intri.yml", names, intri)
+    _write_yaml(tmp_path / "extri.yml", names, extri)
+    for given in ("intri.yml", "extri.yml"):
+        got = load_calibration(tmp_path / given)
+        assert got.names == names
+        for a, b in zip(got, rig):
+            np.testing.assert_allclose(a.P, b.P, atol=1e-9)
+            np.testing.assert_allclose(a.dist, b.dist)
+    (tmp_path / "extri.yml").unlink()
+    with pytest.raises(CalibrationError, match=r"camera '01' has no R / T: EasyMocap keeps them in extri.yml") as info:
+        load_calibration(tmp_path / "intri.yml")
+    assert "intri.yml" in str(info.value)
+
+
+def test_panoptic_calibration_json_keeps_its_distortion_and_names_cameras_like_its_videos(tmp_path):
+    """CMU Panoptic: cameras with type/panel/node, 'distCoef', 't' as a column and 'resolution';
+    HD camera "00_03" is filmed in hd_00_03.mp4."""
+    rig = ring(2, seed=9)
+    d = [-0.25, 0.1, 0.0005, -0.001, 0.0]
+    cams = [{"name": f"00_{i:02d}", "type": "hd", "resolution": [1920, 1080], "panel": 0, "node": i,
+             "K": K.tolist(), "distCoef": d, "R": c.R.tolist(), "t": t.reshape(3, 1).tolist()}
+            for i, (c, (_, K, _, _, t)) in enumerate(zip(rig, _cams(rig)))]
+    cams.append({**cams[0], "name": "01_01", "type": "vga", "resolution": [640, 480], "panel": 1, "node": 1})
+    (tmp_path / "calibration_171204_pose1.json").write_text(json.dumps({"calibDataSource": "x", "cameras": cams}))
+    got = load_calibration(tmp_path / "calibration_171204_pose1.json")
+    assert got.names == ["hd_00_00", "hd_00_01", "vga_01_01"]
+    np.testing.assert_allclose(got[0].dist, d)                  # distortion not silently dropped
+    assert (got[0].width, got[0].height) == (1920, 1080) and (got[2].width, got[2].height) == (640, 480)
+    np.testing.assert_allclose(got[1].P, rig[1].P, atol=1e-9)

@@ -20,8 +20,9 @@ __all__ = ["load_calibration", "read_qualisys", "read_toml", "read_opencv"]
 def load_calibration(path: str | Path) -> CameraRig:
     """Rig from a calibration file; the format is chosen by the file name.
 
-    ``.qca.txt`` / ``.qca`` / ``.xml``: Qualisys; ``.toml``: Pose2Sim or aniposelib;
-    ``.yml`` / ``.yaml`` / ``.json``: OpenCV-style (see :func:`read_opencv`).
+    ``.qca.txt`` / ``.qca`` / ``.xml``: Qualisys; ``.toml``: Pose2Sim, aniposelib or caliscope;
+    ``.yml`` / ``.yaml`` / ``.json``: OpenCV-style, EasyMocap's intri.yml + extri.yml, CMU Panoptic's
+    calibration JSON (see :func:`read_opencv`).
     """
     path = Path(path)
     if not path.is_file():

@@ -227,7 +227,8 @@ def _sort_key(cam_id: Any) -> tuple:
 
 
 def _camera_from_entry(e: dict, name: str, path: Path, where: str) -> Camera:
-    """One camera from {K|matrix, dist|distortions, R|rvec|rotation, t|tvec|translation, width, height}."""
+    """One camera from {K|matrix, dist|distortions|distCoef, R|rvec|rotation, t|tvec|translation,
+    width + height | size | resolution}."""
     def pick(*names: str) -> Any:
         for n in names:
             if n in e and e[n] is not None:
@@ -244,14 +245,14 @@ def _camera_from_entry(e: dict, name: str, path: Path, where: str) -> Camera:
     if t is None:
         raise CalibrationError(f"camera '{name}' has no 't'", path=path, field=f"{where}.t")
     R = _rotation(rot, name, path, f"{where}.R")
-    size = pick("size", "image_size")
+    size = pick("size", "image_size", "resolution")            # resolution: CMU Panoptic's [w, h]
     width, height = (size[0], size[1]) if size is not None else (pick("width"), pick("height"))
     K = check_array(K, (3, 3), field=f"{where}.K", path=path, error=CalibrationError, where=f"camera '{name}'",
                     reshape=True)
     t = check_array(t, (3,), field=f"{where}.t", path=path, error=CalibrationError, where=f"camera '{name}'",
                     reshape=True)
     return Camera(K=K, R=R, t=t,
-                  dist=pick("dist", "distortions", "distortion_coefficients", "D"), width=width, height=height,
+                  dist=pick("dist", "distortions", "distortion_coefficients", "D", "distCoef"), width=width, height=height,
                   name=name, source=str(path))
 
 
@@ -259,16 +260,17 @@ def opencv_cameras(path: str | Path) -> list[Camera]:
     """Cameras of OpenCV-style YAML (``cv2.FileStorage``) or JSON.
 
     JSON: ``{"cameras": [{"name", "K", "dist", "R" or "rvec", "t", "width", "height"}, ...]}``
-    or ``{name: {...}, ...}``. YAML: EasyMocap-style ``names`` plus ``K_<name>``, ``dist_<name>``
-    (or ``D_<name>``), ``R_<name>`` (Rodrigues) or ``Rot_<name>`` (3x3), ``T_<name>`` (one file
-    holding intrinsics and extrinsics), or one camera as ``K``/``camera_matrix``, ``dist``,
-    ``R``/``rvec``, ``t``/``tvec``.
+    (CMU Panoptic's ``distCoef`` and ``resolution`` too) or ``{name: {...}, ...}``. YAML:
+    EasyMocap-style ``names`` plus ``K_<name>``, ``dist_<name>`` (or ``D_<name>``), ``R_<name>``
+    (Rodrigues) or ``Rot_<name>`` (3x3), ``T_<name>``, in one file or in EasyMocap's
+    ``intri.yml`` + ``extri.yml`` pair (either given, the other read from beside it), or one camera
+    as ``K``/``camera_matrix``, ``dist``, ``R``/``rvec``, ``t``/``tvec``.
     """
     path = Path(path)
     if path.suffix.lower() == ".json":
         data = load_file(path, "json")
         if isinstance(data, dict) and isinstance(data.get("cameras"), list):
-            entries = [(str(e.get("name", f"cam{i}")), e, f"cameras[{i}]") for i, e in enumerate(data["cameras"])
+            entries = [(_json_camera_name(e, i), e, f"cameras[{i}]") for i, e in enumerate(data["cameras"])
                        if isinstance(e, dict)]
         elif isinstance(data, dict):
             entries = [(str(k), v, k) for k, v in data.items() if isinstance(v, dict)]
@@ -280,36 +282,90 @@ def opencv_cameras(path: str | Path) -> list[Camera]:
     return _read_opencv_yaml(path)
 
 
-def _read_opencv_yaml(path: Path) -> list[Camera]:
+def _json_camera_name(entry: dict, i: int) -> str:
+    """A JSON camera's name. CMU Panoptic's calibration names cameras "00_03" with a ``type``
+    ("hd", "vga"), and its videos are ``hd_00_03.mp4`` / ``vga_01_01.mp4``: those are named so."""
+    name = str(entry.get("name", f"cam{i}"))
+    kind = entry.get("type")
+    if kind in ("hd", "vga") and "panel" in entry and not name.startswith(f"{kind}_"):
+        return f"{kind}_{name}"
+    return name
+
+
+# EasyMocap writes a rig as two OpenCV YAML files side by side: intri.yml (K_<name>, dist_<name>) and
+# extri.yml (R_<name> Rodrigues, Rot_<name> 3x3, T_<name>); either may be given.
+_EASYMOCAP_PAIR = {"intri": "extri", "extri": "intri"}
+
+
+def _open_yaml(path: Path):
+    """(cv2.FileStorage, mat(key) -> array or None) of an OpenCV YAML file."""
     import cv2
 
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     if not fs.isOpened():
         raise CalibrationError("cannot open as an OpenCV YAML file", path=path)
-    try:
-        def mat(key: str):
-            node = fs.getNode(key)
-            if node.empty():
-                return None
-            try:
-                m = node.mat()
-            except cv2.error:   # e.g. "rows: 3, cols: 3" with 5 numbers in "data"
-                rows, cols, data = node.getNode("rows"), node.getNode("cols"), node.getNode("data")
-                got = data.size() if not data.empty() else 0
-                shape = f"{int(rows.real())}x{int(cols.real())}" if not rows.empty() and not cols.empty() else "?"
-                raise CalibrationError(f"the matrix is declared {shape} but its 'data' holds {got} numbers",
-                                       path=path, field=key) from None
-            if m is None and node.isSeq():
-                m = np.array([node.at(i).real() for i in range(node.size())])
-            return m
 
+    def mat(key: str):
+        node = fs.getNode(key)
+        if node.empty():
+            return None
+        try:
+            m = node.mat()
+        except cv2.error:   # e.g. "rows: 3, cols: 3" with 5 numbers in "data"
+            rows, cols, data = node.getNode("rows"), node.getNode("cols"), node.getNode("data")
+            got = data.size() if not data.empty() else 0
+            shape = f"{int(rows.real())}x{int(cols.real())}" if not rows.empty() and not cols.empty() else "?"
+            raise CalibrationError(f"the matrix is declared {shape} but its 'data' holds {got} numbers",
+                                   path=path, field=key) from None
+        if m is None and node.isSeq():
+            m = np.array([node.at(i).real() for i in range(node.size())])
+        return m
+
+    return fs, mat
+
+
+def _easymocap_partner(path: Path) -> Path | None:
+    """extri.yml beside intri.yml (and the other way round), if it is there."""
+    stem = path.stem.lower()
+    if stem not in _EASYMOCAP_PAIR:
+        return None
+    for suffix in (path.suffix, ".yml", ".yaml"):
+        other = path.with_name(_EASYMOCAP_PAIR[stem] + suffix)
+        if other.is_file():
+            return other
+    return None
+
+
+def _read_opencv_yaml(path: Path) -> list[Camera]:
+    fs, mat = _open_yaml(path)
+    partner = None
+    try:
         names_node = fs.getNode("names")
         if not names_node.empty():
             names = [names_node.at(i).string() for i in range(names_node.size())]
+            sources = [(path, mat)]
+            other = _easymocap_partner(path)
+            if other is not None:
+                partner = _open_yaml(other)
+                sources.append((other, partner[1]))
+
+            def first(*keys: str):
+                for _, get in sources:
+                    for key in keys:
+                        m = get(key)
+                        if m is not None:
+                            return m
+                return None
+
             cams = []
             for n in names:
-                e = {"K": mat(f"K_{n}"), "dist": mat(f"dist_{n}") if mat(f"dist_{n}") is not None else mat(f"D_{n}"),
-                     "R": mat(f"Rot_{n}") if mat(f"Rot_{n}") is not None else mat(f"R_{n}"), "t": mat(f"T_{n}")}
+                e = {"K": first(f"K_{n}"), "dist": first(f"dist_{n}", f"D_{n}"),
+                     "R": first(f"Rot_{n}", f"R_{n}"), "t": first(f"T_{n}")}
+                if path.stem.lower() in _EASYMOCAP_PAIR and other is None and (e["K"] is None or e["R"] is None):
+                    wanted = _EASYMOCAP_PAIR[path.stem.lower()]
+                    raise CalibrationError(f"camera '{n}' has no {'K' if e['K'] is None else 'R / T'}: EasyMocap keeps "
+                                           f"them in {wanted}.yml beside {path.name}, which is not there",
+                                           path=path, field=f"{'K' if e['K'] is None else 'R'}_{n}")
                 cams.append(_camera_from_entry(e, n, path, n))
             return cams
         e = {k: mat(k) for k in ("K", "camera_matrix", "dist", "distortion_coefficients", "D", "R", "rvec", "t",
@@ -320,3 +376,5 @@ def _read_opencv_yaml(path: Path) -> list[Camera]:
         return [_camera_from_entry(e, path.stem, path, "root")]
     finally:
         fs.release()
+        if partner is not None:
+            partner[0].release()
