@@ -247,3 +247,13 @@ def test_panoptic_calibration_json_keeps_its_distortion_and_names_cameras_like_i
     np.testing.assert_allclose(got[0].dist, d)                  # distortion not silently dropped
     assert (got[0].width, got[0].height) == (1920, 1080) and (got[2].width, got[2].height) == (640, 480)
     np.testing.assert_allclose(got[1].P, rig[1].P, atol=1e-9)
+
+
+def test_a_distortion_under_an_unknown_name_is_refused_not_dropped(tmp_path):
+    rig = ring(2, seed=1)
+    cams = [{"name": n, "K": K.tolist(), "dist_coeffs": [-0.3, 0.1, 0, 0, 0], "rvec": r.tolist(), "t": t.tolist()}
+            for n, K, _, r, t in _cams(rig)]
+    (tmp_path / "c.json").write_text(json.dumps({"cameras": cams}))
+    with pytest.raises(CalibrationError, match=r"distortion field 'dist_coeffs' is not one handvis reads") as info:
+        load_calibration(tmp_path / "c.json")
+    assert "cameras[0].dist_coeffs" in str(info.value)

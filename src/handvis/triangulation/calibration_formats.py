@@ -226,6 +226,9 @@ def _sort_key(cam_id: Any) -> tuple:
         return (1, 0, str(cam_id))
 
 
+_DIST_KEYS = ("dist", "distortions", "distortion_coefficients", "D", "distCoef")
+
+
 def _camera_from_entry(e: dict, name: str, path: Path, where: str) -> Camera:
     """One camera from {K|matrix, dist|distortions|distCoef, R|rvec|rotation, t|tvec|translation,
     width + height | size | resolution}."""
@@ -251,8 +254,13 @@ def _camera_from_entry(e: dict, name: str, path: Path, where: str) -> Camera:
                     reshape=True)
     t = check_array(t, (3,), field=f"{where}.t", path=path, error=CalibrationError, where=f"camera '{name}'",
                     reshape=True)
-    return Camera(K=K, R=R, t=t,
-                  dist=pick("dist", "distortions", "distortion_coefficients", "D", "distCoef"), width=width, height=height,
+    dist = pick(*_DIST_KEYS)
+    unknown = [k for k in e if "dist" in str(k).lower() and k not in _DIST_KEYS and e[k] is not None]
+    if dist is None and unknown:   # a lens model under another name must not be dropped silently
+        raise CalibrationError(f"camera '{name}': distortion field {unknown[0]!r} is not one handvis reads "
+                               f"(expected one of {', '.join(_DIST_KEYS)}, OpenCV order k1 k2 p1 p2 [k3])",
+                               path=path, field=f"{where}.{unknown[0]}")
+    return Camera(K=K, R=R, t=t, dist=dist, width=width, height=height,
                   name=name, source=str(path))
 
 
