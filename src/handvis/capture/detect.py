@@ -25,7 +25,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import sys
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Callable
@@ -278,13 +277,9 @@ def detect_all(videos: list[Path], names: list[str], cache: Path | None, max_fra
 
     import multiprocessing
 
-    starting_worker = getattr(multiprocessing.current_process(), "_inheriting", False)   # spawn's bootstrap
-    if os.environ.get(_WORKER_ENV) and (starting_worker or multiprocessing.parent_process() is not None):
-        # This is one of our own detection workers importing the caller's script again (spawn), and the
-        # script calls capture at its top level: stop here, quietly, instead of a capture per worker;
-        # the parent detects in its own process and says why.
-        raise SystemExit(f"handvis: detection worker {os.getpid()}: the calling script starts capture at its top "
-                         "level; not running it again here")
+    from handvis.io import spawned
+
+    spawned.refuse_in_starting_worker("capture")   # a worker importing a script that captures at top level
     V = len(videos)
     if workers is None:
         workers = min(2, os.cpu_count() or 1, V)
@@ -300,14 +295,13 @@ def detect_all(videos: list[Path], names: list[str], cache: Path | None, max_fra
     todo = [v for v in range(V) if out[v] is None]
     if not todo:
         return out  # type: ignore[return-value]
-    if _main_reimportable():
+    if spawned.main_reimportable():
         from concurrent.futures.process import BrokenProcessPool
 
         ctx = multiprocessing.get_context("spawn")  # fresh interpreters: MediaPipe and torch do not like fork
-        os.environ[_WORKER_ENV] = "1"                # inherited by the workers only (removed below)
         try:
-            with ProcessPoolExecutor(max_workers=min(int(workers), len(todo)), mp_context=ctx,
-                                     initializer=_exit_with_parent) as pool:
+            with spawned.marking_workers(), ProcessPoolExecutor(
+                    max_workers=min(int(workers), len(todo)), mp_context=ctx, initializer=_exit_with_parent) as pool:
                 futures = {pool.submit(_detect_one, videos[v], cache, max_frames): v for v in todo}
                 from concurrent.futures import as_completed
                 for fut in tqdm(as_completed(futures), total=len(todo),
@@ -326,22 +320,9 @@ def detect_all(videos: list[Path], names: list[str], cache: Path | None, max_fra
                           "this process (slower); if your script calls handvis at its top level, put that call "
                           "under `if __name__ == \"__main__\":` (worker processes import the script again)",
                           HandvisWarning, stacklevel=2)
-        finally:
-            os.environ.pop(_WORKER_ENV, None)
     left = [v for v in range(V) if out[v] is None]
     for v in left:   # in this process: one worker, or what the pool could not do
         out[v] = detect_view(videos[v], cache_dir=cache, max_frames=max_frames, progress=progress,
                              desc=f"detect {names[v]} ({v + 1}/{V})")
     return out  # type: ignore[return-value]
 
-
-_WORKER_ENV = "HANDVIS_DETECTION_WORKER"   # set while the detection pool spawns its workers
-
-
-def _main_reimportable() -> bool:
-    """Whether spawned workers can import the caller's ``__main__`` again: a script file, ``-m``, an
-    interactive session or a notebook (no file: multiprocessing skips it), but not code read from
-    stdin (``python - < script``), whose "file" ``<stdin>`` does not exist."""
-    main = sys.modules.get("__main__")
-    path = getattr(main, "__file__", None)
-    return path is None or getattr(main, "__spec__", None) is not None or Path(path).is_file()

@@ -26,7 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from handvis.errors import ConfigError
-from handvis.io import atomic
+from handvis.io import atomic, spawned
 from handvis.synth.samples import MultiviewSample, Sample, render_hand_sample, sample_multiview
 
 SPLITS: tuple[str, ...] = ("TRAIN", "VAL", "TEST")
@@ -213,6 +213,9 @@ def run_parallel(fn: Callable[[int], bool], indices: Iterable[int], workers: int
     if total is None and hasattr(indices, "__len__"):
         total = len(indices)
     done = 0
+    if workers > 1 and not spawned.main_reimportable():   # code piped on stdin: workers cannot start
+        _warn_in_process("the calling code was read from stdin, which worker processes cannot import")
+        workers = 1
     with tqdm(total=total, desc=desc, disable=None, unit="img") as bar:
         if workers <= 1:
             for i in indices:
@@ -221,22 +224,55 @@ def run_parallel(fn: Callable[[int], bool], indices: Iterable[int], workers: int
             return done
         chunk = max(1, min(MAX_CHUNK, (total or 0) // (workers * 8)))
         ctx = mp.get_context("spawn")
-        with _start_pool(ctx, workers) as pool:
-            pending: collections.deque = collections.deque()  # (AsyncResult, chunk length), oldest first
+        batches = _chunks(indices, chunk)
+        pending: collections.deque = collections.deque()  # (AsyncResult, batch), oldest first
+        with spawned.marking_workers() as note, _start_pool(ctx, workers) as pool:
 
             def collect_oldest() -> int:
-                result, length = pending.popleft()
+                result, batch = pending[0]
+                # a pool replaces a worker that dies while it starts, forever: watch for the note of one
+                # that found the caller's script starting synth at its top level
+                while not result.ready():
+                    if spawned.workers_refused(note):
+                        raise _WorkersRefused
+                    result.wait(0.5)
                 written = result.get()  # re-raises a worker's exception here
-                bar.update(length)
+                pending.popleft()
+                bar.update(len(batch))
                 return written
 
-            for batch in _chunks(indices, chunk):
-                if len(pending) >= IN_FLIGHT_PER_WORKER * workers:
+            unsent = None   # a batch taken from ``batches`` and not yet in ``pending``
+            try:
+                for unsent in batches:
+                    if len(pending) >= IN_FLIGHT_PER_WORKER * workers:
+                        done += collect_oldest()
+                    pending.append((pool.apply_async(_call_many, (fn, unsent)), unsent))
+                    unsent = None
+                while pending:
                     done += collect_oldest()
-                pending.append((pool.apply_async(_call_many, (fn, batch)), len(batch)))
-            while pending:
-                done += collect_oldest()
+            except _WorkersRefused:
+                pool.terminate()
+        left = [batch for _, batch in pending] + ([unsent] if unsent is not None else [])
+        if left:   # the pool could not start: what it did not finish is done here
+            _warn_in_process("the calling script starts synth at its top level, and worker processes import it "
+                             "again; put that call under `if __name__ == \"__main__\":`")
+            for batch in itertools.chain(left, batches):   # a sample a worker did write is skipped (resume)
+                done += _call_many(fn, batch)
+                bar.update(len(batch))
     return done
+
+
+class _WorkersRefused(Exception):
+    """A worker found the caller's script starting synth at its top level (see handvis.io.spawned)."""
+
+
+def _warn_in_process(why: str) -> None:
+    import warnings
+
+    from handvis.errors import HandvisWarning
+
+    warnings.warn(f"synth: rendering in this process, not in worker processes (slower): {why}", HandvisWarning,
+                  stacklevel=3)
 
 
 def _check_common(seed: int, sizes: Iterable[int], field: str) -> None:
@@ -259,6 +295,7 @@ def write_hint_dataset(out: str | Path, n: int, seed: int = 0, size: int = 256, 
     second writer on the same ``out`` is refused, and temporary files that a killed run left in the
     subset folders are removed first.
     """
+    spawned.refuse_in_starting_worker("synth")   # a worker importing a script that renders at top level
     _check_common(seed, (size,), "size")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -274,6 +311,7 @@ def write_multiview_dataset(out: str | Path, n_scenes: int, n_views: int = 4, se
                             height: int = 240, workers: int = 1, quality: int = 92, look: str = "plain") -> int:
     """Write ``n_scenes`` multi-view scenes, streamed as :func:`write_hint_dataset` does; returns how many
     were newly written."""
+    spawned.refuse_in_starting_worker("synth")
     _check_common(seed, (width, height), "width/height")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
