@@ -29,8 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("videos", nargs="+", help="one video per camera (matched to cameras by name, e.g. "
                         "cam01.mp4 -> camera cam01, else in order)")
     parser.add_argument("--calibration", required=True,
-                        help="Qualisys .qca.txt, Pose2Sim/aniposelib .toml, caliscope camera_array.toml, or OpenCV "
-                             ".yml/.json")
+                        help="Qualisys .qca.txt, Pose2Sim/aniposelib .toml, caliscope camera_array.toml, OpenCV "
+                             ".yml/.json, EasyMocap intri.yml (with extri.yml beside it) or CMU Panoptic "
+                             "calibration_<seq>.json")
     parser.add_argument("--out", default="capture", help="output folder (default: ./capture)")
     parser.add_argument("--offsets", default="auto",
                         help="'auto' (default: estimated from the keypoints; a view keeps 0 unless another shift is "
