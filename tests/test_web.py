@@ -82,6 +82,17 @@ def test_api_predicts_an_image(server):
     assert status == 200 and body["hands"][0]["box"] == [10, 10, 90, 100] and not body["hands"][0]["is_right"]
 
 
+def test_api_takes_an_upload_with_no_name_by_its_content(server):
+    """`curl --data-binary @photo.png .../api/predict` sends no name: the content decides the type."""
+    req = urllib.request.Request(f"{server}/api/predict", data=png_bytes(), method="POST",
+                                 headers={"Content-Type": "application/octet-stream"})
+    with urllib.request.urlopen(req, timeout=30) as r:
+        body = json.loads(r.read())
+    assert r.status == 200 and body["kind"] == "image" and len(body["hands"]) == 1
+    status, body = post(server, b"hello world", "upload")        # no name and no known content: refused
+    assert status == 415 and "unsupported" in body["error"]
+
+
 def test_api_refuses_bad_uploads_with_clear_json(server):
     cases = [
         (b"x" * 300_000, "big.png", 413, "limit"),

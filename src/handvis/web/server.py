@@ -136,6 +136,10 @@ class DemoApp:
             raise UploadError(HTTPStatus.BAD_REQUEST, "the upload is empty")
         ext = Path(name).suffix.lower()
         kind = sniff(data)
+        if not ext and kind is not None:
+            # no file name (a plain `curl --data-binary @photo.jpg .../api/predict`): the content says
+            ext = next(e for types in (IMAGE_TYPES, VIDEO_TYPES) for e, k in types.items() if k == kind)
+            name = f"{name}{ext}"
         if ext not in IMAGE_TYPES and ext not in VIDEO_TYPES:
             raise UploadError(HTTPStatus.UNSUPPORTED_MEDIA_TYPE,
                               f"'{name}': unsupported file type; images: {', '.join(sorted(IMAGE_TYPES))}; "
