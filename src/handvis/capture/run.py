@@ -403,6 +403,8 @@ def _learned_weights(dets, rig: CameraRig, offsets, mode: str, opts: dict, log) 
     best.figures["weights_compared"] = medians
     if noise.learned:
         best.figures["camera_noise_px"] = dict(zip(rig.names, np.median(noise.sigma, axis=1).round(2).tolist()))
+    if best is not by_vis and best.units == by_vis.units:
+        best.figures["units_how"] = by_vis.figures["units_how"]   # the evidence the log printed (same units)
     best.sync = by_vis.sync
     best.timings = {k: sum(r.timings.get(k, 0.0) for r in runs.values()) for k in by_vis.timings}
     return best
