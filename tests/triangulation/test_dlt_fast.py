@@ -257,3 +257,8 @@ def test_a_distortion_under_an_unknown_name_is_refused_not_dropped(tmp_path):
     with pytest.raises(CalibrationError, match=r"distortion field 'dist_coeffs' is not one handvis reads") as info:
         load_calibration(tmp_path / "c.json")
     assert "cameras[0].dist_coeffs" in str(info.value)
+    for c in cams:                                              # a field that only sounds like it is kept
+        c["focus_distance"] = c.pop("dist_coeffs")
+    (tmp_path / "c.json").write_text(json.dumps({"cameras": cams}))
+    kept = load_calibration(tmp_path / "c.json")[0]
+    assert kept.dist is None or not np.any(kept.dist)

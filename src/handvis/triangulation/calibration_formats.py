@@ -17,6 +17,7 @@ z are flipped to get OpenCV's camera frame);
 from __future__ import annotations
 
 import json
+import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any, Callable
@@ -227,6 +228,7 @@ def _sort_key(cam_id: Any) -> tuple:
 
 
 _DIST_KEYS = ("dist", "distortions", "distortion_coefficients", "D", "distCoef")
+_LOOKS_LIKE_DISTORTION = re.compile(r"^dist(?!ance)|distort", re.IGNORECASE)   # dist_coeffs, lens_distortion
 
 
 def _camera_from_entry(e: dict, name: str, path: Path, where: str) -> Camera:
@@ -255,7 +257,7 @@ def _camera_from_entry(e: dict, name: str, path: Path, where: str) -> Camera:
     t = check_array(t, (3,), field=f"{where}.t", path=path, error=CalibrationError, where=f"camera '{name}'",
                     reshape=True)
     dist = pick(*_DIST_KEYS)
-    unknown = [k for k in e if "dist" in str(k).lower() and k not in _DIST_KEYS and e[k] is not None]
+    unknown = [k for k in e if _LOOKS_LIKE_DISTORTION.search(str(k)) and k not in _DIST_KEYS and e[k] is not None]
     if dist is None and unknown:   # a lens model under another name must not be dropped silently
         raise CalibrationError(f"camera '{name}': distortion field {unknown[0]!r} is not one handvis reads "
                                f"(expected one of {', '.join(_DIST_KEYS)}, OpenCV order k1 k2 p1 p2 [k3])",
