@@ -262,3 +262,27 @@ def test_a_distortion_under_an_unknown_name_is_refused_not_dropped(tmp_path):
     (tmp_path / "c.json").write_text(json.dumps({"cameras": cams}))
     kept = load_calibration(tmp_path / "c.json")[0]
     assert kept.dist is None or not np.any(kept.dist)
+
+
+def test_caliscope_older_config_toml_cameras_follow_caliscope_rules(tmp_path):
+    """Older caliscope sessions keep cameras as [cam_<port>] tables in config.toml (3x3 rotation,
+    'port', 'ignore', 'rotation_count') beside tables that are not cameras ([charuco])."""
+    rig = ring(3, seed=4)
+
+    def table(i, c, **extra):
+        lines = [f"[cam_{i}]", f"port = {i}", "size = [640, 480]", f"matrix = {c.K.tolist()}",
+                 "distortions = [-0.3, 0.1, 0.0, 0.0, 0.0]", f"translation = {c.t.tolist()}",
+                 f"rotation = {c.R.tolist()}"] + [f"{k} = {v}" for k, v in extra.items()]
+        return "\n".join(lines) + "\n\n"
+
+    head = "fps_recording = 24\n\n"
+    board = '[charuco]\ncolumns = 4\nrows = 5\ndictionary = "DICT_4X4_1000"\n'
+    text = head + table(0, rig[0]) + table(1, rig[1], ignore="true") + table(2, rig[2], ignore="false") + board
+    (tmp_path / "config.toml").write_text(text)
+    got = load_calibration(tmp_path / "config.toml")
+    assert got.names == ["cam_0", "cam_2"]                       # the ignored camera is left out
+    np.testing.assert_allclose(got[1].P, rig[2].P, atol=1e-9)
+    (tmp_path / "config.toml").write_text(head + table(0, rig[0]) + table(1, rig[1], rotation_count=1) + board)
+    with pytest.raises(CalibrationError, match=r"camera 'cam_1' is calibrated on frames rotated 90 degrees") as info:
+        load_calibration(tmp_path / "config.toml")
+    assert "cam_1.rotation_count" in str(info.value)

@@ -152,6 +152,11 @@ def toml_cameras(path: str | Path) -> list[Camera]:
     for key in keys:
         entry = data[key]
         name = str(entry.get("name", key))
+        # caliscope's older config.toml keeps its cameras as [cam_<port>] tables, with caliscope's
+        # own 'ignore' and 'rotation_count': they mean what they mean in camera_array.toml
+        if entry.get("ignore") is True:
+            continue
+        _refuse_rotated(entry, name, path, key)
         for fld in _TOML_FIELDS:
             if fld not in entry:
                 raise CalibrationError(f"camera '{name}' has no '{fld}'", path=path, field=f"{key}.{fld}")
@@ -168,8 +173,16 @@ def toml_cameras(path: str | Path) -> list[Camera]:
                            dist=entry.get("distortions"), width=size[0], height=size[1], name=name,
                            source=str(path)))
     if not cams:
-        raise CalibrationError("no camera tables ([cam_*] or tables with a 'matrix') found", path=path)
+        raise CalibrationError("no camera tables ([cam_*] or tables with a 'matrix') found, or all are ignored",
+                               path=path)
     return cams
+
+
+def _refuse_rotated(entry: dict, name: str, path: Path, where: str) -> None:
+    """caliscope's ``rotation_count``: a camera calibrated on frames turned by 90 degree steps."""
+    if entry.get("rotation_count", 0) not in (0, None):
+        raise CalibrationError(f"camera '{name}' is calibrated on frames rotated {90 * int(entry['rotation_count'])}"
+                               " degrees, which handvis does not undo", path=path, field=f"{where}.rotation_count")
 
 
 def caliscope_cameras(path: str | Path, data: dict | None = None) -> list[Camera]:
@@ -200,9 +213,7 @@ def caliscope_cameras(path: str | Path, data: dict | None = None) -> list[Camera
             if entry.get(fld) is None:
                 hint = " (extrinsics missing: run caliscope's extrinsic calibration first)" if fld != "matrix" else ""
                 raise CalibrationError(f"camera '{name}' has no '{fld}'{hint}", path=path, field=f"{where}.{fld}")
-        if entry.get("rotation_count", 0) not in (0, None):
-            raise CalibrationError(f"camera '{name}' is calibrated on frames rotated {90 * int(entry['rotation_count'])}"
-                                   " degrees, which handvis does not undo", path=path, field=f"{where}.rotation_count")
+        _refuse_rotated(entry, name, path, where)
         K = check_array(entry["matrix"], (3, 3), field=f"{where}.matrix", path=path, error=CalibrationError,
                         where=f"camera '{name}'", finite=True)
         t = check_array(entry["translation"], (3,), field=f"{where}.translation", path=path, error=CalibrationError,
