@@ -273,9 +273,8 @@ def _detect_one(video: Path, cache: Path | None, max_frames: int | None) -> View
 def detect_all(videos: list[Path], names: list[str], cache: Path | None, max_frames: int | None, pipeline: Any,
                 progress: bool, workers: int | None) -> list[ViewDetections]:
     """Detections of every view, in parallel processes when ``workers`` > 1 (views are independent)."""
-    import os
-
     import multiprocessing
+    import os
 
     from handvis.io import spawned
 
