@@ -242,6 +242,19 @@ def test_videos_partly_named_after_cameras_are_refused_not_paired_by_order():
         match_cameras([Path("cam01.mp4"), Path("x/cam01.mp4")], names)
 
 
+def test_videos_named_loosely_after_cameras_are_matched_by_name_not_by_order():
+    # a shell's cam*.mp4 lists cam1, cam10, cam11, cam12, cam2, ...: pairing by order would swap cameras
+    names = [f"cam_{i:02d}" for i in range(1, 13)]
+    videos = [Path(f"cam{i}.mp4") for i in sorted(range(1, 13), key=str)]
+    logs = []
+    got = match_cameras(videos, names, logs.append)
+    assert [names[i] for i in got] == [f"cam_{int(v.stem[3:]):02d}" for v in videos]
+    assert "ignoring case, separators and leading zeros" in logs[0] and "cam10.mp4 -> cam_10" in logs[0]
+    # ambiguous keys (cam_1 and cam01 are the same loosely) fall back to the strict rules
+    with pytest.raises(CalibrationError, match=r"cam1.mp4 name\(s\) no camera .* rename them"):
+        match_cameras([Path("cam1.mp4"), Path("cam2.mp4")], ["cam_1", "cam01", "cam2"])
+
+
 def test_a_calibration_missing_a_camera_is_named_as_such():
     # every camera of the file has its video and one video is left over: the file lacks its camera
     with pytest.raises(CalibrationError, match=r"cam_3.mp4 name\(s\) no camera of the calibration rig.toml "

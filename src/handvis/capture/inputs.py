@@ -8,12 +8,16 @@ is checked right after detection (:func:`check_detections`).
 
 Pairing videos with cameras (:func:`match_cameras`): a video named after a camera (``cam01.mp4`` ->
 camera ``cam01``; caliscope's ``cam_0.mp4`` -> ``cam_0``) is that camera's. When every video names
-a camera, that is the pairing; when some do and some do not, the named ones keep their cameras and
-the rest are refused (pairing them by order would silently swap cameras); when none does and the
-counts agree, the order of the videos is the order of the cameras, and the log says so.
+a camera, that is the pairing; else, when every video names exactly one camera once case,
+separators and leading zeros are ignored (``cam1.mp4`` -> ``cam_01``), that is, and the log says so
+(a shell's ``cam*.mp4`` lists cam10 before cam2: an order would swap them); when some do and some do
+not, the named ones keep their cameras and the rest are refused (pairing them by order would silently
+swap cameras); when none does and the counts agree, the order of the videos is the order of the
+cameras, and the log says so.
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Sequence
@@ -72,6 +76,25 @@ def read_headers(videos: Sequence[str | Path]) -> list[VideoHeader]:
     return out
 
 
+def _name_key(name: str) -> str:
+    """``Cam_01`` -> ``cam1``: lower case, letters and digits only, numbers without leading zeros."""
+    plain = re.sub(r"[^a-z0-9]", "", name.lower())
+    return re.sub(r"\d+", lambda m: str(int(m.group())), plain)
+
+
+def _loose_match(stems: Sequence[str], names: Sequence[str]) -> list[int] | None:
+    """Each video's camera where every video's loose name key (:func:`_name_key`) is the key of exactly one
+    camera and no two videos share one (``cam1.mp4`` -> ``cam_1`` or ``cam01``); else None."""
+    keys = [_name_key(n) for n in names]
+    out = []
+    for stem in stems:
+        hits = [i for i, k in enumerate(keys) if k == _name_key(stem)]
+        if len(hits) != 1:
+            return None
+        out.append(hits[0])
+    return out if len(set(out)) == len(out) else None
+
+
 def match_cameras(videos: Sequence[str | Path], names: Sequence[str], log=None,
                   calibration: str | Path | None = None) -> list[int]:
     """Camera index (into ``names``) of each video; see the module docstring for the rule.
@@ -83,6 +106,12 @@ def match_cameras(videos: Sequence[str | Path], names: Sequence[str], log=None,
         raise CalibrationError(f"the videos {repeated} are given more than once for one camera", field="videos")
     if all(named):
         return [list(names).index(s) for s in stems]
+    loose = _loose_match(stems, names)
+    if loose is not None:
+        if log is not None:
+            log("cameras: videos matched to cameras by name, ignoring case, separators and leading zeros: "
+                + ", ".join(f"{Path(v).name} -> {names[i]}" for v, i in zip(videos, loose)))
+        return loose
     if any(named):
         unnamed = [str(v) for v, ok in zip(videos, named) if not ok]
         free = [n for n in names if n not in stems]
