@@ -180,6 +180,15 @@ def test_a_detector_that_is_none_is_refused_when_the_pipeline_is_made(bad, words
     assert exc.value.field == "detector"
 
 
+def test_a_pipeline_without_a_detector_says_how_to_get_one():
+    # HandVisibilityPipeline() is made for given boxes; called on an image it names both ways on
+    pipe = HandVisibilityPipeline(tiny_net())
+    with pytest.raises(ConfigError) as exc:
+        pipe(np.zeros((64, 64, 3), np.uint8))
+    one_line(exc.value, 'detector="body"')
+    assert "predict_boxes(image, boxes, is_right)" in str(exc.value) and exc.value.field == "detector"
+
+
 def test_detectors_the_interface_allows_are_accepted(tmp_path):
     net = tiny_net()
     (tmp_path / "b.json").write_text(json.dumps({"a.png": [{"box": BOX, "is_right": "left"}]}))

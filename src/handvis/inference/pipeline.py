@@ -151,8 +151,9 @@ class HandVisibilityPipeline:
     def detect(self, image_rgb: np.ndarray, name: str | None = None) -> list[Detection]:
         """Run the detector, drop low scores and unusable boxes (with a warning), add keypoints."""
         if self.detector is None:
-            raise ConfigError("this pipeline has no detector; pass detector=... or call predict_boxes",
-                              field="detector")
+            raise ConfigError("this pipeline has no detector: HandVisibilityPipeline(detector=\"body\") finds the "
+                              "hands as `handvis predict` does (MediaPipe Hands at MediaPipe Pose's wrists), or give "
+                              "your own boxes with predict_boxes(image, boxes, is_right)", field="detector")
         check_image(image_rgb)
         found = self.detector(image_rgb, name=name)
         if not isinstance(found, (list, tuple)) or not all(isinstance(d, Detection) for d in found):
