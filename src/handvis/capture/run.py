@@ -135,8 +135,8 @@ def run_capture(videos: Sequence[str | Path], calibration: str | Path | CameraRi
     """3D hands from synchronised videos. ``offsets`` None = estimate them (see :mod:`.sync`), unless
     ``timestamps`` (a caliscope ``timestamps.csv``) says which frames were taken together.
     ``cutoff_hz`` None = the filter that suits the frame rate (:func:`.filters.choose_filter`).
-    ``weights``: see :func:`reconstruct` ("auto": visibility or uniform, whichever this
-    recording's leave-one-view-out median prefers).
+    ``weights``: see :func:`reconstruct` ("auto": visibility, uniform or camera-noise, whichever this
+    recording's leave-one-view-out median prefers on the frames the camera noise was not fitted on).
 
     Everything the files' headers can tell (a camera missing, sizes, frame rates, offsets that leave
     no common frame, timestamps naming unknown cameras) is checked before detection starts.
@@ -379,11 +379,12 @@ def _learned_weights(dets, rig: CameraRig, offsets, mode: str, opts: dict, log) 
     the frames the noise was not fitted on (visibility first on a tie), ``camera-noise`` the last."""
     by_vis = reconstruct(dets, rig, offsets=offsets, weights="visibility", log=log, **opts)
     same_sync = None if opts.get("frame_table") is not None else by_vis.offsets
-    quiet = lambda *_: None  # noqa: E731 (the first run already said what sync and filter did)
-    uniform = reconstruct(dets, rig, offsets=same_sync, weights="uniform", log=quiet, **opts)
+    quiet = lambda *_: None  # noqa: E731 (the first run already said what sync, filter and units did)
+    later = {**opts, "units": by_vis.units}   # the units are decided once, by the run that logged how
+    uniform = reconstruct(dets, rig, offsets=same_sync, weights="uniform", log=quiet, **later)
     fitted = fit_frames(len(uniform.leave_one_out))
     noise = CameraNoise(uniform.leave_one_out, fitted)
-    learned = reconstruct(dets, rig, offsets=same_sync, weights=noise, log=quiet, **opts)
+    learned = reconstruct(dets, rig, offsets=same_sync, weights=noise, log=quiet, **later)
     learned.figures["weights"] = "camera-noise"
     runs = {"visibility": by_vis, "uniform": uniform, "camera-noise": learned}
     held_out = {k: r.leave_one_out[~fitted] for k, r in runs.items()}
@@ -403,8 +404,7 @@ def _learned_weights(dets, rig: CameraRig, offsets, mode: str, opts: dict, log) 
     best.figures["weights_compared"] = medians
     if noise.learned:
         best.figures["camera_noise_px"] = dict(zip(rig.names, np.median(noise.sigma, axis=1).round(2).tolist()))
-    if best is not by_vis and best.units == by_vis.units:
-        best.figures["units_how"] = by_vis.figures["units_how"]   # the evidence the log printed (same units)
+    best.figures["units_how"] = by_vis.figures["units_how"]
     best.sync = by_vis.sync
     best.timings = {k: sum(r.timings.get(k, 0.0) for r in runs.values()) for k in by_vis.timings}
     return best
